@@ -1,0 +1,57 @@
+# fairway: two commands set everything up on a fresh machine.
+#   make demo   - a live local fleet on the built-in course (creates .venv when missing)
+#   make test   - the whole test suite                      (creates .venv when missing)
+#   make bench  - benchmarks, written to docs/benchmarks.md
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+BENCH_STAMP := $(VENV)/.installed-bench
+# Keep rerun's analytics off and its config inside the venv; no test reaches outside the machine.
+export RERUN_ANALYTICS := false
+export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
+
+DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
+
+.PHONY: demo test unit integration bench lint courses clean venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
+	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "fairway needs Python >= 3.11; set PYTHON=/path/to/python3.11"; exit 1; }
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test]'
+	@mkdir -p $(VENV)/xdg
+	@touch $(STAMP)
+
+$(BENCH_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,bench]'
+	@touch $(BENCH_STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/fleet-demo $(DEMO_ARGS)
+	@echo
+	@echo "Open the recording with:  $(VENV)/bin/rerun demo.rrd"
+
+test: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m pytest tests
+
+unit: $(STAMP)
+	$(PY) -m pytest tests/unit
+
+integration: $(STAMP)
+	$(PY) -m pytest tests/integration
+
+bench: $(BENCH_STAMP)
+	$(PY) -m bench.run
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+
+# Regenerate the built-in courses (deterministic; the result is committed as package data).
+courses: $(STAMP)
+	$(PY) -m planner.generator --out planner/data
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

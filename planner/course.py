@@ -1,0 +1,370 @@
+"""Course maps: terrain classes on a grid, their costs, a georeference and named places.
+
+A course is stored as two files side by side: a colour-coded PNG (one colour per terrain class, one pixel per
+cell) and a TOML sidecar that names the image and holds the terrain table, georeference and places.
+
+Frames (see also ``docs/architecture.md``):
+- cell ``(row, col)``: row 0 is the top row of the image (the north edge when ``rotation_deg`` is 0);
+- course metres ``(x, y)``: x east (image right), y north (image up), origin at the bottom-left corner of the
+  grid, so a cell centre is ``x = (col + 0.5) * res``, ``y = (rows - row - 0.5) * res``;
+- WGS84 ``(lat, lon)`` degrees through :class:`planner.geo.GeoReference`.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path as FsPath
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from .errors import CourseError, UnknownPlaceError
+from .geo import GeoReference
+
+DATA_DIR = FsPath(__file__).resolve().parent / "data"
+BUILTIN = ("default", "paper-75x120")
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """One terrain class. ``cost_per_m`` is the travel-cost multiplier of a metre on it; inf = impassable."""
+
+    id: int
+    name: str
+    color: tuple[int, int, int]
+    cost_per_m: float
+
+    @property
+    def passable(self) -> bool:
+        return math.isfinite(self.cost_per_m)
+
+
+@dataclass(frozen=True)
+class Place:
+    """A named location. ``cell`` is (row, col) as drawn on the map (before footprint snapping)."""
+
+    name: str
+    cell: tuple[int, int]
+    kind: str = "place"
+
+
+@dataclass(eq=False)
+class Course:
+    """A course map. ``terrain`` is a (rows, cols) uint8 array of terrain ids; see the module doc for frames."""
+
+    name: str
+    resolution_m: float
+    terrain: np.ndarray
+    terrains: tuple[Terrain, ...]
+    georef: GeoReference
+    places: dict[str, Place] = field(default_factory=dict)
+    description: str = ""
+    source: str = "<memory>"
+
+    def __post_init__(self):
+        where = self.source
+        if not (isinstance(self.resolution_m, int | float) and math.isfinite(self.resolution_m) and self.resolution_m > 0):
+            raise CourseError(f"{where}: resolution_m must be a positive number of metres, got {self.resolution_m!r}")
+        self.resolution_m = float(self.resolution_m)
+        if self.terrain.ndim != 2 or self.terrain.size == 0:
+            raise CourseError(f"{where}: terrain grid must be a non-empty 2-D array")
+        self.terrain = np.ascontiguousarray(self.terrain, dtype=np.uint8)
+        ids = [t.id for t in self.terrains]
+        if len(set(ids)) != len(ids):
+            raise CourseError(f"{where}: terrain ids are not unique: {ids}")
+        names = [t.name for t in self.terrains]
+        if len(set(names)) != len(names):
+            raise CourseError(f"{where}: terrain names are not unique: {names}")
+        lut = self._lut()
+        used = np.unique(self.terrain)
+        missing = [int(u) for u in used if math.isnan(lut[u])]
+        if missing:
+            r, c = np.argwhere(self.terrain == missing[0])[0]
+            raise CourseError(f"{where}: cell ({r}, {c}) has terrain id {missing[0]} that the terrain table lacks")
+        for place in self.places.values():
+            self._check_place(place)
+        self._planning: dict[tuple[float, float], Any] = {}
+
+    # --- terrain and cost --------------------------------------------------------------------------------
+    def _lut(self) -> np.ndarray:
+        lut = np.full(256, np.nan)
+        for t in self.terrains:
+            if not 0 <= t.id <= 255:
+                raise CourseError(f"{self.source}: terrain {t.name!r} id {t.id} is not in 0..255")
+            if not (t.cost_per_m > 0):
+                raise CourseError(f"{self.source}: terrain {t.name!r} cost_per_m must be > 0 (or impassable)")
+            lut[t.id] = t.cost_per_m
+        return lut
+
+    @property
+    def rows(self) -> int:
+        return int(self.terrain.shape[0])
+
+    @property
+    def cols(self) -> int:
+        return int(self.terrain.shape[1])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rows, self.cols
+
+    @property
+    def width_m(self) -> float:
+        return self.cols * self.resolution_m
+
+    @property
+    def height_m(self) -> float:
+        return self.rows * self.resolution_m
+
+    @cached_property
+    def cost(self) -> np.ndarray:
+        """Raw cost per metre of each cell (float64, inf impassable), before footprint inflation."""
+        out = self._lut()[self.terrain]
+        out.flags.writeable = False
+        return out
+
+    def terrain_named(self, name: str) -> Terrain:
+        for t in self.terrains:
+            if t.name == name:
+                return t
+        raise CourseError(f"{self.source}: no terrain class {name!r}; classes: {', '.join(t.name for t in self.terrains)}")
+
+    # --- frames ------------------------------------------------------------------------------------------
+    def cell_to_xy(self, row, col):
+        """Cell (row, col) -> course metres (x, y) of the cell centre. Scalars or arrays."""
+        res = self.resolution_m
+        x = (np.asarray(col, dtype=float) + 0.5) * res
+        y = (self.rows - np.asarray(row, dtype=float) - 0.5) * res
+        if x.ndim == 0:
+            return float(x), float(y)
+        return x, y
+
+    def xy_to_cell(self, x, y):
+        """Course metres (x, y) -> the (row, col) of the cell containing the point (may be outside the grid)."""
+        res = self.resolution_m
+        col = np.floor(np.asarray(x, dtype=float) / res).astype(np.int64)
+        row = (self.rows - 1 - np.floor(np.asarray(y, dtype=float) / res)).astype(np.int64)
+        if col.ndim == 0:
+            return int(row), int(col)
+        return row, col
+
+    def contains_xy(self, x: float, y: float) -> bool:
+        return 0.0 <= x < self.width_m and 0.0 <= y < self.height_m
+
+    def xy_to_latlon(self, x, y):
+        """Course metres -> WGS84 (lat, lon) degrees."""
+        return self.georef.to_latlon(x, y)
+
+    def latlon_to_xy(self, lat, lon):
+        """WGS84 (lat, lon) degrees -> course metres."""
+        return self.georef.from_latlon(lat, lon)
+
+    def cell_to_latlon(self, row, col):
+        return self.xy_to_latlon(*self.cell_to_xy(row, col))
+
+    def latlon_to_cell(self, lat, lon):
+        return self.xy_to_cell(*self.latlon_to_xy(lat, lon))
+
+    # --- places ------------------------------------------------------------------------------------------
+    def _check_place(self, place: Place) -> None:
+        r, c = place.cell
+        if not (0 <= r < self.rows and 0 <= c < self.cols):
+            raise CourseError(f"{self.source}: place {place.name!r} at cell ({r}, {c}) is outside the "
+                              f"{self.rows} x {self.cols} grid")
+        t = int(self.terrain[r, c])
+        if not math.isfinite(self._lut()[t]):
+            name = next(x.name for x in self.terrains if x.id == t)
+            raise CourseError(f"{self.source}: place {place.name!r} at cell ({r}, {c}) is on impassable {name}")
+
+    def place(self, name: str) -> Place:
+        """The place called ``name``; an unknown name raises UnknownPlaceError listing the nearest names."""
+        try:
+            return self.places[name]
+        except KeyError:
+            raise UnknownPlaceError(name, self.name, self.suggest_places(name)) from None
+
+    def suggest_places(self, name: str, n: int = 3) -> list[str]:
+        """Valid place names closest to ``name`` (by spelling), at most ``n``; never empty if places exist."""
+        names = sorted(self.places)
+        close = difflib.get_close_matches(name, names, n=n, cutoff=0.5)
+        if not close:
+            lowered = {x.lower(): x for x in names}
+            close = difflib.get_close_matches(name.lower(), list(lowered), n=n, cutoff=0.0)
+            close = [lowered[x] for x in close]
+        return close
+
+    def places_of_kind(self, kind: str) -> list[Place]:
+        return [p for p in self.places.values() if p.kind == kind]
+
+    # --- planning ------------------------------------------------------------------------------------------
+    def planning_grid(self, half_width_m: float = 0.6, margin_m: float = 0.3):
+        """The footprint-inflated planning grid for a cart of this half-width plus a safety margin (cached)."""
+        from .footprint import PlanningGrid
+
+        key = (float(half_width_m), float(margin_m))
+        grid = self._planning.get(key)
+        if grid is None:
+            grid = PlanningGrid(self, *key)
+            self._planning[key] = grid
+        return grid
+
+
+# --- files -------------------------------------------------------------------------------------------------
+def _parse_color(value: Any, where: str) -> tuple[int, int, int]:
+    if isinstance(value, str) and len(value) == 7 and value.startswith("#"):
+        try:
+            return (int(value[1:3], 16), int(value[3:5], 16), int(value[5:7], 16))
+        except ValueError:
+            pass
+    raise CourseError(f"{where}: colour must look like \"#rrggbb\", got {value!r}")
+
+
+def _need(table: dict, key: str, kind: type | tuple[type, ...], where: str):
+    if key not in table:
+        raise CourseError(f"{where}: missing {key!r}")
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise CourseError(f"{where}: {key!r} must be {getattr(kind, '__name__', kind)}, got {value!r}")
+    return value
+
+
+def resolve_course_path(name_or_path: str | FsPath) -> FsPath:
+    """A built-in course name or a path to a course TOML -> the TOML path (raises CourseError if absent)."""
+    text = str(name_or_path)
+    if text in BUILTIN or (not text.endswith(".toml") and (DATA_DIR / f"{text}.toml").exists()):
+        return DATA_DIR / f"{text}.toml"
+    path = FsPath(text)
+    if not path.exists():
+        raise CourseError(f"course {text!r} is neither a built-in course ({', '.join(BUILTIN)}) nor an existing file")
+    return path
+
+
+def load_course(name_or_path: str | FsPath) -> Course:
+    """Load a built-in course by name (``"default"``, ``"paper-75x120"``) or a course TOML by path."""
+    path = resolve_course_path(name_or_path)
+    where = str(path)
+    try:
+        meta = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CourseError(f"{where}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise CourseError(f"{where}: not valid TOML: {exc}") from None
+    name = _need(meta, "name", str, where)
+    res = _need(meta, "resolution_m", (int, float), where)
+    image_name = _need(meta, "image", str, where)
+    geo = _need(meta, "georef", dict, where)
+    try:
+        georef = GeoReference(
+            float(_need(geo, "origin_lat", (int, float), f"{where} [georef]")),
+            float(_need(geo, "origin_lon", (int, float), f"{where} [georef]")),
+            float(geo.get("rotation_deg", 0.0)),
+        )
+    except (ValueError, TypeError) as exc:
+        raise CourseError(f"{where} [georef]: {exc}") from None
+    terrains = []
+    for tname, t in _need(meta, "terrain", dict, where).items():
+        tw = f"{where} [terrain.{tname}]"
+        if not isinstance(t, dict):
+            raise CourseError(f"{tw}: must be a table")
+        tid = _need(t, "id", int, tw)
+        color = _parse_color(t.get("color"), tw)
+        if t.get("impassable", False) is True:
+            cost = math.inf
+        else:
+            cost = float(_need(t, "cost_per_m", (int, float), tw))
+            if not (math.isfinite(cost) and cost > 0):
+                raise CourseError(f"{tw}: cost_per_m must be a positive finite number (or set impassable = true)")
+        terrains.append(Terrain(tid, tname, color, cost))
+    if not terrains:
+        raise CourseError(f"{where}: the terrain table is empty")
+    colors = [t.color for t in terrains]
+    if len(set(colors)) != len(colors):
+        raise CourseError(f"{where}: two terrain classes share a colour")
+    image_path = path.parent / image_name
+    try:
+        with Image.open(image_path) as im:
+            rgb = np.asarray(im.convert("RGB"))
+    except (OSError, ValueError) as exc:
+        raise CourseError(f"{image_path}: cannot read the map image: {exc}") from None
+    packed = (rgb[..., 0].astype(np.int64) << 16) | (rgb[..., 1].astype(np.int64) << 8) | rgb[..., 2]
+    keys = np.array([(r << 16) | (g << 8) | b for (r, g, b) in colors], dtype=np.int64)
+    order = np.argsort(keys)
+    idx = np.searchsorted(keys[order], packed)
+    idx = np.clip(idx, 0, len(keys) - 1)
+    ok = keys[order][idx] == packed
+    if not ok.all():
+        r, c = np.argwhere(~ok)[0]
+        px = tuple(int(v) for v in rgb[r, c])
+        raise CourseError(f"{image_path}: unknown colour #{px[0]:02x}{px[1]:02x}{px[2]:02x} at pixel ({r}, {c}); "
+                          f"known colours: {', '.join(f'{t.name}=#{t.color[0]:02x}{t.color[1]:02x}{t.color[2]:02x}' for t in terrains)}")
+    ids = np.array([t.id for t in terrains], dtype=np.uint8)[order][idx]
+    rows = ids.shape[0]
+    places = {}
+    for pname, p in meta.get("places", {}).items():
+        pw = f"{where} [places.{pname}]"
+        if not isinstance(p, dict):
+            raise CourseError(f"{pw}: must be a table with x and y (course metres)")
+        x = float(_need(p, "x", (int, float), pw))
+        y = float(_need(p, "y", (int, float), pw))
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise CourseError(f"{pw}: x and y must be finite")
+        col = math.floor(x / res)
+        row = rows - 1 - math.floor(y / res)
+        places[pname] = Place(pname, (row, col), str(p.get("kind", "place")))
+    return Course(name=name, resolution_m=float(res), terrain=ids, terrains=tuple(terrains), georef=georef,
+                  places=places, description=str(meta.get("description", "")), source=where)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def _toml_key(k: str) -> str:
+    return k if all(ch.isalnum() or ch in "-_" for ch in k) else _toml_value(k)
+
+
+def save_course(course: Course, toml_path: str | FsPath) -> FsPath:
+    """Write ``course`` as ``<stem>.png`` + the TOML at ``toml_path``; returns the TOML path."""
+    toml_path = FsPath(toml_path)
+    image_path = toml_path.with_suffix(".png")
+    lut = np.zeros((256, 3), dtype=np.uint8)
+    for t in course.terrains:
+        lut[t.id] = t.color
+    Image.fromarray(lut[course.terrain]).save(image_path, optimize=True)
+    lines = [
+        "# fairway course map: the PNG holds one pixel per cell, coloured by terrain class.",
+        "# Frames: cell (row, col) with row 0 at the top of the image; course metres (x east, y north) from the",
+        "# bottom-left corner of the grid. Places are given in course metres.",
+        f"name = {_toml_value(course.name)}",
+        f"description = {_toml_value(course.description)}",
+        f"resolution_m = {_toml_value(course.resolution_m)}",
+        f"image = {_toml_value(image_path.name)}",
+        "",
+        "[georef]  # WGS84 of the course origin; rotation = bearing of course +y, degrees clockwise from north",
+        f"origin_lat = {_toml_value(course.georef.origin_lat)}",
+        f"origin_lon = {_toml_value(course.georef.origin_lon)}",
+        f"rotation_deg = {_toml_value(course.georef.rotation_deg)}",
+    ]
+    for t in course.terrains:
+        lines += ["", f"[terrain.{_toml_key(t.name)}]", f"id = {t.id}",
+                  f'color = "#{t.color[0]:02x}{t.color[1]:02x}{t.color[2]:02x}"']
+        lines.append(f"cost_per_m = {_toml_value(t.cost_per_m)}" if t.passable else "impassable = true")
+    for p in course.places.values():
+        x, y = course.cell_to_xy(*p.cell)
+        lines += ["", f"[places.{_toml_key(p.name)}]", f"x = {_toml_value(x)}", f"y = {_toml_value(y)}",
+                  f"kind = {_toml_value(p.kind)}"]
+    toml_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return toml_path

@@ -1,0 +1,100 @@
+"""The cart's footprint: a planning grid in which impassable ground is inflated by the cart's size.
+
+A cart is planned as a point at its centre. For that point never to bring the cart's body onto impassable
+ground, every cell whose centre is closer than ``half_width_m + margin_m`` to impassable ground (or to the edge
+of the map) is made impassable too. Clearance is measured with an exact Euclidean distance transform between cell
+centres, minus half a cell diagonal (0.707 cells): a lower bound on the distance from a cell centre to the
+nearest point of any impassable cell, so the inflation errs on the safe side (by at most 0.21 cells).
+
+Places that fall inside the inflated band (a tee marker on the edge of the cart path) are snapped to the nearest
+cell that is passable and reachable from the main network, so a ride to them can always be planned.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import CourseError
+from .grid import Cell, CostGrid
+
+log = logging.getLogger(__name__)
+
+
+def inflate(cost: np.ndarray, radius_m: float, resolution_m: float = 1.0) -> np.ndarray:
+    """Return a copy of ``cost`` where cells with clearance below ``radius_m`` metres are impassable (inf).
+
+    Clearance of a cell = distance from its centre to the nearest impassable cell centre (or map edge) minus
+    half a cell diagonal, a lower bound on the true distance to impassable ground. The map edge is impassable.
+    """
+    blocked = ~(np.asarray(cost) < np.inf)
+    padded = np.pad(blocked, 1, constant_values=True)
+    dist = ndimage.distance_transform_edt(~padded, sampling=resolution_m)[1:-1, 1:-1]
+    clearance = dist - 0.5 * np.sqrt(2.0) * resolution_m
+    out = np.array(cost, dtype=np.float64, copy=True)
+    out[clearance < radius_m - 1e-9] = np.inf
+    return out
+
+
+class PlanningGrid:
+    """A course's cost grid inflated for one cart footprint, with places snapped onto reachable cells.
+
+    ``grid``: the :class:`CostGrid` to plan on. ``clearance_m``: half-width plus margin. ``place_cells``: name ->
+    (row, col) to plan to. ``snapped``: name -> (drawn cell, snapped cell, distance in metres) for places moved.
+    """
+
+    def __init__(self, course, half_width_m: float = 0.6, margin_m: float = 0.3):
+        if half_width_m < 0 or margin_m < 0:
+            raise CourseError("cart half-width and margin must be >= 0 metres")
+        self.course = course
+        self.half_width_m = float(half_width_m)
+        self.margin_m = float(margin_m)
+        self.clearance_m = self.half_width_m + self.margin_m
+        self.grid = CostGrid(inflate(course.cost, self.clearance_m, course.resolution_m), course.resolution_m)
+        labels = self.grid.components
+        if self.grid.passable_cells == 0:
+            raise CourseError(f"{course.source}: no cell has {self.clearance_m} m of clearance for the cart")
+        sizes = np.bincount(labels.ravel())
+        sizes[0] = 0
+        self.main_component = int(np.argmax(sizes))
+        self.place_cells: dict[str, Cell] = {}
+        self.snapped: dict[str, tuple[Cell, Cell, float]] = {}
+        for name, place in course.places.items():
+            r, c = place.cell
+            cell = place.cell
+            if labels[r, c] != self.main_component:
+                cell = self.grid.nearest_passable(place.cell, component_of=self._main_cell())
+                dist = float(np.hypot(cell[0] - r, cell[1] - c)) * course.resolution_m
+                self.snapped[name] = (place.cell, cell, dist)
+                log.debug("place %s snapped from %s to %s (%.1f m)", name, place.cell, cell, dist)
+            self.place_cells[name] = cell
+
+    def _main_cell(self) -> Cell:
+        cached = getattr(self, "_main_cell_cache", None)
+        if cached is None:
+            idx = int(np.argmax(self.grid.components.ravel() == self.main_component))
+            cached = divmod(idx, self.grid.cols)
+            self._main_cell_cache = cached
+        return cached
+
+    @property
+    def cost(self) -> np.ndarray:
+        return self.grid.cost
+
+    def cell_of(self, name: str) -> Cell:
+        """The (row, col) to plan to for a place name (snapped); unknown names raise UnknownPlaceError."""
+        self.course.place(name)
+        return self.place_cells[name]
+
+    def snap(self, cell: Cell) -> Cell:
+        """The nearest reachable (main-network) cell to any (row, col), e.g. a cart's measured position."""
+        r, c = int(cell[0]), int(cell[1])
+        if self.grid.inside((r, c)) and self.grid.components[r, c] == self.main_component:
+            return (r, c)
+        return self.grid.nearest_passable((r, c), component_of=self._main_cell())
+
+    def snap_xy(self, x: float, y: float) -> Cell:
+        """Nearest reachable cell to course metres (x, y)."""
+        return self.snap(self.course.xy_to_cell(x, y))

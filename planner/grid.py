@@ -1,0 +1,150 @@
+"""A validated planning cost grid.
+
+Frame: cells are ``(row, col)``, row 0 at the top (north edge) of the map. A cell's value is the cost per
+metre of driving through it (dimensionless multiplier of distance; ``inf`` = impassable). Costs are charged in
+grid-length units: a move into a cell costs ``step * cost[cell]`` with ``step`` 1 (orthogonal) or sqrt(2)
+(diagonal); multiply by ``resolution_m`` for cost-weighted metres.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from . import _kernels
+from .errors import CostGridError, ImpassableError, OutsideGridError
+
+Cell = tuple[int, int]
+
+
+class CostGrid:
+    """A 2-D float64 cost array (C-contiguous, read-only view) with the facts the searches need cached.
+
+    Build one once and reuse it: constructing it scans the grid (O(cells)); the searches then start in O(1).
+    """
+
+    def __init__(self, cost: Any, resolution_m: float = 1.0):
+        arr = np.asarray(cost)
+        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
+            raise CostGridError(f"cost grid must be a non-empty 2-D array, got shape {arr.shape}")
+        if not np.issubdtype(arr.dtype, np.number):
+            raise CostGridError(f"cost grid must be numeric, got dtype {arr.dtype}")
+        arr = np.ascontiguousarray(arr, dtype=np.float64).view()
+        arr.flags.writeable = False
+        self.cost = arr
+        self.flat = arr.reshape(-1)
+        self.rows, self.cols = arr.shape
+        self.resolution_m = float(resolution_m)
+        min_cost, bad, finite = _kernels.grid_stats(self.flat)
+        if bad:
+            raise CostGridError(f"cost grid has {bad} NaN or negative entries; use np.inf for impassable cells")
+        self.min_cost = float(min_cost) if finite else 0.0
+        self.passable_cells = int(finite)
+        self._labels: np.ndarray | None = None
+        self._coarse: dict[int, CostGrid] = {}
+
+    @classmethod
+    def of(cls, cost: Any) -> CostGrid:
+        """Coerce a CostGrid, an object with a ``grid`` attribute (a course's planning grid) or an array."""
+        if isinstance(cost, CostGrid):
+            return cost
+        grid = getattr(cost, "grid", None)
+        if isinstance(grid, CostGrid):
+            return grid
+        planning = getattr(cost, "planning_grid", None)
+        if callable(planning):
+            return planning().grid
+        return cls(cost)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.rows, self.cols
+
+    def inside(self, cell: Cell) -> bool:
+        r, c = cell
+        return 0 <= r < self.rows and 0 <= c < self.cols
+
+    def passable(self, cell: Cell) -> bool:
+        """True when the cell is inside the grid and not impassable."""
+        return self.inside(cell) and bool(self.cost[cell[0], cell[1]] < np.inf)
+
+    def check(self, cell: Any, what: str) -> int:
+        """Validate a (row, col) cell as a search endpoint; return its flat index or raise a PlanningError."""
+        try:
+            r, c = (int(cell[0]), int(cell[1]))
+        except (TypeError, ValueError, IndexError):
+            raise OutsideGridError(f"{what} {cell!r} is not a (row, col) cell") from None
+        if len(cell) != 2:
+            raise OutsideGridError(f"{what} {cell!r} is not a (row, col) cell")
+        if not self.inside((r, c)):
+            raise OutsideGridError(f"{what} cell ({r}, {c}) is outside the {self.rows} x {self.cols} grid")
+        if not self.cost[r, c] < np.inf:
+            raise ImpassableError(f"{what} cell ({r}, {c}) is impassable")
+        return r * self.cols + c
+
+    @property
+    def components(self) -> np.ndarray:
+        """Connected-component label per cell (0 = impassable).
+
+        With no corner cutting, every allowed diagonal move can be replaced by two orthogonal ones, so
+        8-neighbour reachability equals 4-connectivity of the passable cells.
+        """
+        if self._labels is None:
+            self._labels, _ = ndimage.label(self.cost < np.inf)
+        return self._labels
+
+    def connected(self, a: Cell, b: Cell) -> bool:
+        """True when a path joins the two (passable) cells."""
+        lab = self.components
+        return bool(lab[a[0], a[1]] != 0 and lab[a[0], a[1]] == lab[b[0], b[1]])
+
+    def coarse(self, factor: int) -> CostGrid:
+        """A grid coarsened by ``factor`` (cached): each block costs its cheapest passable cell.
+
+        A block is passable when any of its cells is; the block cost is the minimum so that a route along a
+        narrow cheap cart path shows up at the coarse level. Used only to *guide* segmented search.
+        """
+        grid = self._coarse.get(factor)
+        if grid is None:
+            rows = -(-self.rows // factor)
+            cols = -(-self.cols // factor)
+            padded = np.full((rows * factor, cols * factor), np.inf)
+            padded[: self.rows, : self.cols] = self.cost
+            blocks = padded.reshape(rows, factor, cols, factor).min(axis=(1, 3))
+            grid = CostGrid(blocks, self.resolution_m * factor)
+            self._coarse[factor] = grid
+        return grid
+
+    def nearest_passable(self, cell: Cell, toward: Cell | None = None, component_of: Cell | None = None) -> Cell:
+        """The passable cell nearest (Euclidean, in cells) to ``cell``, which may lie outside the grid.
+
+        Ties break by distance to ``toward`` (when given), then by (row, col). With ``component_of`` the cell
+        must also be reachable from that cell. Raises OutsideGridError if no such cell exists.
+        """
+        r0 = min(max(int(round(cell[0])), 0), self.rows - 1)
+        c0 = min(max(int(round(cell[1])), 0), self.cols - 1)
+        offset = float(np.hypot(r0 - cell[0], c0 - cell[1]))
+        want = self.components[component_of[0], component_of[1]] if component_of is not None else None
+        radius = 2
+        while True:
+            rlo, rhi = max(r0 - radius, 0), min(r0 + radius, self.rows - 1)
+            clo, chi = max(c0 - radius, 0), min(c0 + radius, self.cols - 1)
+            ok = self.cost[rlo : rhi + 1, clo : chi + 1] < np.inf
+            if want is not None:
+                ok &= self.components[rlo : rhi + 1, clo : chi + 1] == want
+            rr, cc = np.nonzero(ok)
+            if rr.size:
+                rr = rr + rlo
+                cc = cc + clo
+                d = np.hypot(rr - cell[0], cc - cell[1])
+                tie = np.hypot(rr - toward[0], cc - toward[1]) if toward is not None else np.zeros_like(d)
+                i = np.lexsort((cc, rr, tie, d))[0]
+                whole = rlo == 0 and clo == 0 and rhi == self.rows - 1 and chi == self.cols - 1
+                # Every cell outside the window is at least (radius + 1 - offset) away.
+                if d[i] <= radius + 1 - offset or whole:
+                    return int(rr[i]), int(cc[i])
+            elif rlo == 0 and clo == 0 and rhi == self.rows - 1 and chi == self.cols - 1:
+                raise OutsideGridError(f"no passable cell near ({cell[0]}, {cell[1]})")
+            radius *= 2

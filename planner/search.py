@@ -1,0 +1,175 @@
+"""Exact search on a cost grid: A* between two cells, and Dijkstra distance fields.
+
+Frame: cells ``(row, col)``, row 0 at the top. Costs are in grid-length units (see :mod:`planner.grid`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import _kernels, workspace
+from .errors import NoPathError
+from .grid import Cell, CostGrid
+
+SQRT2 = float(np.sqrt(2.0))
+
+
+@dataclass(frozen=True, eq=False)
+class Path:
+    """A planned grid path.
+
+    ``cells``: (K, 2) int64 array of (row, col), start first, goal last, each step to an 8-neighbour.
+    ``cost``: sum over moves of step length (1 or sqrt 2, in cells) times the cost of the cell entered.
+    ``expanded``: nodes expanded by the search(es) that produced it.
+    ``split_points``: for segmented searches, the (row, col) junctions actually used (start and goal excluded).
+    """
+
+    cells: np.ndarray
+    cost: float
+    expanded: int
+    split_points: tuple[Cell, ...] = field(default=())
+
+    def __len__(self) -> int:
+        return int(self.cells.shape[0])
+
+    @property
+    def start(self) -> Cell:
+        return int(self.cells[0, 0]), int(self.cells[0, 1])
+
+    @property
+    def goal(self) -> Cell:
+        return int(self.cells[-1, 0]), int(self.cells[-1, 1])
+
+    def length_cells(self) -> float:
+        """Geometric length in cells (multiply by the resolution for metres)."""
+        d = np.abs(np.diff(self.cells, axis=0))
+        return float(np.sum(np.where(d.sum(axis=1) == 2, SQRT2, 1.0)))
+
+
+def path_cost(grid: Any, cells: np.ndarray) -> float:
+    """Recompute the cost of a cell sequence under the grid's cost model (inf if any step is illegal)."""
+    g = CostGrid.of(grid)
+    return float(step_costs(g, cells).sum())
+
+
+def step_costs(grid: CostGrid, cells: np.ndarray) -> np.ndarray:
+    """Per-cell cost of entering ``cells[i]`` from ``cells[i-1]`` (0 for the first cell; inf for illegal moves)."""
+    cells = np.asarray(cells, dtype=np.int64)
+    out = np.zeros(cells.shape[0], dtype=np.float64)
+    if cells.shape[0] < 2:
+        return out
+    d = np.diff(cells, axis=0)
+    ad = np.abs(d)
+    ok = (ad.max(axis=1) == 1)
+    r, c = cells[1:, 0], cells[1:, 1]
+    inside = (r >= 0) & (r < grid.rows) & (c >= 0) & (c < grid.cols)
+    ok &= inside
+    rr = np.clip(r, 0, grid.rows - 1)
+    cc = np.clip(c, 0, grid.cols - 1)
+    w = grid.cost[rr, cc]
+    diag = ad.sum(axis=1) == 2
+    pr, pc = cells[:-1, 0], cells[:-1, 1]
+    side1 = grid.cost[np.clip(pr, 0, grid.rows - 1), cc]
+    side2 = grid.cost[rr, np.clip(pc, 0, grid.cols - 1)]
+    ok &= ~diag | ((side1 < np.inf) & (side2 < np.inf))
+    out[1:] = np.where(ok, np.where(diag, SQRT2, 1.0) * w, np.inf)
+    return out
+
+
+def _run_astar(grid: CostGrid, s: int, t: int) -> tuple[np.ndarray, int]:
+    """Run the A* kernel between flat cells; return (cells, expanded) or raise NoPathError."""
+    ws = workspace.get(grid.rows * grid.cols)
+    total_expanded = 0
+    while True:
+        gen = ws.next_gen()
+        status, expanded = _kernels.astar_kernel(
+            grid.flat, grid.rows, grid.cols, s, t, grid.min_cost,
+            ws.g, ws.parent, ws.stamp, ws.pos, ws.heap_f, ws.heap_g, ws.heap_n, gen,
+        )
+        total_expanded += expanded
+        if status == _kernels.HEAP_FULL:
+            ws.grow_heap()
+            continue
+        if status == _kernels.NO_PATH:
+            sr, sc = divmod(s, grid.cols)
+            tr, tc = divmod(t, grid.cols)
+            raise NoPathError(f"no path from cell ({sr}, {sc}) to cell ({tr}, {tc}) ({expanded} cells searched)")
+        return _kernels.trace_path(ws.parent, s, t, grid.cols), expanded
+
+
+def astar(cost: Any, start: Any, goal: Any) -> Path:
+    """Optimal 8-neighbour path from ``start`` to ``goal`` (both ``(row, col)``), with no corner cutting.
+
+    ``cost`` is a 2-D array (cost per metre, ``np.inf`` impassable), a :class:`CostGrid`, or a course (then its
+    default planning grid is used and ``start``/``goal`` may be place names). Ties are broken deterministically.
+    Raises OutsideGridError, ImpassableError or NoPathError (all PlanningError).
+    """
+    grid, start, goal = _resolve(cost, start, goal)
+    s = grid.check(start, "start")
+    t = grid.check(goal, "goal")
+    cells, expanded = _run_astar(grid, s, t)
+    return Path(cells=cells, cost=float(step_costs(grid, cells).sum()), expanded=int(expanded))
+
+
+def _resolve(cost: Any, start: Any, goal: Any) -> tuple[CostGrid, Any, Any]:
+    """Coerce the grid; resolve place names through a course or planning grid when one is given."""
+    resolver = getattr(cost, "cell_of", None)
+    if resolver is None and hasattr(cost, "planning_grid") and callable(cost.planning_grid):
+        resolver = cost.planning_grid().cell_of
+    if resolver is not None:
+        start = resolver(start) if isinstance(start, str) else start
+        goal = resolver(goal) if isinstance(goal, str) else goal
+    return CostGrid.of(cost), start, goal
+
+
+def distance_field(cost: Any, source: Any, reverse: bool = False) -> np.ndarray:
+    """Exact cost from ``source`` (row, col) to every cell, as a 2-D float64 array (inf = unreachable).
+
+    With ``reverse=True`` it is the cost *from* every cell *to* ``source`` instead (the two differ because a move
+    is charged by the cell it enters). One call answers "how far is every cart from this pickup".
+    """
+    grid, source, _ = _resolve(cost, source, None)
+    s = grid.check(source, "source")
+    ws = _dijkstra(grid, s, reverse, np.empty(0, dtype=np.int64), 0)
+    out = np.empty(grid.rows * grid.cols, dtype=np.float64)
+    _kernels.extract_field(ws.g, ws.stamp, ws.pos, ws.gen, out)
+    return out.reshape(grid.rows, grid.cols)
+
+
+def costs_to(cost: Any, cells: Any, goal: Any) -> np.ndarray:
+    """Exact path cost from each of ``cells`` (a sequence of (row, col)) to ``goal``; inf where unreachable.
+
+    One reverse Dijkstra from ``goal`` that stops once every reachable cell of ``cells`` is settled, so the
+    cost of asking for a few carts near a pickup is far less than a full field. Cells outside the grid or on
+    impassable ground get inf.
+    """
+    grid, goal, _ = _resolve(cost, goal, None)
+    t = grid.check(goal, "goal")
+    arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    out = np.full(arr.shape[0], np.inf)
+    valid = [i for i, (r, c) in enumerate(arr) if grid.passable((int(r), int(c))) and grid.connected((r, c), divmod(t, grid.cols))]
+    if not valid:
+        return out
+    flat = np.array([arr[i, 0] * grid.cols + arr[i, 1] for i in valid], dtype=np.int64)
+    ws = _dijkstra(grid, t, True, flat, len(set(flat.tolist())))
+    got = np.empty(flat.size, dtype=np.float64)
+    _kernels.gather_settled(ws.g, ws.stamp, ws.pos, ws.gen, flat, got)
+    out[valid] = got
+    return out
+
+
+def _dijkstra(grid: CostGrid, s: int, reverse: bool, targets: np.ndarray, stop_at: int) -> workspace.Workspace:
+    ws = workspace.get(grid.rows * grid.cols)
+    while True:
+        gen = ws.next_gen()
+        status, _ = _kernels.dijkstra_kernel(
+            grid.flat, grid.rows, grid.cols, s, reverse, ws.g, ws.stamp, ws.pos, ws.mark,
+            ws.heap_f, ws.heap_g, ws.heap_n, gen, targets, stop_at,
+        )
+        if status == _kernels.HEAP_FULL:
+            ws.grow_heap()
+            continue
+        return ws

@@ -1,0 +1,87 @@
+"""Reusable work arrays for the search kernels.
+
+A search over a grid of N cells needs per-cell scratch (cost-so-far, parent, a generation stamp, a heap
+position and a target mark) plus a binary heap. Allocating and clearing those on every call would cost more
+than a short search itself, so one :class:`Workspace` per thread is kept and grown when a larger grid arrives.
+A generation counter makes the per-cell arrays valid for the current search only, so no clearing is needed.
+
+Memory: 24 bytes per cell (float64 + 4 x int32) plus 20 bytes per heap slot; the heap starts at a quarter of
+the grid and doubles only when a search needs it.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+_INT32_MAX = np.iinfo(np.int32).max
+
+
+class Workspace:
+    """Scratch arrays for grids of up to ``capacity`` cells. Not thread-safe: one per thread (see :func:`get`)."""
+
+    def __init__(self, capacity: int = 0):
+        self.capacity = 0
+        self.gen = 0
+        self.g = np.empty(0, dtype=np.float64)
+        self.parent = np.empty(0, dtype=np.int32)
+        self.stamp = np.empty(0, dtype=np.int32)
+        self.pos = np.empty(0, dtype=np.int32)
+        self.mark = np.empty(0, dtype=np.int32)
+        self.heap_f = np.empty(0, dtype=np.float64)
+        self.heap_g = np.empty(0, dtype=np.float64)
+        self.heap_n = np.empty(0, dtype=np.int32)
+        if capacity:
+            self.ensure(capacity)
+
+    def ensure(self, cells: int) -> None:
+        """Make room for a grid of ``cells`` cells (allocates only when the grid is larger than any before)."""
+        if cells <= self.capacity:
+            return
+        self.capacity = cells
+        self.g = np.empty(cells, dtype=np.float64)
+        self.parent = np.empty(cells, dtype=np.int32)
+        self.stamp = np.zeros(cells, dtype=np.int32)
+        self.pos = np.empty(cells, dtype=np.int32)
+        self.mark = np.zeros(cells, dtype=np.int32)
+        self.gen = 0
+        heap = max(1024, cells // 4)
+        if self.heap_n.size < heap:
+            self.heap_f = np.empty(heap, dtype=np.float64)
+            self.heap_g = np.empty(heap, dtype=np.float64)
+            self.heap_n = np.empty(heap, dtype=np.int32)
+
+    def next_gen(self) -> int:
+        """Start a new search: return a generation number not used since the stamps were last cleared."""
+        self.gen += 1
+        if self.gen >= _INT32_MAX:
+            self.stamp.fill(0)
+            self.mark.fill(0)
+            self.gen = 1
+        return self.gen
+
+    def grow_heap(self) -> None:
+        """Double the heap (called when a search reports HEAP_FULL; the search is then rerun)."""
+        size = min(max(2 * self.heap_n.size, 1024), max(self.capacity, 1024))
+        self.heap_f = np.empty(size, dtype=np.float64)
+        self.heap_g = np.empty(size, dtype=np.float64)
+        self.heap_n = np.empty(size, dtype=np.int32)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by all work arrays."""
+        return sum(a.nbytes for a in (self.g, self.parent, self.stamp, self.pos, self.mark, self.heap_f, self.heap_g, self.heap_n))
+
+
+_local = threading.local()
+
+
+def get(cells: int) -> Workspace:
+    """This thread's workspace, grown to hold ``cells`` cells."""
+    ws = getattr(_local, "ws", None)
+    if ws is None:
+        ws = Workspace()
+        _local.ws = ws
+    ws.ensure(cells)
+    return ws
