@@ -1,0 +1,60 @@
+"""fairway wire protocol: messages, validation and key expressions (pure: msgpack, no zenoh, no rerun).
+
+Fixed names: ``schemas.encode(msg) -> bytes``, ``schemas.decode(data) -> message``, ``schemas.SchemaError``.
+"""
+
+from .codec import MAX_PAYLOAD, decode, encode
+from .errors import (
+    InvalidIdError,
+    NotMsgpackError,
+    PayloadTooLargeError,
+    SchemaError,
+    UnknownTypeError,
+    VersionError,
+)
+from .fields import check_id
+from .keys import Keys
+from .messages import (
+    CART_MODES,
+    ERROR_LEVELS,
+    MAX_STOPS,
+    MAX_WAYPOINTS,
+    ORDER_STATUSES,
+    PROTOCOL_VERSION,
+    REGISTRY,
+    REJECT_CODES,
+    RIDE_STATES,
+    STOP_ACTIONS,
+    TERMINAL_RIDE_STATES,
+    CartState,
+    CartSummary,
+    ErrorItem,
+    FleetStatus,
+    FleetStatusQuery,
+    HistoryItem,
+    Incident,
+    Location,
+    Message,
+    Order,
+    Pose,
+    RideAccepted,
+    RideCancel,
+    RideEvent,
+    RideRejected,
+    RideRequest,
+    RideStatus,
+    RideStatusQuery,
+    RideSummary,
+    Stop,
+)
+from .stamp import Stamper
+
+__all__ = [
+    "CART_MODES", "ERROR_LEVELS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS", "ORDER_STATUSES",
+    "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES", "STOP_ACTIONS", "TERMINAL_RIDE_STATES",
+    "CartState", "CartSummary", "ErrorItem", "FleetStatus", "FleetStatusQuery", "HistoryItem", "Incident",
+    "InvalidIdError", "Keys", "Location", "Message", "NotMsgpackError", "Order", "PayloadTooLargeError", "Pose",
+    "RideAccepted", "RideCancel", "RideEvent", "RideRejected", "RideRequest", "RideStatus", "RideStatusQuery",
+    "RideSummary", "SchemaError", "Stamper", "Stop", "UnknownTypeError", "VersionError", "check_id", "decode",
+    "encode",
+]

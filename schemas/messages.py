@@ -1,0 +1,498 @@
+"""Every fairway wire message, as a frozen dataclass.
+
+Units and frames (also in ``docs/protocol.md``):
+- positions are **course metres** (x east, y north, origin at the bottom-left corner of the course grid);
+- headings are **radians**, counter-clockwise from +x (east);
+- speeds are **m/s**; durations and ETAs are **seconds** of simulated time (equal to wall seconds on a real cart);
+- timestamps (``ts``, ``*_ts``) are **unix seconds** (wall clock, float).
+
+Every message carries the envelope ``v`` (protocol version "MAJOR.MINOR"), ``type``, ``ts``, ``seq`` (per-sender
+counter) and ``sender`` (the sending process's id). Fields are validated by the checks in their metadata; see
+:mod:`schemas.codec` for the decoding rules.
+"""
+
+from __future__ import annotations
+
+from dataclasses import MISSING, dataclass, field, fields
+from typing import Any, ClassVar
+
+from .errors import SchemaError
+from .fields import (
+    ID_MAX,
+    array,
+    boolean,
+    check_id,
+    choice,
+    floats,
+    integer,
+    opt,
+    points2,
+    real,
+    str_map,
+    text,
+)
+
+PROTOCOL_VERSION = "1.0"
+PROTOCOL_MAJOR = 1
+MAX_WAYPOINTS = 10_000
+MAX_STOPS = 100
+
+RIDE_STATES = ("requested", "queued", "assigned", "to_pickup", "boarding", "to_dropoff", "completed",
+               "cancelled", "failed", "stranded")
+TERMINAL_RIDE_STATES = ("completed", "cancelled", "failed")
+CART_MODES = ("idle", "driving", "waiting", "dwelling", "charging", "fault")
+ORDER_STATUSES = ("none", "active", "completed", "cancelled", "failed")
+STOP_ACTIONS = ("pickup", "dropoff", "park", "charge", "wait")
+ERROR_LEVELS = ("warning", "urgent", "critical", "fatal")
+REJECT_CODES = ("bad_request", "invalid_location", "unreachable", "no_capacity", "unknown_ride",
+                "not_cancellable", "duplicate_request", "unavailable", "internal")
+
+TS = real(0.0, 1.0e11, "a unix timestamp in seconds")
+SECONDS = real(0.0, 1.0e7, "a duration in seconds")
+METRES = real(-1.0e7, 1.0e7, "a coordinate in course metres")
+HEADING = real(-100.0, 100.0, "a heading in radians")
+
+
+def spec(check, default: Any = MISSING, **kw):
+    """A dataclass field whose wire value is validated by ``check``; without a default it is required."""
+    if default is MISSING:
+        return field(metadata={"check": check}, **kw)
+    return field(default=default, metadata={"check": check}, **kw)
+
+
+class Struct:
+    """Base of every wire structure: a frozen dataclass with validated fields (see :func:`struct_check`)."""
+
+    __slots__ = ()
+    _spec: ClassVar[tuple] = ()
+    _setters: ClassVar[tuple] = ()
+
+    def validate(self) -> None:
+        """Cross-field rules; override where a structure has them. Raise SchemaError."""
+
+    def to_wire(self) -> dict:
+        out = {}
+        for name, _check, _default in self._spec:
+            out[name] = _to_wire(getattr(self, name))
+        return out
+
+
+def _to_wire(value):
+    if isinstance(value, Struct):
+        return value.to_wire()
+    if type(value) is tuple and value and isinstance(value[0], Struct):
+        return [v.to_wire() for v in value]
+    return value  # scalars, None, and tuples of numbers or pairs (msgpack writes tuples as arrays)
+
+
+def _build_spec(cls) -> tuple:
+    out = []
+    for f in fields(cls):
+        check = f.metadata.get("check")
+        if check is None:
+            continue
+        default = f.default if f.default is not MISSING else (
+            f.default_factory() if f.default_factory is not MISSING else MISSING)
+        out.append((f.name, check, default))
+    return tuple(out)
+
+
+def _build_setters(cls) -> tuple:
+    """(name, check, default, slot setter) per field: building through the slot descriptors skips the frozen
+    ``__setattr__`` guard, which is most of the cost of making a small message."""
+    return tuple((name, check, default, getattr(cls, name).__set__) for name, check, default in cls._spec)
+
+
+_new = object.__new__
+
+
+def from_map(cls, data: Any, path: str):
+    """Validate a decoded map against ``cls``'s field checks and build the dataclass (unknown keys ignored)."""
+    if type(data) is not dict:
+        raise SchemaError(f"must be a map, got {type(data).__name__}", path or None)
+    obj = _new(cls)
+    if path:
+        prefix = path + "."
+        for name, check, default, setter in cls._setters:
+            if name in data:
+                setter(obj, check(data[name], prefix + name))
+            elif default is MISSING:
+                raise SchemaError("is required", prefix + name)
+            else:
+                setter(obj, default)
+    else:
+        for name, check, default, setter in cls._setters:
+            if name in data:
+                setter(obj, check(data[name], name))
+            elif default is MISSING:
+                raise SchemaError("is required", name)
+            else:
+                setter(obj, default)
+    obj.validate()
+    return obj
+
+
+def struct_check(cls):
+    def c(value, path):
+        return from_map(cls, value, path)
+
+    return c
+
+
+def structure(cls):
+    """Class decorator: finish a nested wire structure (frozen, keyword-only, slotted dataclass)."""
+    cls = dataclass(frozen=True, kw_only=True, slots=True)(cls)
+    cls._spec = _build_spec(cls)
+    cls._setters = _build_setters(cls)
+    return cls
+
+
+REGISTRY: dict[str, type[Message]] = {}
+
+
+def message(type_name: str):
+    """Class decorator: a top-level message with envelope, registered under ``type_name``."""
+
+    def wrap(cls):
+        cls.TYPE = type_name
+        cls = structure(cls)
+        REGISTRY[type_name] = cls
+        return cls
+
+    return wrap
+
+
+# --- nested structures --------------------------------------------------------------------------------------
+@structure
+class Location(Struct):
+    """Where a rider is picked up or set down: a place name of the course, or a point.
+
+    On the wire a Location is either a string (the place name, e.g. ``"tee-7"``), or a map with ``x`` and ``y``
+    (course metres), or a map with ``lat`` and ``lon`` (WGS84 degrees). Exactly one form is set here.
+    """
+
+    place: str | None = None
+    x: float | None = None
+    y: float | None = None
+    lat: float | None = None
+    lon: float | None = None
+
+    def to_wire(self):
+        if self.place is not None:
+            return self.place
+        if self.x is not None:
+            return {"x": self.x, "y": self.y}
+        return {"lat": self.lat, "lon": self.lon}
+
+    def __str__(self) -> str:
+        if self.place is not None:
+            return self.place
+        if self.x is not None:
+            return f"({self.x:.1f}, {self.y:.1f})"
+        return f"({self.lat:.6f}, {self.lon:.6f})"
+
+
+_X = METRES
+_LAT = real(-90.0, 90.0, "a latitude in degrees")
+_LON = real(-180.0, 180.0, "a longitude in degrees")
+
+
+def check_location(value: Any, path: str) -> Location:
+    if type(value) is str:
+        if not value or len(value) > ID_MAX:
+            raise SchemaError(f"place name must be 1-{ID_MAX} characters", path)
+        return Location(place=value)
+    if type(value) is dict:
+        if "x" in value or "y" in value:
+            return Location(x=_X(value.get("x"), f"{path}.x"), y=_X(value.get("y"), f"{path}.y"))
+        if "lat" in value or "lon" in value:
+            return Location(lat=_LAT(value.get("lat"), f"{path}.lat"), lon=_LON(value.get("lon"), f"{path}.lon"))
+    raise SchemaError("must be a place name, {x, y} in course metres, or {lat, lon} in WGS84 degrees", path)
+
+
+@structure
+class Stop(Struct):
+    """A stop of an order at waypoint ``index``: the cart stops there and performs ``action`` for ``dwell_s`` s."""
+
+    index: int = spec(integer(0, MAX_WAYPOINTS - 1))
+    action: str = spec(choice(*STOP_ACTIONS))
+    dwell_s: float = spec(SECONDS, 0.0)
+
+
+@structure
+class ErrorItem(Struct):
+    """A problem a cart reports (VDA 5050 style). ``level``: warning, urgent, critical or fatal."""
+
+    code: str = spec(text(64))
+    level: str = spec(choice(*ERROR_LEVELS))
+    text: str = spec(text(500), "")
+
+
+@structure
+class HistoryItem(Struct):
+    """One ride transition: the state entered and when (unix seconds)."""
+
+    state: str = spec(choice(*RIDE_STATES))
+    ts: float = spec(TS)
+
+
+@structure
+class CartSummary(Struct):
+    """One cart in a FleetStatus. Position in course metres; battery 0..1; None where unknown."""
+
+    cart_id: str = spec(check_id)
+    online: bool = spec(boolean)
+    available: bool = spec(boolean, False)
+    mode: str | None = spec(opt(choice(*CART_MODES)), None)
+    battery: float | None = spec(opt(real(0.0, 1.0)), None)
+    x: float | None = spec(opt(METRES), None)
+    y: float | None = spec(opt(METRES), None)
+    heading: float | None = spec(opt(HEADING), None)
+    ride_id: str | None = spec(opt(check_id), None)
+    order_id: str | None = spec(opt(check_id), None)
+    last_seen_ts: float | None = spec(opt(TS), None)
+
+
+@structure
+class RideSummary(Struct):
+    """One ride in a FleetStatus."""
+
+    ride_id: str = spec(check_id)
+    state: str = spec(choice(*RIDE_STATES))
+    cart_id: str | None = spec(opt(check_id), None)
+    pickup: Location = spec(check_location)
+    dropoff: Location = spec(check_location)
+    eta_s: float | None = spec(opt(SECONDS), None)
+    created_ts: float = spec(TS, 0.0)
+
+
+@structure
+class Incident(Struct):
+    """Something an operator must look at, e.g. a cart lost with a rider aboard."""
+
+    incident_id: str = spec(check_id)
+    kind: str = spec(text(64))
+    cart_id: str | None = spec(opt(check_id), None)
+    ride_id: str | None = spec(opt(check_id), None)
+    ts: float = spec(TS)
+    text: str = spec(text(1000), "")
+    resolved: bool = spec(boolean, False)
+
+
+# --- messages ------------------------------------------------------------------------------------------------
+def _version_check(value, path):
+    if type(value) is not str:
+        raise SchemaError("must be a version string like \"1.0\"", path)
+    return value
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class Message(Struct):
+    """The envelope shared by every message; concrete messages are made with :func:`message`.
+
+    ``v``: protocol version "MAJOR.MINOR"; ``ts``: unix seconds when sent; ``seq``: the sender's message counter;
+    ``sender``: the sending process's id. ``type`` is not a field: it is the class's ``TYPE``.
+    """
+
+    TYPE: ClassVar[str] = ""
+    v: str = spec(_version_check, PROTOCOL_VERSION)
+    ts: float = spec(TS, 0.0)
+    seq: int = spec(integer(), 0)
+    sender: str = spec(check_id, "anonymous")
+
+    def to_wire(self) -> dict:
+        out = Struct.to_wire(self)
+        out["type"] = self.TYPE
+        return out
+
+
+@message("ride_request")
+class RideRequest(Message):
+    """A rider asks for a ride. ``request_id`` is the client's idempotency key: asking again with the same id
+    returns the same ride. ``passengers``: 1-8."""
+
+    request_id: str = spec(check_id)
+    pickup: Location = spec(check_location)
+    dropoff: Location = spec(check_location)
+    passengers: int = spec(integer(1, 8), 1)
+    rider: str | None = spec(opt(text(64)), None)
+
+
+@message("ride_accepted")
+class RideAccepted(Message):
+    """The ride is accepted (and journaled). ``cart_id`` is None while queued; ``eta_s`` is the expected wait
+    until pickup in seconds; ``queue_position`` counts rides ahead (0 = next) while queued."""
+
+    request_id: str = spec(check_id)
+    ride_id: str = spec(check_id)
+    state: str = spec(choice(*RIDE_STATES))
+    cart_id: str | None = spec(opt(check_id), None)
+    eta_s: float | None = spec(opt(SECONDS), None)
+    queue_position: int | None = spec(opt(integer(0, 1_000_000)), None)
+
+
+@message("ride_rejected")
+class RideRejected(Message):
+    """A request, cancel or query that was refused. ``code`` is machine-readable (see REJECT_CODES),
+    ``message`` says what to do next. ``request_id``/``ride_id`` echo the request when they could be read."""
+
+    code: str = spec(choice(*REJECT_CODES))
+    message: str = spec(text(1000))
+    request_id: str | None = spec(opt(check_id), None)
+    ride_id: str | None = spec(opt(check_id), None)
+
+
+@message("ride_cancel")
+class RideCancel(Message):
+    """Cancel a ride (allowed until the rider has boarded)."""
+
+    ride_id: str = spec(check_id)
+    reason: str | None = spec(opt(text(200)), None)
+
+
+@message("ride_status_query")
+class RideStatusQuery(Message):
+    """Ask for one ride's state."""
+
+    ride_id: str = spec(check_id)
+
+
+@message("ride_status")
+class RideStatus(Message):
+    """A ride's current state and its history of transitions."""
+
+    ride_id: str = spec(check_id)
+    request_id: str = spec(check_id)
+    state: str = spec(choice(*RIDE_STATES))
+    pickup: Location = spec(check_location)
+    dropoff: Location = spec(check_location)
+    passengers: int = spec(integer(1, 8), 1)
+    cart_id: str | None = spec(opt(check_id), None)
+    eta_s: float | None = spec(opt(SECONDS), None)
+    created_ts: float = spec(TS, 0.0)
+    updated_ts: float = spec(TS, 0.0)
+    reason: str | None = spec(opt(text(500)), None)
+    history: tuple[HistoryItem, ...] = spec(array(struct_check(HistoryItem), 200), ())
+
+
+@message("ride_event")
+class RideEvent(Message):
+    """Published on ``ride/{ride_id}/event`` at every lifecycle transition. ``event_index`` counts the ride's
+    events from 0 (it survives dispatcher restarts), so a client can order and de-duplicate them."""
+
+    ride_id: str = spec(check_id)
+    state: str = spec(choice(*RIDE_STATES))
+    event_index: int = spec(integer(0, 1_000_000))
+    cart_id: str | None = spec(opt(check_id), None)
+    eta_s: float | None = spec(opt(SECONDS), None)
+    reason: str | None = spec(opt(text(500)), None)
+
+
+@message("order")
+class Order(Message):
+    """The route and stops for one cart (VDA 5050 in spirit).
+
+    A new ``order_id`` replaces the cart's current order. The same ``order_id`` with a higher
+    ``order_update_id`` replaces the rest of the route (waypoints and stops as given, the cart continuing from the
+    point of the new route nearest to it); an older or repeated update is ignored and reported. ``cancel=true``
+    (with a higher update id) brings the cart to a stop and ends the order. ``waypoints`` are [x, y] in course
+    metres (at least one unless cancelling); ``stops`` refer to waypoint indices in increasing order.
+    ``schedule``, when not empty, gives for each waypoint the earliest time (seconds after ``schedule_t0``,
+    unix seconds) the cart may pass it: a timed hold used to keep carts apart.
+    """
+
+    order_id: str = spec(check_id)
+    order_update_id: int = spec(integer(0, 2**31 - 1))
+    cart_id: str = spec(check_id)
+    ride_id: str | None = spec(opt(check_id), None)
+    waypoints: tuple[tuple[float, float], ...] = spec(points2(MAX_WAYPOINTS), ())
+    stops: tuple[Stop, ...] = spec(array(struct_check(Stop), MAX_STOPS), ())
+    max_speed_mps: float = spec(real(0.1, 15.0), 5.5)
+    cancel: bool = spec(boolean, False)
+    schedule_t0: float | None = spec(opt(TS), None)
+    schedule: tuple[float, ...] = spec(floats(MAX_WAYPOINTS, 0.0, 1.0e7), ())
+
+    def validate(self) -> None:
+        n = len(self.waypoints)
+        if not self.cancel and n == 0:
+            raise SchemaError("an order that does not cancel needs at least one waypoint", "waypoints")
+        last = -1
+        for i, s in enumerate(self.stops):
+            if s.index >= n:
+                raise SchemaError(f"stop index {s.index} is past the last waypoint ({n - 1})", f"stops[{i}].index")
+            if s.index < last:
+                raise SchemaError("stops must be in increasing waypoint order", f"stops[{i}].index")
+            last = s.index
+        if self.schedule and len(self.schedule) != n:
+            raise SchemaError(f"has {len(self.schedule)} entries for {n} waypoints", "schedule")
+        if self.schedule and self.schedule_t0 is None:
+            raise SchemaError("is required when schedule is given", "schedule_t0")
+
+
+@message("cart_state")
+class CartState(Message):
+    """A cart's state, published on every change and at least once a second.
+
+    ``waypoint_index`` is the index of the next waypoint of the current order; ``stops_done`` how many of its
+    stops are completed; ``battery`` the state of charge 0..1; position in course metres, heading in radians,
+    speed in m/s. ``errors`` lists current problems (e.g. a stale order update). ``boot_id`` changes every time
+    the agent process starts. ``rejected_messages`` counts malformed payloads received since start.
+    ``late_s``: how far behind its order's schedule the cart runs (0 without a schedule).
+    """
+
+    cart_id: str = spec(check_id)
+    boot_id: str = spec(check_id)
+    mode: str = spec(choice(*CART_MODES))
+    battery: float = spec(real(0.0, 1.0))
+    x: float = spec(METRES)
+    y: float = spec(METRES)
+    heading: float = spec(HEADING)
+    speed: float = spec(real(0.0, 50.0), 0.0)
+    charging: bool = spec(boolean, False)
+    order_id: str | None = spec(opt(check_id), None)
+    order_update_id: int | None = spec(opt(integer(0, 2**31 - 1)), None)
+    order_status: str = spec(choice(*ORDER_STATUSES), "none")
+    ride_id: str | None = spec(opt(check_id), None)
+    waypoint_index: int = spec(integer(0, MAX_WAYPOINTS), 0)
+    stops_done: int = spec(integer(0, MAX_STOPS), 0)
+    last_action: str | None = spec(opt(choice(*STOP_ACTIONS)), None)
+    late_s: float = spec(real(-1.0e7, 1.0e7), 0.0)
+    errors: tuple[ErrorItem, ...] = spec(array(struct_check(ErrorItem), 50), ())
+    rejected_messages: int = spec(integer(), 0)
+
+
+@message("pose")
+class Pose(Message):
+    """A cart's pose at 10 Hz: (x, y) course metres, heading radians CCW from east, speed m/s."""
+
+    cart_id: str = spec(check_id)
+    x: float = spec(METRES)
+    y: float = spec(METRES)
+    heading: float = spec(HEADING)
+    speed: float = spec(real(0.0, 50.0), 0.0)
+
+
+@message("fleet_status_query")
+class FleetStatusQuery(Message):
+    """Ask for a snapshot of the fleet. ``include_finished``: also list rides that have ended."""
+
+    include_finished: bool = spec(boolean, False)
+
+
+@message("fleet_status")
+class FleetStatus(Message):
+    """A snapshot: every known cart, the open rides (and finished ones if asked), incidents and counters."""
+
+    carts: tuple[CartSummary, ...] = spec(array(struct_check(CartSummary), 10_000), ())
+    rides: tuple[RideSummary, ...] = spec(array(struct_check(RideSummary), 100_000), ())
+    incidents: tuple[Incident, ...] = spec(array(struct_check(Incident), 10_000), ())
+    counters: tuple[tuple[str, int], ...] = spec(str_map(integer(), 200), ())
+
+    def to_wire(self) -> dict:
+        out = Message.to_wire(self)
+        out["counters"] = dict(self.counters)
+        return out
+
+    def counter(self, name: str, default: int = 0) -> int:
+        return dict(self.counters).get(name, default)
+
