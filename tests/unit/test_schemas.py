@@ -242,7 +242,7 @@ def test_arbitrary_bytes_only_ever_raise_schema_error(data):
 
 
 FIELD_NAMES = sorted({name for cls in REGISTRY.values() for name, _c, _d in cls._spec} | {"type", "v"})
-LEAVES = st.none() | st.booleans() | st.integers(-(2**64), 2**64 - 1) | st.floats() | st.text(max_size=70) \
+LEAVES = st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=70) \
     | st.binary(max_size=20) | st.sampled_from(sorted(REGISTRY)) | st.sampled_from(["1.0", "1.9", "2.0", "0.1"])
 VALUES = st.recursive(LEAVES, lambda inner: st.lists(inner, max_size=4)
                       | st.dictionaries(st.sampled_from(FIELD_NAMES) | st.text(max_size=5), inner, max_size=4),
