@@ -20,7 +20,8 @@ class Stamper:
         self._seq = itertools.count()
         self._lock = threading.Lock()
 
-    def __call__(self, msg: Message) -> Message:
+    def __call__(self, msg: Message, ts: float | None = None) -> Message:
+        """A copy of ``msg`` with this sender, the next seq, and ``ts`` (default: the clock now)."""
         with self._lock:
             seq = next(self._seq)
-        return dataclasses.replace(msg, sender=self.sender, ts=self._clock(), seq=seq)
+        return dataclasses.replace(msg, sender=self.sender, ts=self._clock() if ts is None else ts, seq=seq)

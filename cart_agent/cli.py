@@ -1,0 +1,177 @@
+"""``fleet-cart``: the agent that runs on one golf cart.
+
+    fleet-cart --id cart-01 --site demo --connect tcp/127.0.0.1:7447 --course default --start clubhouse \
+               [--speedup K] [--wait] [--config cart.toml] [--zenoh-config deploy/cart.json5] [--fleet N]
+
+Settings come from ``--config`` (a TOML file with a ``[cart]`` table using the same names, underscores for
+dashes) and then from the command line, which wins. Exit status: 0 after a clean stop (SIGINT/SIGTERM),
+2 for bad settings, 3 when the router cannot be reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+import schemas
+from planner import CourseError, load_course
+from schemas.transport import DEFAULT_LEASE_MS, TransportConfigError, session_settings
+
+from .core import CartCore
+from .errors import ConfigError
+from .node import CartNode
+from .vehicle import SimulatedVehicle
+from .zenoh_session import SessionError, open_session
+
+log = logging.getLogger("cart_agent")
+
+DEFAULTS = {
+    "site": "demo",
+    "connect": ["tcp/127.0.0.1:7447"],
+    "course": "default",
+    "start": "clubhouse",
+    "speedup": 1.0,
+    "battery": 1.0,
+    "heading_deg": 90.0,
+    "lease_ms": DEFAULT_LEASE_MS,
+    "wait": False,
+    "fleet": 0,
+    "log_level": "info",
+    "zenoh_config": None,
+}
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleet-cart", description="Run the agent of one golf cart (simulated vehicle).")
+    p.add_argument("--id", help="cart id, e.g. cart-01 (letters, digits and . _ : ~ + = , - only)")
+    p.add_argument("--site", help="site name used in every key (default demo)")
+    p.add_argument("--connect", action="append", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--course", help="built-in course name or path to a course TOML (default: default)")
+    p.add_argument("--start", help="where the cart starts: a place name, or x,y in course metres")
+    p.add_argument("--heading-deg", type=float, help="initial heading, degrees counter-clockwise from east")
+    p.add_argument("--speedup", type=float, help="simulated seconds per wall second (default 1)")
+    p.add_argument("--battery", type=float, help="initial state of charge 0..1 (default 1)")
+    p.add_argument("--wait", action="store_true", default=None, help="wait for the router instead of failing")
+    p.add_argument("--lease-ms", type=int, help="Zenoh lease in ms: how fast a hung cart is noticed (default 2000)")
+    p.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS, credentials); endpoints given here win")
+    p.add_argument("--config", help="a TOML file with a [cart] table of these settings")
+    p.add_argument("--fleet", type=int, help="run N simulated carts in this one process (load tests): ids ID-001..")
+    p.add_argument("--log-level", help="debug, info, warning or error (default info)")
+    return p
+
+
+def load_settings(argv: list[str] | None) -> dict:
+    args = parser().parse_args(argv)
+    settings = dict(DEFAULTS)
+    if args.config:
+        path = Path(args.config)
+        try:
+            table = tomllib.loads(path.read_text(encoding="utf-8")).get("cart", {})
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read the cart config: {exc}") from None
+        unknown = set(table) - set(DEFAULTS) - {"id"}
+        if unknown:
+            raise ConfigError(f"{path}: unknown settings {', '.join(sorted(unknown))}; known: "
+                              f"{', '.join(sorted(set(DEFAULTS) | {'id'}))}")
+        settings.update(table)
+        if isinstance(settings.get("connect"), str):
+            settings["connect"] = [settings["connect"]]
+    for key, value in vars(args).items():
+        if key != "config" and value is not None:
+            settings[key] = value
+    if not settings.get("id"):
+        raise ConfigError("no cart id: pass --id cart-01 (or set id in the [cart] table of --config)")
+    try:
+        schemas.check_id(settings["id"], "cart id")
+        schemas.check_id(settings["site"], "site")
+    except schemas.SchemaError as exc:
+        raise ConfigError(str(exc)) from None
+    if not (math.isfinite(float(settings["speedup"])) and 0.01 <= float(settings["speedup"]) <= 1000):
+        raise ConfigError(f"--speedup must be between 0.01 and 1000, got {settings['speedup']}")
+    if not 0.0 <= float(settings["battery"]) <= 1.0:
+        raise ConfigError(f"--battery must be between 0 and 1, got {settings['battery']}")
+    if int(settings["fleet"]) < 0 or int(settings["fleet"]) > 2000:
+        raise ConfigError("--fleet must be between 0 and 2000")
+    return settings
+
+
+def start_poses(course, start: str, count: int) -> list[tuple[float, float]]:
+    """Course-metre start positions: the start place (or x,y), and for a fleet distinct reachable cells near it."""
+    grid = course.planning_grid()
+    if "," in start:
+        try:
+            x, y = (float(v) for v in start.split(","))
+        except ValueError:
+            raise ConfigError(f"--start {start!r}: use a place name or x,y in course metres") from None
+        if not (math.isfinite(x) and math.isfinite(y) and course.contains_xy(x, y)):
+            raise ConfigError(f"--start {start!r} is outside the {course.width_m:.0f} x {course.height_m:.0f} m course")
+        cell = grid.snap_xy(x, y)
+    else:
+        course.place(start)  # raises UnknownPlaceError with suggestions
+        cell = grid.cell_of(start)
+    if count <= 1:
+        return [course.cell_to_xy(*cell)]
+    free = np.argwhere(grid.grid.components == grid.main_component)
+    d = np.hypot(free[:, 0] - cell[0], free[:, 1] - cell[1])
+    picks = free[np.argsort(d, kind="stable")[: count * 9 : 9]]
+    return [course.cell_to_xy(int(r), int(c)) for r, c in picks]
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        settings = load_settings(argv)
+    except ConfigError as exc:
+        print(f"fleet-cart: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=str(settings["log_level"]).upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        course = load_course(settings["course"])
+        count = int(settings["fleet"])
+        poses = start_poses(course, str(settings["start"]), count)
+        keys = schemas.Keys(settings["site"])
+        ids = [settings["id"]] if count == 0 else [f"{settings['id']}-{i:03d}" for i in range(1, count + 1)]
+        for cid in ids:
+            schemas.check_id(cid, "cart id")
+        zsettings = session_settings("client", connect=list(settings["connect"]), lease_ms=int(settings["lease_ms"]),
+                                     wait=bool(settings["wait"]), from_file=bool(settings["zenoh_config"]))
+    except (CourseError, ConfigError, TransportConfigError, schemas.SchemaError) as exc:
+        print(f"fleet-cart: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    if settings["wait"]:
+        log.info("waiting for the router at %s", ", ".join(settings["connect"]))
+    try:
+        session = open_session(zsettings, settings["zenoh_config"], what="the site router")
+    except SessionError as exc:
+        print(f"fleet-cart: {exc}", file=sys.stderr)
+        return 3
+    try:
+        def on_signal(signum, _frame):
+            log.info("received %s: stopping", signal.Signals(signum).name)
+            stop.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        mono = time.monotonic()
+        heading = math.radians(float(settings["heading_deg"]))
+        cores = [CartCore(cid, keys, SimulatedVehicle(x, y, heading, battery=float(settings["battery"])),
+                          speedup=float(settings["speedup"]), mono=mono)
+                 for cid, (x, y) in zip(ids, poses, strict=True)]
+        CartNode(session, keys, cores).run(stop)
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,107 @@
+"""The cart agent's Zenoh edge: one session running one cart (or, for load tests, many carts).
+
+Per cart: a liveliness token ``cart/{id}/alive`` for as long as the agent runs, a subscriber on its own order
+key (a FIFO channel drained every tick, so it never fills), and ``session.put`` of Pose (congestion control
+DROP: only the latest matters) and CartState (BLOCK: every change must arrive). A watcher on
+``dispatcher/alive`` tells the cart when no dispatcher is online (it then finishes its order and waits).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+import schemas
+
+from .core import CartCore
+
+log = logging.getLogger(__name__)
+
+ENCODING = "application/msgpack"
+ORDER_CHANNEL = 64
+DISPATCHER_GRACE_S = 2.0
+
+
+class CartNode:
+    """Runs :class:`CartCore` instances over one open Zenoh session until ``stop`` is set."""
+
+    def __init__(self, session: zenoh.Session, keys: schemas.Keys, cores: list[CartCore]):
+        self.session = session
+        self.keys = keys
+        self.cores = cores
+        self._dispatchers: set[str] = set()
+        self._dlock = threading.Lock()
+        speedup = max(c.speedup for c in cores)
+        self.period = min(0.05, max(0.005, 0.1 / speedup))
+
+    def _on_dispatcher(self, sample: zenoh.Sample) -> None:
+        with self._dlock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._dispatchers.discard(str(sample.key_expr))
+            else:
+                self._dispatchers.add(str(sample.key_expr))
+
+    def _put(self, key: str, payload: bytes, reliable: bool) -> None:
+        cc = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
+        try:
+            self.session.put(key, payload, encoding=ENCODING, congestion_control=cc)
+        except zenoh.ZError as exc:  # e.g. while the session is closing
+            log.debug("put on %s failed: %s", key, exc)
+
+    def run(self, stop: threading.Event) -> None:
+        tokens, subs = [], []
+        start = time.monotonic()
+        try:
+            watcher = self.session.liveliness().declare_subscriber(self.keys.dispatcher_alive, self._on_dispatcher,
+                                                                   history=True)
+            for core in self.cores:
+                tokens.append(self.session.liveliness().declare_token(self.keys.cart_alive(core.cart_id)))
+                subs.append(self.session.declare_subscriber(core.order_key, zenoh.handlers.FifoChannel(ORDER_CHANNEL)))
+            log.info("%d cart(s) online on site %s: %s", len(self.cores), self.keys.site,
+                     ", ".join(c.cart_id for c in self.cores[:5]) + (" ..." if len(self.cores) > 5 else ""))
+            next_tick = time.monotonic()
+            while not stop.is_set():
+                mono = time.monotonic()
+                wall = time.time()
+                with self._dlock:
+                    online = bool(self._dispatchers)
+                for core, sub in zip(self.cores, subs, strict=True):
+                    self._drain(core, sub, mono)
+                    if online or mono - start > DISPATCHER_GRACE_S:
+                        core.set_dispatcher_online(online, mono)
+                    for out in core.tick(mono, wall):
+                        self._put(out.key, out.payload, out.reliable)
+                next_tick += self.period
+                delay = next_tick - time.monotonic()
+                if delay < -1.0:  # fell far behind (machine overloaded): do not try to catch up
+                    next_tick = time.monotonic()
+                stop.wait(max(delay, 0.0))
+        finally:
+            mono, wall = time.monotonic(), time.time()
+            for core in self.cores:
+                core.stop()
+                self._put(core.state_key, schemas.encode(core.state_message(wall)), True)
+            for token in tokens:
+                token.undeclare()
+            for sub in subs:
+                sub.undeclare()
+            if "watcher" in locals():
+                watcher.undeclare()
+            log.info("cart agent stopped after %.1f s", mono - start)
+
+    @staticmethod
+    def _drain(core: CartCore, sub, mono: float) -> None:
+        """Take every order waiting in the channel (at most the channel's size per tick)."""
+        for _ in range(ORDER_CHANNEL):
+            sample = sub.try_recv()
+            if sample is None:
+                return
+            size = len(sample.payload)
+            if size > schemas.MAX_PAYLOAD:
+                core.on_oversized(size, mono)
+                continue
+            result = core.on_order(sample.payload.to_bytes(), mono)
+            log.debug("%s: order payload -> %s", core.cart_id, result)

@@ -1,0 +1,245 @@
+"""Order handling on the cart: which order to drive, how far it has got, and what to report.
+
+The rules follow VDA 5050 in spirit (``docs/protocol.md`` has them in full):
+- a new ``order_id`` replaces the current order (whatever its state);
+- the same ``order_id`` with a higher ``order_update_id`` replaces the rest of the route: the cart drives the new
+  waypoints from the point nearest to it, and the new stops; stops already done stay counted in ``stops_done``;
+- an update whose id is lower than the current one is *stale*, one equal to it is a *repeat*: both are ignored
+  and reported as warnings in the cart's errors (a repeat of the current order is normal after a dispatcher
+  restart and is reported at level warning with code ``repeated_order_update``);
+- ``cancel=true`` with a higher update id stops the cart (within its braking limit) and ends the order as
+  cancelled; a cancel for an order the cart does not run is reported and ignored;
+- an order for another cart is rejected.
+An order is driven as legs: from the start to the first stop, from stop to stop, and on to the last waypoint.
+At a stop the cart dwells ``dwell_s`` seconds (a ``charge`` stop charges until the battery reaches
+``charge_target``, at least ``dwell_s``). With no order the cart stands still: it never drives without one.
+
+Time here is simulated seconds (``now`` arguments); the agent converts wall time with its speed-up.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas import ErrorItem, Order
+
+from .vehicle import Vehicle
+
+log = logging.getLogger(__name__)
+
+ERROR_TTL_S = 60.0
+FINISHED_MEMORY = 512
+
+
+@dataclass(frozen=True)
+class Leg:
+    """Drive waypoints[start..end] (inclusive, indices into the order's waypoints); then do ``stop`` if any."""
+
+    start: int
+    end: int
+    stop: int | None  # index into the order's stops
+
+
+class OrderExecutor:
+    """The cart's order state machine. Drive it with :meth:`receive` (an Order arrived) and :meth:`step`."""
+
+    def __init__(self, cart_id: str, vehicle: Vehicle, charge_target: float = 0.95):
+        self.cart_id = cart_id
+        self.vehicle = vehicle
+        self.charge_target = charge_target
+        self.order: Order | None = None  # the route being (or last) driven
+        self.update_id: int | None = None  # the highest update id applied to it (a cancel included)
+        self.status = "none"
+        self.stops_done = 0
+        self.last_action: str | None = None
+        self.legs: list[Leg] = []
+        self.leg_index = 0
+        self.dwell_until: float | None = None
+        self.dwell_started: float | None = None
+        self._finished: OrderedDict[str, int] = OrderedDict()  # order_id -> last update id, for ended orders
+        self._errors: dict[str, tuple[ErrorItem, float]] = {}
+        self._dirty = True
+
+    # --- inputs ---------------------------------------------------------------------------------------------
+    def receive(self, order: Order, now: float) -> str:
+        """Apply an order; returns what happened: new, update, cancelled, stale, repeat, wrong_cart, unknown_cancel."""
+        if order.cart_id != self.cart_id:
+            self._error("wrong_cart", "warning", f"order {order.order_id} is for {order.cart_id}, not {self.cart_id}", now)
+            return "wrong_cart"
+        current = self.order
+        if current is not None and order.order_id == current.order_id:
+            last = self.update_id
+        else:
+            last = self._finished.get(order.order_id)
+        if last is not None:
+            if order.order_update_id < last:
+                self._error("stale_order_update", "warning",
+                            f"order {order.order_id} update {order.order_update_id} is older than {last}; ignored", now)
+                return "stale"
+            if order.order_update_id == last:
+                self._error("repeated_order_update", "warning",
+                            f"order {order.order_id} update {order.order_update_id} already received; ignored", now)
+                return "repeat"
+        if order.cancel:
+            if current is None or order.order_id != current.order_id:
+                self._error("unknown_order_cancel", "warning", f"cancel for order {order.order_id}, which this cart "
+                            "is not running; ignored", now)
+                self._remember(order.order_id, order.order_update_id)
+                return "unknown_cancel"
+            self.update_id = order.order_update_id
+            self.vehicle.hold()
+            self.vehicle.set_charging(False)
+            self.dwell_until = None
+            self._end("cancelled")
+            log.info("order %s cancelled (update %d)", order.order_id, order.order_update_id)
+            return "cancelled"
+        is_update = current is not None and order.order_id == current.order_id
+        if not is_update and order.order_id in self._finished:
+            is_update = True  # a higher update of an order that had ended: it runs again
+            self.stops_done = 0
+        if not is_update:
+            self.stops_done = 0
+            self.last_action = None
+            self._errors.pop("stale_order_update", None)
+            self._errors.pop("repeated_order_update", None)
+        self.order = order
+        self.update_id = order.order_update_id
+        self.status = "active"
+        self._finished.pop(order.order_id, None)
+        dwelling = self.dwell_until is not None and is_update
+        self.legs = self._plan_legs(order, start=self._nearest_index(order) if is_update else 0)
+        self.leg_index = 0
+        if not dwelling:
+            self.dwell_until = None
+            self._start_leg()
+        self._dirty = True
+        log.info("order %s update %d %s: %d waypoints, %d stops", order.order_id, order.order_update_id,
+                 "applied as update" if is_update else "accepted", len(order.waypoints), len(order.stops))
+        return "update" if is_update else "new"
+
+    def _nearest_index(self, order: Order) -> int:
+        pts = np.asarray(order.waypoints)
+        p = self.vehicle.pose()
+        return int(np.argmin(np.hypot(pts[:, 0] - p.x, pts[:, 1] - p.y)))
+
+    @staticmethod
+    def _plan_legs(order: Order, start: int = 0) -> list[Leg]:
+        legs = []
+        cur = start
+        last = len(order.waypoints) - 1
+        for i, stop in enumerate(order.stops):
+            if stop.index < start:
+                continue  # behind the point the cart joins the route at
+            legs.append(Leg(cur, stop.index, i))
+            cur = stop.index
+        if cur < last or not legs:
+            legs.append(Leg(cur, last, None))
+        return legs
+
+    def _start_leg(self) -> None:
+        leg = self.legs[self.leg_index]
+        pts = np.asarray(self.order.waypoints[leg.start : leg.end + 1], dtype=float)
+        self.vehicle.follow(pts, self.order.max_speed_mps)
+
+    # --- time -----------------------------------------------------------------------------------------------
+    def step(self, now: float) -> None:
+        """Advance the order by what the vehicle has done; call after every vehicle update."""
+        for code in [c for c, (_e, until) in self._errors.items() if until < now]:
+            del self._errors[code]
+            self._dirty = True
+        if self.status != "active":
+            return
+        order = self.order
+        if self.dwell_until is not None:
+            stop = order.stops[self.legs[self.leg_index].stop] if self.legs[self.leg_index].stop is not None else None
+            charging_more = stop is not None and stop.action == "charge" and self.vehicle.battery < self.charge_target
+            if now < self.dwell_until or charging_more:
+                return
+            self.dwell_until = None
+            self.vehicle.set_charging(False)
+            self.stops_done += 1
+            self._dirty = True
+            self._next_leg()
+            return
+        if not self.vehicle.arrived:
+            return
+        leg = self.legs[self.leg_index]
+        if leg.stop is None:
+            self._next_leg()
+            return
+        stop = order.stops[leg.stop]
+        self.last_action = stop.action
+        self.dwell_started = now
+        self.dwell_until = now + stop.dwell_s
+        if stop.action == "charge":
+            self.vehicle.set_charging(True)
+        self._dirty = True
+        log.info("order %s: at %s stop (waypoint %d), dwelling %.0f s", order.order_id, stop.action, stop.index,
+                 stop.dwell_s)
+
+    def _next_leg(self) -> None:
+        self.leg_index += 1
+        if self.leg_index >= len(self.legs):
+            self._end("completed")
+            log.info("order %s completed", self.order.order_id)
+            return
+        self._start_leg()
+
+    def _end(self, status: str) -> None:
+        self.status = status
+        self._remember(self.order.order_id, self.update_id)
+        self._dirty = True
+
+    def _remember(self, order_id: str, update_id: int) -> None:
+        self._finished[order_id] = update_id
+        self._finished.move_to_end(order_id)
+        while len(self._finished) > FINISHED_MEMORY:
+            self._finished.popitem(last=False)
+
+    def _error(self, code: str, level: str, text: str, now: float) -> None:
+        log.warning("%s: %s", code, text)
+        self._errors[code] = (ErrorItem(code=code, level=level, text=text[:500]), now + ERROR_TTL_S)
+        self._dirty = True
+
+    def report_error(self, code: str, level: str, text: str, now: float) -> None:
+        """Record a problem found outside the order logic (e.g. a malformed payload) for the next CartState."""
+        self._error(code, level, text, now)
+
+    # --- outputs --------------------------------------------------------------------------------------------
+    @property
+    def mode(self) -> str:
+        v = self.vehicle
+        if v.battery <= 0.0:
+            return "fault"
+        if self.status == "active":
+            if self.dwell_until is not None:
+                return "charging" if v.charging else "dwelling"
+            return "driving"
+        if v.pose().speed > 1e-3:
+            return "driving"  # braking after a cancel
+        return "charging" if v.charging else "idle"
+
+    @property
+    def waypoint_index(self) -> int:
+        """Index (into the current order's waypoints) of the next waypoint not yet reached."""
+        if self.order is None or not self.legs:
+            return 0
+        if self.status == "completed":
+            return len(self.order.waypoints)
+        leg = self.legs[min(self.leg_index, len(self.legs) - 1)]
+        if self.dwell_until is not None:
+            return min(leg.end + 1, len(self.order.waypoints))
+        return min(leg.start + self.vehicle.progress, len(self.order.waypoints))
+
+    @property
+    def errors(self) -> tuple[ErrorItem, ...]:
+        return tuple(e for e, _ in self._errors.values())
+
+    def take_dirty(self) -> bool:
+        """True once after anything reportable changed (the agent then publishes a CartState)."""
+        dirty, self._dirty = self._dirty, False
+        return dirty

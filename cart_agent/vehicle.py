@@ -1,0 +1,303 @@
+"""The vehicle behind a cart agent: one interface, and a simulated golf cart that implements it.
+
+Frame: course metres (x east, y north); heading in radians counter-clockwise from +x (east); speed in m/s;
+time in seconds of *simulated* time (the agent scales wall time by ``--speedup``).
+
+A real drive-by-wire cart replaces :class:`SimulatedVehicle` by implementing :class:`Vehicle`: it is given a
+path to follow to its end (where it stops), can be told to hold (brake to a stop), and reports its pose, speed,
+progress along the path and battery. Everything else (orders, stops, dwell times, reporting) lives in the agent.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import VehicleError
+
+
+@dataclass(frozen=True)
+class VehiclePose:
+    """Pose in the course frame: (x, y) metres, heading radians CCW from east, speed m/s (>= 0)."""
+
+    x: float
+    y: float
+    heading: float
+    speed: float
+
+
+class Vehicle(abc.ABC):
+    """What the agent needs from a cart. All positions in course metres, speeds in m/s."""
+
+    @abc.abstractmethod
+    def pose(self) -> VehiclePose:
+        """The current pose."""
+
+    @abc.abstractmethod
+    def follow(self, points: np.ndarray, max_speed_mps: float) -> None:
+        """Drive along ``points`` ((K, 2) course metres) to the last one and stop there; replaces any path."""
+
+    @abc.abstractmethod
+    def hold(self) -> None:
+        """Brake to a stop (within the deceleration limit) and stay stopped until the next :meth:`follow`."""
+
+    @property
+    @abc.abstractmethod
+    def progress(self) -> int:
+        """Index in the current path of the next point not yet passed (len(points) once arrived)."""
+
+    @property
+    @abc.abstractmethod
+    def arrived(self) -> bool:
+        """True when stopped at the end of the path, or holding and stopped, or with no path at all."""
+
+    @property
+    @abc.abstractmethod
+    def battery(self) -> float:
+        """State of charge, 0..1."""
+
+    @abc.abstractmethod
+    def set_charging(self, on: bool) -> None:
+        """Start or stop charging (only meaningful while stopped at a charger)."""
+
+    @property
+    @abc.abstractmethod
+    def charging(self) -> bool:
+        """True while charging."""
+
+    def step(self, dt: float) -> None:  # noqa: B027 - a real vehicle moves by itself
+        """Advance a simulation by ``dt`` seconds; a real vehicle does nothing here."""
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Limits and parameters of the simulated cart (SI units)."""
+
+    wheelbase_m: float = 1.65
+    half_width_m: float = 0.6
+    max_speed_mps: float = 5.5
+    max_accel_mps2: float = 1.5
+    max_decel_mps2: float = 1.5
+    max_lateral_accel_mps2: float = 1.0
+    max_steer_rad: float = 0.6
+    lookahead_min_m: float = 1.5
+    lookahead_gain_s: float = 0.6
+    arrive_tolerance_m: float = 0.3
+    drain_per_m: float = 1.0 / 40_000.0  # a full battery drives 40 km
+    drain_per_s_idle: float = 1.0 / (48 * 3600.0)
+    charge_per_s: float = 1.0 / 3600.0  # empty to full in an hour
+    max_step_s: float = 0.05
+
+
+class TrackPath:
+    """A polyline to follow, with arc lengths and a speed-limit profile (curvature and stopping at the end)."""
+
+    def __init__(self, points: np.ndarray, max_speed: float, cfg: VehicleConfig):
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        if len(pts) == 0 or not np.all(np.isfinite(pts)):
+            raise VehicleError("a path needs at least one finite point")
+        keep = np.ones(len(pts), dtype=bool)
+        keep[1:] = np.hypot(*np.diff(pts, axis=0).T) > 1e-6
+        self.points = pts
+        self.index_map = np.nonzero(keep)[0]  # positions of the kept points in the caller's array
+        p = pts[keep]
+        self.p = p
+        seg = np.hypot(*np.diff(p, axis=0).T) if len(p) > 1 else np.zeros(0)
+        self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self.length = float(self.s[-1])
+        # Curvature at interior points: turning angle over the mean of the adjacent segment lengths.
+        vmax = min(max_speed, cfg.max_speed_mps)
+        limit = np.full(len(p), vmax)
+        if len(p) > 2:
+            d = np.diff(p, axis=0)
+            ang = np.arctan2(d[:, 1], d[:, 0])
+            turn = np.abs((np.diff(ang) + np.pi) % (2 * np.pi) - np.pi)
+            # A corner is driven as a turn over at most a few metres, however long the segments around it are.
+            span = np.clip(0.5 * (seg[:-1] + seg[1:]), 0.5, 4.0)
+            kappa = turn / span
+            limit[1:-1] = np.minimum(vmax, np.sqrt(cfg.max_lateral_accel_mps2 / np.maximum(kappa, 1e-9)))
+            limit[1:-1] = np.maximum(limit[1:-1], 0.8)  # never crawl slower than this through a corner
+        limit[-1] = 0.0
+        # Backward pass: be able to slow down for every limit ahead.
+        for i in range(len(p) - 2, -1, -1):
+            limit[i] = min(limit[i], math.sqrt(limit[i + 1] ** 2 + 2 * cfg.max_decel_mps2 * seg[i]))
+        self.limit = limit
+        self.vmax = vmax
+        self.decel = cfg.max_decel_mps2
+
+    def project(self, x: float, y: float, seg_hint: int) -> tuple[int, float]:
+        """Segment index and arc position of the closest point, searching a window forward of ``seg_hint``."""
+        if len(self.p) == 1:
+            return 0, 0.0
+        lo = max(seg_hint - 1, 0)
+        hi = min(seg_hint + 25, len(self.p) - 1)
+        a = self.p[lo:hi]
+        b = self.p[lo + 1 : hi + 1]
+        ab = b - a
+        denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
+        t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / denom, 0.0, 1.0)
+        qx = a[:, 0] + t * ab[:, 0]
+        qy = a[:, 1] + t * ab[:, 1]
+        k = int(np.argmin((qx - x) ** 2 + (qy - y) ** 2))
+        i = lo + k
+        return i, float(self.s[i] + t[k] * (self.s[i + 1] - self.s[i]))
+
+    def point_at(self, s: float) -> tuple[float, float]:
+        s = min(max(s, 0.0), self.length)
+        i = int(np.searchsorted(self.s, s, side="right") - 1)
+        i = min(i, len(self.p) - 2) if len(self.p) > 1 else 0
+        if len(self.p) == 1:
+            return float(self.p[0, 0]), float(self.p[0, 1])
+        ds = self.s[i + 1] - self.s[i]
+        t = (s - self.s[i]) / ds if ds > 0 else 0.0
+        q = self.p[i] + t * (self.p[i + 1] - self.p[i])
+        return float(q[0]), float(q[1])
+
+    def speed_limit(self, s: float) -> float:
+        """Highest speed allowed at arc position ``s``: able to brake for the next point's limit, and the end."""
+        if len(self.p) == 1:
+            return 0.0
+        i = int(np.searchsorted(self.s, s, side="right"))
+        if i >= len(self.p):
+            return 0.0
+        return float(min(self.vmax, math.sqrt(self.limit[i] ** 2 + 2.0 * self.decel * max(self.s[i] - s, 0.0))))
+
+
+class SimulatedVehicle(Vehicle):
+    """A kinematic bicycle model tracking its path with pure pursuit.
+
+    Speed follows the path's limit profile (curvature-limited, braking for the end of the path) within the
+    acceleration limits; steering is limited to ``max_steer_rad``. Battery drains with distance driven (and a
+    little while idle) and fills while charging.
+    """
+
+    def __init__(self, x: float, y: float, heading: float = 0.0, battery: float = 1.0,
+                 config: VehicleConfig | None = None):
+        self.cfg = config or VehicleConfig()
+        if not all(math.isfinite(v) for v in (x, y, heading)):
+            raise VehicleError("initial pose must be finite")
+        self.x, self.y, self.heading = float(x), float(y), float(heading)
+        self.speed = 0.0
+        self.steer = 0.0
+        self._battery = min(max(float(battery), 0.0), 1.0)
+        self._charging = False
+        self._path: TrackPath | None = None
+        self._seg = 0
+        self._s = 0.0
+        self._holding = False
+        self.odometer_m = 0.0
+
+    # --- interface ----------------------------------------------------------------------------------------
+    def pose(self) -> VehiclePose:
+        return VehiclePose(self.x, self.y, self.heading, self.speed)
+
+    def follow(self, points: np.ndarray, max_speed_mps: float) -> None:
+        self._path = TrackPath(points, max_speed_mps, self.cfg)
+        self._seg, self._s = self._path.project(self.x, self.y, 0)
+        self._holding = False
+        self._charging = False
+
+    def hold(self) -> None:
+        self._holding = True
+
+    @property
+    def progress(self) -> int:
+        path = self._path
+        if path is None:
+            return 0
+        if self.arrived:
+            return len(path.points)
+        # The next kept point strictly ahead of the arc position, mapped to the caller's indices.
+        k = int(np.searchsorted(path.s, self._s + 1e-6, side="left"))
+        k = min(k, len(path.index_map) - 1)
+        return int(path.index_map[k])
+
+    @property
+    def arrived(self) -> bool:
+        if self.speed > 1e-3:
+            return False
+        if self._holding or self._path is None:
+            return True
+        remaining = self._path.length - self._s
+        end = self._path.p[-1]
+        return remaining <= self.cfg.arrive_tolerance_m or math.hypot(end[0] - self.x, end[1] - self.y) <= self.cfg.arrive_tolerance_m
+
+    @property
+    def battery(self) -> float:
+        return self._battery
+
+    def set_charging(self, on: bool) -> None:
+        self._charging = bool(on) and self.speed < 1e-3
+
+    @property
+    def charging(self) -> bool:
+        return self._charging
+
+    @property
+    def remaining_m(self) -> float:
+        return 0.0 if self._path is None else max(self._path.length - self._s, 0.0)
+
+    # --- simulation ---------------------------------------------------------------------------------------
+    def step(self, dt: float) -> None:
+        if not (dt >= 0 and math.isfinite(dt)):
+            raise VehicleError(f"time step must be a non-negative number of seconds, got {dt}")
+        while dt > 1e-12:
+            h = min(dt, self.cfg.max_step_s)
+            self._step(h)
+            dt -= h
+
+    def _step(self, dt: float) -> None:
+        cfg = self.cfg
+        if self._charging:
+            self._battery = min(1.0, self._battery + cfg.charge_per_s * dt)
+        else:
+            self._battery = max(0.0, self._battery - cfg.drain_per_s_idle * dt)
+        path = self._path
+        if path is None or self._battery <= 0.0:
+            target = 0.0
+        else:
+            self._seg, self._s = path.project(self.x, self.y, self._seg)
+            target = 0.0 if self._holding else path.speed_limit(self._s)
+            remaining = path.length - self._s
+            end = path.p[-1]
+            if not self._holding and (remaining <= cfg.arrive_tolerance_m
+                                      or math.hypot(end[0] - self.x, end[1] - self.y) <= cfg.arrive_tolerance_m):
+                target = 0.0
+            # Pure pursuit toward the point one lookahead ahead along the path.
+            lookahead = max(cfg.lookahead_min_m, cfg.lookahead_gain_s * self.speed)
+            tx, ty = path.point_at(self._s + lookahead)
+            if remaining < lookahead:
+                tx, ty = float(end[0]), float(end[1])
+            dx, dy = tx - self.x, ty - self.y
+            dist = math.hypot(dx, dy)
+            if dist > 1e-6:
+                alpha = math.atan2(dy, dx) - self.heading
+                alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+                if abs(alpha) > math.pi / 2:
+                    # The target is behind us: creep while turning toward it at full lock.
+                    target = min(target, 0.8)
+                    self.steer = math.copysign(cfg.max_steer_rad, alpha if alpha != 0.0 else 1.0)
+                else:
+                    kappa = 2.0 * math.sin(alpha) / max(dist, 1e-6)
+                    self.steer = max(-cfg.max_steer_rad, min(cfg.max_steer_rad, math.atan(cfg.wheelbase_m * kappa)))
+                # Do not take the current steering faster than the lateral-acceleration limit allows.
+                curv = abs(math.tan(self.steer)) / cfg.wheelbase_m
+                if curv > 1e-6:
+                    target = min(target, max(math.sqrt(cfg.max_lateral_accel_mps2 / curv), 0.8))
+        dv = target - self.speed
+        dv = max(-cfg.max_decel_mps2 * dt, min(cfg.max_accel_mps2 * dt, dv))
+        new_speed = max(0.0, self.speed + dv)
+        avg = 0.5 * (self.speed + new_speed)
+        self.speed = new_speed
+        if avg > 0.0:
+            self.x += avg * math.cos(self.heading) * dt
+            self.y += avg * math.sin(self.heading) * dt
+            self.heading += avg / cfg.wheelbase_m * math.tan(self.steer) * dt
+            self.heading = (self.heading + math.pi) % (2 * math.pi) - math.pi
+            self.odometer_m += avg * dt
+            self._battery = max(0.0, self._battery - cfg.drain_per_m * avg * dt)
+        if self._holding and self.speed <= 1e-3:
+            self.speed = 0.0

@@ -1,0 +1,203 @@
+"""Real processes talking real Zenoh over loopback: start, watch, stop.
+
+Every process runs in its own process group (``start_new_session``), logs to a file that is dumped when a test
+fails, and is ended by its pid/process group only. Waiting is always for an event with a deadline.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+import schemas
+from schemas.transport import session_settings
+
+BIN = Path(sys.executable).parent
+ENCODING = "application/msgpack"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.05):
+    """Poll ``predicate`` until it returns something truthy; fail with ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
+        time.sleep(interval)
+
+
+class Proc:
+    """One child process, in its own process group, with its output in a log file."""
+
+    def __init__(self, name: str, args: list[str], log_dir: Path, env: dict | None = None):
+        self.name = name
+        self.args = args
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in stop()
+        full_env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="false", CI="1")
+        full_env.update(env or {})
+        self.popen = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                      start_new_session=True, env=full_env)
+        self.pid = self.popen.pid
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def wait_log(self, text: str, timeout: float) -> None:
+        wait_until(lambda: text in self.log_text() or self._dead(text), timeout, f"{self.name} to log {text!r}")
+        if text not in self.log_text():
+            raise AssertionError(f"{self.name} exited ({self.popen.returncode}) before logging {text!r}")
+
+    def _dead(self, _text: str) -> bool:
+        return self.popen.poll() is not None
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.pid, sig)
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        """SIGTERM, wait up to ``timeout``, then SIGKILL the process group. Returns the exit code."""
+        if self.alive():
+            self.signal(signal.SIGCONT)
+            self.signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.signal(signal.SIGKILL)
+                self.popen.wait(5)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.pid, signal.SIGKILL)  # anything the child left in its group
+        self._log.close()
+        return self.popen.returncode
+
+    def kill(self) -> None:
+        self.signal(signal.SIGKILL)
+        self.popen.wait(5)
+
+
+class Processes:
+    """Starts processes for one test and guarantees they are all ended."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.procs: list[Proc] = []
+
+    def start(self, name: str, *args: str, env: dict | None = None) -> Proc:
+        exe = str(BIN / args[0]) if (BIN / args[0]).exists() else args[0]
+        proc = Proc(name, [exe, *args[1:]], self.log_dir, env)
+        self.procs.append(proc)
+        return proc
+
+    def router(self, port: int, name: str = "router") -> Proc:
+        proc = self.start(name, "fleet-router", "--listen", f"tcp/127.0.0.1:{port}")
+        proc.wait_log("READY", 20)
+        return proc
+
+    def stop_all(self) -> None:
+        for proc in reversed(self.procs):
+            proc.stop()
+
+    def dump(self) -> str:
+        parts = []
+        for proc in self.procs:
+            parts.append(f"----- {proc.name} (pid {proc.pid}, rc {proc.popen.returncode}) -----\n{proc.log_text()[-6000:]}")
+        return "\n".join(parts)
+
+
+class Probe:
+    """A test-side Zenoh client: records poses, states and events, publishes raw payloads, runs queries."""
+
+    def __init__(self, port: int, site: str = "demo"):
+        self.keys = schemas.Keys(site)
+        cfg = zenoh.Config()
+        for path, value in session_settings("client", connect=[f"tcp/127.0.0.1:{port}"], wait=True):
+            cfg.insert_json5(path, json.dumps(value))
+        self.session = zenoh.open(cfg)
+        self.lock = threading.Lock()
+        self.poses: dict[str, list[schemas.Pose]] = {}
+        self.states: dict[str, list[schemas.CartState]] = {}
+        self.events: dict[str, list[schemas.RideEvent]] = {}
+        self.alive: dict[str, bool] = {}
+        self.alive_log: list[tuple[float, str, bool]] = []
+        self._subs = [
+            self.session.declare_subscriber(self.keys.all_poses, self._on(self.poses)),
+            self.session.declare_subscriber(self.keys.all_states, self._on(self.states)),
+            self.session.declare_subscriber(self.keys.all_ride_events, self._on(self.events, ride=True)),
+            self.session.liveliness().declare_subscriber(self.keys.all_carts_alive, self._on_alive, history=True),
+        ]
+
+    def _on(self, store: dict, ride: bool = False):
+        def cb(sample: zenoh.Sample):
+            try:
+                msg = schemas.decode(sample.payload.to_bytes())
+            except schemas.SchemaError:
+                return
+            key = msg.ride_id if ride else getattr(msg, "cart_id", "?")
+            with self.lock:
+                store.setdefault(key, []).append(msg)
+
+        return cb
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        cart = self.keys.cart_of(str(sample.key_expr))
+        up = sample.kind != zenoh.SampleKind.DELETE
+        with self.lock:
+            self.alive[cart] = up
+            self.alive_log.append((time.monotonic(), cart, up))
+
+    def last_state(self, cart: str) -> schemas.CartState | None:
+        with self.lock:
+            states = self.states.get(cart)
+            return states[-1] if states else None
+
+    def last_pose(self, cart: str) -> schemas.Pose | None:
+        with self.lock:
+            poses = self.poses.get(cart)
+            return poses[-1] if poses else None
+
+    def count_poses(self, cart: str) -> int:
+        with self.lock:
+            return len(self.poses.get(cart, ()))
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def query(self, key: str, payload: bytes | None, timeout: float = 5.0) -> list[tuple[bool, bytes]]:
+        out = []
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                out.append((True, reply.ok.payload.to_bytes()))
+            else:
+                out.append((False, reply.err.payload.to_bytes()))
+        return out
+
+    def close(self) -> None:
+        self.session.close()
