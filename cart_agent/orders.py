@@ -3,7 +3,8 @@
 The rules follow VDA 5050 in spirit (``docs/protocol.md`` has them in full):
 - a new ``order_id`` replaces the current order (whatever its state);
 - the same ``order_id`` with a higher ``order_update_id`` replaces the rest of the route: the cart drives the new
-  waypoints from the point nearest to it, and the new stops; stops already done stay counted in ``stops_done``;
+  waypoints from the point nearest to it, and the new stops; ``stops_done`` then counts the stops of the new
+  update (from 0). An update that arrives while the cart dwells at a stop takes effect when that stop ends;
 - an update whose id is lower than the current one is *stale*, one equal to it is a *repeat*: both are ignored
   and reported as warnings in the cart's errors (a repeat of the current order is normal after a dispatcher
   restart and is reported at level warning with code ``repeated_order_update``);
@@ -60,6 +61,7 @@ class OrderExecutor:
         self.leg_index = 0
         self.dwell_until: float | None = None
         self.dwell_started: float | None = None
+        self.pending: Order | None = None  # an update that arrived during a stop, applied when the stop ends
         self._finished: OrderedDict[str, int] = OrderedDict()  # order_id -> last update id, for ended orders
         self._errors: dict[str, tuple[ErrorItem, float]] = {}
         self._dirty = True
@@ -91,35 +93,49 @@ class OrderExecutor:
                 self._remember(order.order_id, order.order_update_id)
                 return "unknown_cancel"
             self.update_id = order.order_update_id
+            if self.status != "active":  # already ended: nothing to stop
+                self._remember(order.order_id, order.order_update_id)
+                self._dirty = True
+                return "cancelled"
             self.vehicle.hold()
             self.vehicle.set_charging(False)
             self.dwell_until = None
+            self.pending = None
             self._end("cancelled")
             log.info("order %s cancelled (update %d)", order.order_id, order.order_update_id)
             return "cancelled"
-        is_update = current is not None and order.order_id == current.order_id
-        if not is_update and order.order_id in self._finished:
-            is_update = True  # a higher update of an order that had ended: it runs again
-            self.stops_done = 0
+        is_update = (current is not None and order.order_id == current.order_id) or order.order_id in self._finished
+        self._finished.pop(order.order_id, None)
         if not is_update:
-            self.stops_done = 0
-            self.last_action = None
             self._errors.pop("stale_order_update", None)
             self._errors.pop("repeated_order_update", None)
+        if is_update and self.status == "active" and self.dwell_until is not None:
+            # Finish the stop in progress (riders are boarding); the update takes effect when the dwell ends.
+            self.pending = order
+            self.update_id = order.order_update_id
+            self._dirty = True
+            log.info("order %s update %d: applied after the current stop", order.order_id, order.order_update_id)
+            return "update"
+        self._apply(order, is_update)
+        return "update" if is_update else "new"
+
+    def _apply(self, order: Order, is_update: bool) -> None:
+        """Start driving ``order``: from its first waypoint if new, from the point nearest the cart if an update.
+        ``stops_done`` counts the stops of this order update, so it restarts at 0."""
         self.order = order
         self.update_id = order.order_update_id
         self.status = "active"
-        self._finished.pop(order.order_id, None)
-        dwelling = self.dwell_until is not None and is_update
+        self.stops_done = 0
+        self.pending = None
+        if not is_update:
+            self.last_action = None
+        self.dwell_until = None
         self.legs = self._plan_legs(order, start=self._nearest_index(order) if is_update else 0)
         self.leg_index = 0
-        if not dwelling:
-            self.dwell_until = None
-            self._start_leg()
+        self._start_leg()
         self._dirty = True
         log.info("order %s update %d %s: %d waypoints, %d stops", order.order_id, order.order_update_id,
                  "applied as update" if is_update else "accepted", len(order.waypoints), len(order.stops))
-        return "update" if is_update else "new"
 
     def _nearest_index(self, order: Order) -> int:
         pts = np.asarray(order.waypoints)
@@ -163,7 +179,10 @@ class OrderExecutor:
             self.vehicle.set_charging(False)
             self.stops_done += 1
             self._dirty = True
-            self._next_leg()
+            if self.pending is not None:
+                self._apply(self.pending, True)
+            else:
+                self._next_leg()
             return
         if not self.vehicle.arrived:
             return

@@ -128,12 +128,13 @@ class TrackPath:
         self.vmax = vmax
         self.decel = cfg.max_decel_mps2
 
-    def project(self, x: float, y: float, seg_hint: int) -> tuple[int, float]:
-        """Segment index and arc position of the closest point, searching a window forward of ``seg_hint``."""
+    def project(self, x: float, y: float, seg_hint: int | None) -> tuple[int, float]:
+        """Segment index and arc position of the closest point, searching a window forward of ``seg_hint``
+        (the whole path when ``seg_hint`` is None: joining a path, the cart starts at its nearest point)."""
         if len(self.p) == 1:
             return 0, 0.0
-        lo = max(seg_hint - 1, 0)
-        hi = min(seg_hint + 25, len(self.p) - 1)
+        lo = 0 if seg_hint is None else max(seg_hint - 1, 0)
+        hi = len(self.p) - 1 if seg_hint is None else min(seg_hint + 25, len(self.p) - 1)
         a = self.p[lo:hi]
         b = self.p[lo + 1 : hi + 1]
         ab = b - a
@@ -196,7 +197,7 @@ class SimulatedVehicle(Vehicle):
 
     def follow(self, points: np.ndarray, max_speed_mps: float) -> None:
         self._path = TrackPath(points, max_speed_mps, self.cfg)
-        self._seg, self._s = self._path.project(self.x, self.y, 0)
+        self._seg, self._s = self._path.project(self.x, self.y, None)
         self._holding = False
         self._charging = False
 

@@ -85,7 +85,32 @@ def test_higher_update_replaces_the_rest_of_the_route():
     assert s.ex.update_id == 1
     assert s.run(200, until=lambda s: s.ex.status == "completed")
     assert s.vehicle.y == pytest.approx(40.0, abs=0.6) and s.vehicle.x == pytest.approx(x + 5.0, abs=0.8)
-    assert s.ex.stops_done == 1
+    assert s.ex.stops_done == 1 and s.ex.last_action == "dropoff"
+
+
+def test_update_during_a_stop_takes_effect_when_the_stop_ends():
+    s = Sim()
+    s.ex.receive(order("o1", 0, stops=(Stop(index=4, action="pickup", dwell_s=20.0),
+                                       Stop(index=20, action="dropoff", dwell_s=1.0))), s.now)
+    assert s.run(100, until=lambda s: s.ex.mode == "dwelling")
+    t0 = s.now
+    rest = ((20.0, 0.0), (20.0, 30.0))
+    assert s.ex.receive(order("o1", 1, waypoints=rest, stops=(Stop(index=1, action="dropoff", dwell_s=1.0),)),
+                        s.now) == "update"
+    assert s.ex.mode == "dwelling" and s.ex.update_id == 1
+    assert s.run(100, until=lambda s: s.ex.mode == "driving")
+    assert s.now - t0 == pytest.approx(20.0, abs=0.25)  # the boarding was not cut short
+    assert s.ex.stops_done == 0 and s.ex.order.order_update_id == 1  # counting restarts with the update
+    assert s.run(200, until=lambda s: s.ex.status == "completed")
+    assert s.ex.stops_done == 1 and s.vehicle.y == pytest.approx(30.0, abs=0.6)
+
+
+def test_cancel_after_completion_changes_nothing():
+    s = Sim()
+    s.ex.receive(order("o1", waypoints=((0.0, 0.0), (10.0, 0.0))), s.now)
+    assert s.run(60, until=lambda s: s.ex.status == "completed")
+    assert s.ex.receive(order("o1", 1, cancel=True), s.now) == "cancelled"
+    assert s.ex.status == "completed"
 
 
 def test_stale_and_repeated_updates_are_ignored_and_reported():

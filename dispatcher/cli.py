@@ -1,0 +1,158 @@
+"""``fleet-dispatcher``: the site's dispatcher (and, by default, its Zenoh router).
+
+    fleet-dispatcher --site demo --course default --listen tcp/127.0.0.1:7447 --db rides.sqlite \
+                     [--rrd fleet.rrd] [--rerun-grpc 127.0.0.1:9876] [--connect tcp/HOST:PORT] [--speedup K]
+
+With ``--listen`` (the default) the dispatcher is the site's router; with ``--connect`` it is a client of
+existing routers (``fleet-router``). Exit status: 0 after a clean stop, 2 bad settings, 3 Zenoh endpoint
+unusable, 4 the ride journal cannot be used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+
+import schemas
+from cart_agent.zenoh_session import SessionError, open_session
+from planner import CourseError, load_course
+from schemas.transport import DEFAULT_LEASE_MS, TransportConfigError, session_settings
+
+from .core import Config, Dispatcher
+from .edge import DispatcherNode
+from .errors import ConfigError, JournalError, RouteError
+from .journal import Journal
+from .routes import METHODS, RoutePlanner
+
+log = logging.getLogger("dispatcher")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleet-dispatcher", description="Run the ride dispatcher of a fairway site.")
+    p.add_argument("--site", default="demo", help="site name used in every key (default demo)")
+    p.add_argument("--course", default="default", help="built-in course name or path to a course TOML")
+    p.add_argument("--listen", action="append", help="be the site router on this endpoint (default "
+                   "tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", help="be a client of this router instead (repeatable)")
+    p.add_argument("--db", default="rides.sqlite", help="the ride journal (SQLite file; created if missing)")
+    p.add_argument("--rrd", help="record the fleet to this rerun file")
+    p.add_argument("--rerun-grpc", help="serve a live rerun stream on HOST:PORT (use 127.0.0.1:PORT)")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (as the carts)")
+    p.add_argument("--planner", choices=METHODS, default="guided", help="route planner (default guided "
+                   "segmented A*; exact = plain A*; line = the paper's straight-line split points)")
+    p.add_argument("--segments", type=int, default=6, help="segments for segmented A* (default 6)")
+    p.add_argument("--id", default="dispatcher", help="this dispatcher's id (sender of its messages)")
+    p.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS, credentials, access control)")
+    p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="Zenoh lease in ms (default 2000)")
+    p.add_argument("--grace-s", type=float, default=10.0, help="after a mass loss of carts wait this long before "
+                   "reassigning (wall seconds)")
+    p.add_argument("--settle-s", type=float, default=3.0, help="after start, wait this long for carts to report")
+    p.add_argument("--boarding-s", type=float, default=20.0, help="dwell at a pickup (simulated seconds)")
+    p.add_argument("--alighting-s", type=float, default=15.0, help="dwell at a drop-off (simulated seconds)")
+    p.add_argument("--battery-reserve", type=float, default=0.25, help="below this charge a cart goes to charge")
+    p.add_argument("--no-warmup", action="store_true", help="skip precomputing distance fields of named places")
+    p.add_argument("--log-level", default="info")
+    return p
+
+
+def build_core(args, course, now: float, journal: Journal) -> Dispatcher:
+    cfg = Config(site=args.site, dispatcher_id=args.id, speedup=args.speedup, battery_reserve=args.battery_reserve,
+                 boarding_s=args.boarding_s, alighting_s=args.alighting_s, grace_s=args.grace_s,
+                 settle_s=args.settle_s)
+    planner = RoutePlanner(course, method=args.planner, segments=args.segments)
+    return Dispatcher(cfg, planner, journal.load(), now=now)
+
+
+def warm_up(core: Dispatcher, enabled: bool) -> None:
+    """Compile the planner's kernels and precompute the distance field of every named place (progress logged)."""
+    t0 = time.perf_counter()
+    grid = core.grid
+    names = sorted(core.course.places)
+    try:
+        core.planner.plan(grid.cell_of(names[0]), grid.cell_of(names[-1]))
+    except RouteError as exc:
+        log.warning("warm-up route failed: %s", exc)
+    if enabled:
+        for i, name in enumerate(names, 1):
+            core.planner.travel_times_to(grid.cell_of(name), [])
+            if i % 8 == 0 or i == len(names):
+                log.info("precomputed travel times to %d/%d places", i, len(names))
+    log.info("planner ready in %.1f s", time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    os.environ.setdefault("RERUN_ANALYTICS", "false")
+    try:
+        schemas.check_id(args.site, "site")
+        schemas.check_id(args.id, "dispatcher id")
+        if args.connect and args.listen:
+            raise ConfigError("use --listen (be the router) or --connect (use a router), not both")
+        if not (0.01 <= args.speedup <= 1000):
+            raise ConfigError(f"--speedup must be between 0.01 and 1000, got {args.speedup}")
+        if args.rerun_grpc and not args.rerun_grpc.rpartition(":")[2].isdigit():
+            raise ConfigError(f"--rerun-grpc {args.rerun_grpc!r}: use HOST:PORT, e.g. 127.0.0.1:9876")
+        if args.connect:
+            zsettings = session_settings("client", connect=args.connect, lease_ms=args.lease_ms, wait=True,
+                                         from_file=bool(args.zenoh_config))
+        else:
+            listen = args.listen or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+            zsettings = session_settings("router", listen=listen, lease_ms=args.lease_ms)
+        course = load_course(args.course)
+    except (ConfigError, TransportConfigError, CourseError, schemas.SchemaError) as exc:
+        print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+        return 2
+    try:
+        journal = Journal(args.db)
+    except JournalError as exc:
+        print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+        return 4
+    viz = None
+    try:
+        try:
+            core = build_core(args, course, time.time(), journal)
+        except JournalError as exc:
+            print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+            return 4
+        except RouteError as exc:
+            print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+            return 2
+        warm_up(core, not args.no_warmup)
+        if args.rrd or args.rerun_grpc:
+            from .viz import FleetViz
+
+            viz = FleetViz(course, rrd_path=args.rrd, grpc=args.rerun_grpc)
+        try:
+            session = open_session(zsettings, args.zenoh_config, what="the Zenoh endpoint")
+        except SessionError as exc:
+            print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+            return 3
+        core.settle_until = time.time() + args.settle_s  # the carts are counted from when we can hear them
+        stop = threading.Event()
+        try:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, lambda signum, _f: (log.info("received %s: stopping", signal.Signals(signum).name),
+                                                       stop.set()))
+            node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz)
+            node.run(stop)
+        finally:
+            session.close()
+        if node.fatal:
+            print(f"fleet-dispatcher: {node.fatal}", file=sys.stderr)
+            return 4
+        return 0
+    finally:
+        if viz is not None:
+            viz.close()
+        journal.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

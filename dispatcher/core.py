@@ -1,0 +1,769 @@
+"""The dispatcher's decisions, without any networking: events in, commands out.
+
+:class:`Dispatcher` takes events (a ride request, a cancel, a query, a cart appearing or vanishing, a cart's
+state or pose, a clock tick) and returns commands (:class:`Persist`, :class:`PublishOrder`,
+:class:`PublishEvent`, :class:`Reply`). The edge must execute every Persist of a batch in one committed
+transaction *before* it publishes or replies anything of that batch: a ride accepted is a ride journaled.
+
+Time: ``now`` is unix seconds (wall clock). Driving times, ETAs, dwell and waiting ages are simulated seconds
+(wall seconds x ``speedup``; the same on a real course). Positions are course metres; cells (row, col).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+import schemas
+from schemas import (
+    CartState,
+    CartSummary,
+    FleetStatus,
+    FleetStatusQuery,
+    HistoryItem,
+    Location,
+    Order,
+    Pose,
+    RideAccepted,
+    RideCancel,
+    RideEvent,
+    RideRejected,
+    RideRequest,
+    RideStatus,
+    RideStatusQuery,
+    RideSummary,
+    Stop,
+)
+from schemas import Incident as IncidentMsg
+
+from .assignment import match
+from .errors import LocationError, RouteError
+from .model import ABOARD, CANCELLABLE, FORWARD, TERMINAL, TRANSITIONS, Cart, Incident, OrderRecord, Ride
+from .routes import RoutePlanner, resolve_location
+
+log = logging.getLogger(__name__)
+
+
+# --- commands ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Persist:
+    """Write a record to the journal: ``table`` is ride, order, incident or meta; ``data`` its JSON form."""
+
+    table: str
+    key: str
+    data: Any
+
+
+@dataclass(frozen=True)
+class PublishOrder:
+    cart_id: str
+    order: Order
+
+
+@dataclass(frozen=True)
+class PublishEvent:
+    event: RideEvent
+
+
+@dataclass(frozen=True)
+class Reply:
+    """Answer query ``token`` with ``message`` (``ok=False``: an error reply carrying a RideRejected)."""
+
+    token: Any
+    message: schemas.Message
+    ok: bool = True
+
+
+@dataclass
+class Config:
+    """Dispatcher settings. Durations marked (sim) are simulated seconds, (wall) wall-clock seconds."""
+
+    site: str = "demo"
+    dispatcher_id: str = "dispatcher"
+    speedup: float = 1.0
+    battery_reserve: float = 0.25  # below this a cart takes no ride and goes to charge
+    charge_target: float = 0.95
+    boarding_s: float = 20.0  # (sim) dwell at a pickup
+    alighting_s: float = 15.0  # (sim) dwell at a drop-off
+    loss_window_s: float = 1.0  # (wall) losses this close together may be one network event
+    mass_loss_fraction: float = 0.5  # this share of the online fleet lost within the window = router gone
+    grace_s: float = 10.0  # (wall) after a mass loss, wait this long before reassigning anything
+    settle_s: float = 3.0  # (wall) after start, wait for carts to report before assigning
+    retry_s: float = 2.0  # (wall) resend an order the cart has not reported
+    starve_after_s: float = 600.0  # (sim) a ride waiting this long is served before younger ones
+    max_queue_s: float = 3600.0  # (sim) a ride waiting this long fails
+    max_open_rides: int = 1000
+    match_window: int = 24  # at most this many waiting rides are costed per matching round
+    max_cancel_memory: int = 4096
+
+
+@dataclass
+class Recovered:
+    """What the journal held at start: rides, orders, incidents and counters."""
+
+    rides: list[Ride] = field(default_factory=list)
+    orders: list[OrderRecord] = field(default_factory=list)
+    incidents: list[Incident] = field(default_factory=list)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+class Dispatcher:
+    """The site's ride book, cart registry and assignment, as a state machine."""
+
+    def __init__(self, config: Config, planner: RoutePlanner, recovered: Recovered | None = None, now: float = 0.0):
+        self.cfg = config
+        self.planner = planner
+        self.course = planner.course
+        self.grid = planner.grid
+        self.stamp = schemas.Stamper(config.dispatcher_id)
+        self.rides: dict[str, Ride] = {}
+        self.by_request: dict[str, str] = {}
+        self.orders: dict[str, OrderRecord] = {}
+        self.incidents: dict[str, Incident] = {}
+        self.carts: dict[str, Cart] = {}
+        self.meta: dict[str, Any] = {"next_ride": 1, "next_order": 1, "next_incident": 1}
+        self.counters: dict[str, int] = {}
+        self.started = now
+        self.settle_until = now + config.settle_s
+        self.grace_until = 0.0
+        self._losses: deque[tuple[float, str]] = deque()
+        self._pending_lost: dict[str, float] = {}
+        self._out: list = []
+        self.notices: deque[tuple[float, str, str]] = deque(maxlen=500)  # (ts, level, text) for the operator
+        self.notice_count = 0
+        self._route_cache: dict[tuple, Any] = {}
+        self._cancel_sent: dict[str, float] = {}
+        self._chargers = [p.name for p in self.course.places_of_kind("charger")]
+        self._charger_use: dict[str, str] = {}
+        if recovered:
+            self._recover(recovered, now)
+
+    # --- helpers ------------------------------------------------------------------------------------------------
+    def _take(self) -> list:
+        out, self._out = self._out, []
+        return out
+
+    def _count(self, name: str, n: int = 1) -> None:
+        self.counters[name] = self.counters.get(name, 0) + n
+
+    def _notice(self, now: float, level: str, text: str) -> None:
+        getattr(log, "warning" if level != "info" else "info")(text)
+        self.notices.append((now, level, text))
+        self.notice_count += 1
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add to a counter shown in FleetStatus (the edge counts malformed messages here)."""
+        self._count(name, n)
+
+    def _next_id(self, key: str, prefix: str, width: int = 6) -> str:
+        n = int(self.meta[key])
+        self.meta[key] = n + 1
+        self._out.append(Persist("meta", key, n + 1))
+        return f"{prefix}{n:0{width}d}"
+
+    def sim(self, wall_seconds: float) -> float:
+        return wall_seconds * self.cfg.speedup
+
+    def _persist_ride(self, ride: Ride) -> None:
+        self._out.append(Persist("ride", ride.ride_id, ride.to_json()))
+
+    def _persist_order(self, rec: OrderRecord) -> None:
+        self._out.append(Persist("order", rec.order_id, rec.to_json()))
+
+    def _reply(self, token, msg, ok=True) -> None:
+        if token is not None:
+            self._out.append(Reply(token, self.stamp(msg), ok))
+
+    def _reject(self, token, code: str, text: str, request_id=None, ride_id=None) -> None:
+        self._count(f"rejected_{code}")
+        self._reply(token, RideRejected(code=code, message=text[:1000], request_id=request_id, ride_id=ride_id),
+                    ok=False)
+
+    def _cart(self, cart_id: str) -> Cart:
+        cart = self.carts.get(cart_id)
+        if cart is None:
+            cart = self.carts[cart_id] = Cart(cart_id)
+        return cart
+
+    # --- lifecycle ------------------------------------------------------------------------------------------
+    def _transition(self, ride: Ride, state: str, now: float, reason: str | None = None) -> None:
+        if state not in TRANSITIONS[ride.state]:
+            raise AssertionError(f"illegal transition {ride.state} -> {state} for {ride.ride_id}")
+        ride.state = state
+        ride.updated_ts = now
+        ride.reason = reason
+        ride.history.append((state, now))
+        del ride.history[:-150]
+        index = ride.event_index
+        ride.event_index += 1
+        if state == "queued":
+            ride.queued_ts = now
+        if state in TERMINAL:
+            ride.eta_s = None
+            self._count(f"rides_{state}")
+        self._persist_ride(ride)
+        self._out.append(PublishEvent(self.stamp(RideEvent(ride_id=ride.ride_id, state=state, event_index=index,
+                                                           cart_id=ride.cart_id, eta_s=ride.eta_s, reason=reason))))
+        log.info("ride %s -> %s%s%s", ride.ride_id, state, f" (cart {ride.cart_id})" if ride.cart_id else "",
+                 f": {reason}" if reason else "")
+
+    def _advance(self, ride: Ride, target: str, now: float) -> None:
+        """Move a ride forward to ``target``, emitting every state in between (a cart may report past some)."""
+        if ride.state == target:
+            return
+        if target in TRANSITIONS[ride.state]:
+            self._transition(ride, target, now)
+            return
+        if ride.state in FORWARD and target in FORWARD and FORWARD.index(target) > FORWARD.index(ride.state):
+            for state in FORWARD[FORWARD.index(ride.state) + 1 : FORWARD.index(target) + 1]:
+                self._transition(ride, state, now)
+
+    # --- requests -------------------------------------------------------------------------------------------
+    def request(self, msg: RideRequest, token, now: float) -> list:
+        """A RideRequest arrived (already decoded and schema-valid)."""
+        self._count("ride_requests")
+        existing = self.by_request.get(msg.request_id)
+        if existing is not None:
+            ride = self.rides[existing]
+            if (ride.pickup, ride.dropoff, ride.passengers) != (msg.pickup, msg.dropoff, msg.passengers):
+                self._reject(token, "duplicate_request", f"request_id {msg.request_id!r} was already used for ride "
+                             f"{ride.ride_id} with other places; use a new request_id for a new ride",
+                             request_id=msg.request_id, ride_id=ride.ride_id)
+            else:
+                self._reply(token, self._accepted(ride))
+            return self._take()
+        if sum(1 for r in self.rides.values() if r.open) >= self.cfg.max_open_rides:
+            self._reject(token, "no_capacity", f"the site already has {self.cfg.max_open_rides} open rides; "
+                         "try again in a few minutes", request_id=msg.request_id)
+            return self._take()
+        try:
+            px, py, _ = resolve_location(self.course, self.grid, msg.pickup)
+            dx, dy, _ = resolve_location(self.course, self.grid, msg.dropoff)
+        except LocationError as exc:
+            self._reject(token, "invalid_location", str(exc), request_id=msg.request_id)
+            return self._take()
+        pc = self.planner.cell_of_xy(px, py)
+        dc = self.planner.cell_of_xy(dx, dy)
+        if pc == dc:
+            self._reject(token, "invalid_location", f"pickup {msg.pickup} and drop-off {msg.dropoff} are the same "
+                         "place", request_id=msg.request_id)
+            return self._take()
+        if not self.planner.reachable(pc, dc):
+            self._reject(token, "unreachable", f"no cart route joins {msg.pickup} and {msg.dropoff}",
+                         request_id=msg.request_id)
+            return self._take()
+        ride_id = self._next_id("next_ride", "ride-")
+        ride = Ride(ride_id=ride_id, request_id=msg.request_id, pickup=msg.pickup, dropoff=msg.dropoff,
+                    pickup_xy=(px, py), dropoff_xy=(dx, dy), passengers=msg.passengers, rider=msg.rider,
+                    created_ts=now, updated_ts=now, history=[("requested", now)], event_index=1)
+        self.rides[ride_id] = ride
+        self.by_request[msg.request_id] = ride_id
+        self._persist_ride(ride)
+        self._out.append(PublishEvent(self.stamp(RideEvent(ride_id=ride_id, state="requested", event_index=0))))
+        self._transition(ride, "queued", now)
+        self._dispatch(now)
+        self._reply(token, self._accepted(ride))
+        return self._take()
+
+    def _accepted(self, ride: Ride) -> RideAccepted:
+        position = None
+        if ride.state == "queued":
+            waiting = sorted((r for r in self.rides.values() if r.state == "queued"), key=lambda r: r.queued_ts)
+            position = next(i for i, r in enumerate(waiting) if r.ride_id == ride.ride_id)
+        return RideAccepted(request_id=ride.request_id, ride_id=ride.ride_id, state=ride.state, cart_id=ride.cart_id,
+                            eta_s=ride.eta_s, queue_position=position)
+
+    def cancel(self, msg: RideCancel, token, now: float) -> list:
+        ride = self.rides.get(msg.ride_id)
+        if ride is None:
+            self._reject(token, "unknown_ride", f"no ride {msg.ride_id!r} on site {self.cfg.site}", ride_id=msg.ride_id)
+            return self._take()
+        if ride.state == "cancelled":
+            self._reply(token, self._status(ride))
+            return self._take()
+        if ride.state not in CANCELLABLE:
+            why = "the rider is aboard" if ride.state in (*ABOARD, "stranded") else f"it has {ride.state}"
+            self._reject(token, "not_cancellable", f"ride {ride.ride_id} can no longer be cancelled: {why}",
+                         ride_id=ride.ride_id)
+            return self._take()
+        if ride.cart_id is not None:
+            self._release_cart(ride.cart_id, now, cancel=True)
+        ride.cart_id = None
+        self._transition(ride, "cancelled", now, reason=msg.reason or "cancelled by the rider")
+        self._dispatch(now)
+        self._reply(token, self._status(ride))
+        return self._take()
+
+    def ride_status(self, msg: RideStatusQuery, token, now: float) -> list:
+        ride = self.rides.get(msg.ride_id)
+        if ride is None:
+            self._reject(token, "unknown_ride", f"no ride {msg.ride_id!r} on site {self.cfg.site}", ride_id=msg.ride_id)
+        else:
+            self._reply(token, self._status(ride))
+        return self._take()
+
+    def _status(self, ride: Ride) -> RideStatus:
+        return RideStatus(ride_id=ride.ride_id, request_id=ride.request_id, state=ride.state, pickup=ride.pickup,
+                          dropoff=ride.dropoff, passengers=ride.passengers, cart_id=ride.cart_id, eta_s=ride.eta_s,
+                          created_ts=ride.created_ts, updated_ts=ride.updated_ts, reason=ride.reason,
+                          history=tuple(HistoryItem(state=s, ts=t) for s, t in ride.history[-200:]))
+
+    def fleet_status(self, msg: FleetStatusQuery, token, now: float) -> list:
+        self._reply(token, self.fleet_snapshot(include_finished=msg.include_finished))
+        return self._take()
+
+    def fleet_snapshot(self, include_finished: bool = False) -> FleetStatus:
+        carts = []
+        for c in sorted(self.carts.values(), key=lambda c: c.cart_id):
+            st, xy = c.state, c.xy
+            carts.append(CartSummary(
+                cart_id=c.cart_id, online=c.online, available=self._available(c),
+                mode=st.mode if st else None, battery=st.battery if st else None,
+                x=xy[0] if xy else None, y=xy[1] if xy else None,
+                heading=(c.pose.heading if c.pose else st.heading if st else None),
+                ride_id=c.ride_id, order_id=c.order_id, last_seen_ts=c.last_seen_ts or None))
+        rides = [r for r in self.rides.values() if r.open or include_finished]
+        rides.sort(key=lambda r: r.created_ts)
+        if include_finished:
+            rides = rides[-2000:]
+        summaries = tuple(RideSummary(ride_id=r.ride_id, state=r.state, cart_id=r.cart_id, pickup=r.pickup,
+                                      dropoff=r.dropoff, eta_s=r.eta_s, created_ts=r.created_ts) for r in rides)
+        incidents = tuple(IncidentMsg(incident_id=i.incident_id, kind=i.kind, cart_id=i.cart_id, ride_id=i.ride_id,
+                                      ts=i.ts, text=i.text, resolved=i.resolved) for i in self.incidents.values())
+        counters = dict(self.counters)
+        counters["carts_online"] = sum(1 for c in self.carts.values() if c.online)
+        counters["rides_waiting"] = sum(1 for r in self.rides.values() if r.state in ("queued", "stranded")
+                                        and r.cart_id is None)
+        return self.stamp(FleetStatus(carts=tuple(carts), rides=summaries, incidents=incidents,
+                                      counters=tuple(sorted(counters.items()))))
+
+    def bad_request(self, token, text: str, now: float) -> list:
+        """A query whose payload is not a valid message of the right type."""
+        self._count("bad_messages")
+        self._reject(token, "bad_request", text)
+        return self._take()
+
+    # --- carts ----------------------------------------------------------------------------------------------
+    def cart_online(self, cart_id: str, now: float) -> list:
+        cart = self._cart(cart_id)
+        if not cart.online:
+            cart.online = True
+            cart.online_since_ts = now
+            cart.offline_since_ts = None
+            self._pending_lost.pop(cart_id, None)
+            self._notice(now, "info", f"{cart_id} is online")
+        return self._take()
+
+    def cart_offline(self, cart_id: str, now: float) -> list:
+        cart = self.carts.get(cart_id)
+        if cart is None or not cart.online:
+            return self._take()
+        online_before = sum(1 for c in self.carts.values() if c.online)
+        cart.online = False
+        cart.offline_since_ts = now
+        self._notice(now, "warning", f"{cart_id} went offline")
+        self._losses.append((now, cart_id))
+        while self._losses and now - self._losses[0][0] > self.cfg.loss_window_s:
+            self._losses.popleft()
+        lost = len({c for _, c in self._losses})
+        if lost >= 2 and lost >= self.cfg.mass_loss_fraction * online_before and now >= self.grace_until:
+            self.grace_until = now + self.cfg.grace_s
+            self._count("mass_losses")
+            self._notice(now, "warning", f"{lost} carts lost within {self.cfg.loss_window_s:.0f} s: the network or "
+                         f"router probably went away; waiting {self.cfg.grace_s:.0f} s before reassigning anything")
+        self._pending_lost[cart_id] = now
+        return self._take()
+
+    def cart_state(self, st: CartState, now: float) -> list:
+        cart = self.carts.get(st.cart_id)
+        if cart is None or not cart.online:
+            self._count("untrusted_reports")  # only a cart whose liveliness token exists is believed
+            return self._take()
+        cart.state = st
+        cart.last_seen_ts = now
+        self._track(cart, st, now)
+        if not self._settling(now):
+            self._dispatch(now)
+        return self._take()
+
+    def cart_pose(self, pose: Pose, now: float) -> None:
+        cart = self.carts.get(pose.cart_id)
+        if cart is None or not cart.online:
+            self._count("untrusted_reports")
+            return
+        cart.pose = pose
+        cart.last_seen_ts = now
+
+    def _settling(self, now: float) -> bool:
+        return now < self.settle_until or now < self.grace_until
+
+    def _track(self, cart: Cart, st: CartState, now: float) -> None:
+        """Follow a cart's report: ride progress, order acknowledgement, stray orders."""
+        rec = self.orders.get(cart.order_id) if cart.order_id else None
+        if st.order_id is not None and (rec is None or st.order_id != rec.order_id):
+            other = self.orders.get(st.order_id)
+            if other is not None and self._resume_stranded(cart, other, st, now):
+                return
+            if st.order_status == "active" and other is not None and other.status == "revoked":
+                # The cart drives an order that is no longer its job (revoked while it was away): stop it.
+                self._cancel_cart_order(cart.cart_id, other, max(st.order_update_id or 0, other.update_id) + 1, now)
+        if rec is None:
+            return
+        if st.order_id != rec.order_id or (st.order_update_id or 0) < rec.update_id:
+            if now - rec.sent_ts >= self.cfg.retry_s:
+                self._resend(cart, rec, now)
+            return
+        rec.acked = True
+        if rec.kind == "ride":
+            self._ride_progress(cart, rec, st, now)
+        elif rec.kind == "charge":
+            if st.order_status == "completed":
+                self._finish_order(cart, rec, now)
+                self._notice(now, "info", f"{cart.cart_id} charged to {st.battery:.0%}")
+        elif st.order_status in ("completed", "cancelled"):
+            self._finish_order(cart, rec, now)
+
+    def _ride_progress(self, cart: Cart, rec: OrderRecord, st: CartState, now: float) -> None:
+        ride = self.rides.get(rec.ride_id)
+        if ride is None or not ride.open:
+            return
+        done = rec.done_before + st.stops_done  # stops of the whole ride done (pickup, then drop-off)
+        if st.order_status == "completed" or done >= 2:
+            target = "completed"
+        elif done >= 1:
+            target = "to_dropoff"
+        elif st.mode == "dwelling" and st.last_action == "pickup":
+            target = "boarding"
+        elif st.order_status == "active":
+            target = "to_pickup"
+        else:
+            return
+        if target == "to_pickup" and rec.pickup_index is not None:
+            ride.eta_s = self.planner.remaining_m(rec.waypoints, st.waypoint_index, rec.pickup_index) \
+                / self.planner.cruise_mps
+        elif target == "to_dropoff":
+            ride.eta_s = self.planner.remaining_m(rec.waypoints, st.waypoint_index, len(rec.waypoints) - 1) \
+                / self.planner.cruise_mps
+        if target == "completed":
+            ride.eta_s = None
+        was = ride.state
+        self._advance(ride, target, now)
+        if ride.state == "boarding" and was != "boarding" and ride.incident_id:
+            self._resolve_incident(ride.incident_id, now, f"rider picked up by {cart.cart_id}")
+        if ride.state == "completed":
+            self._finish_order(cart, rec, now)
+
+    def _finish_order(self, cart: Cart, rec: OrderRecord, now: float) -> None:
+        rec.status = "done"
+        self._persist_order(rec)
+        if rec.charger:
+            self._charger_use.pop(rec.charger, None)
+        if cart.order_id == rec.order_id:
+            cart.order_id = None
+            cart.ride_id = None
+            cart.task = None
+
+    def _resend(self, cart: Cart, rec: OrderRecord, now: float) -> None:
+        """The cart has not reported our order: send it again (replanned from where the cart is if stale)."""
+        if not cart.online or cart.state is None:
+            return
+        restarted = rec.boot_id is not None and cart.state.boot_id != rec.boot_id
+        stale = now - rec.sent_ts > 5 * self.cfg.retry_s
+        ride = self.rides.get(rec.ride_id) if rec.ride_id else None
+        if rec.kind == "ride" and ride is not None and (restarted or stale):
+            # The cart lost the order (its agent restarted) or never took it: plan afresh from where it is.
+            try:
+                self._replan_ride_order(cart, ride, rec, now)
+                return
+            except RouteError as exc:
+                log.warning("cannot replan %s for %s: %s", rec.order_id, cart.cart_id, exc)
+        rec.sent_ts = now
+        rec.boot_id = cart.state.boot_id
+        self._count("orders_resent")
+        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+
+    def _resume_stranded(self, cart: Cart, other: OrderRecord, st: CartState, now: float) -> bool:
+        """A cart that was lost with a rider aboard is back: if it still carries the rider, it finishes the ride."""
+        ride = self.rides.get(other.ride_id) if other.ride_id else None
+        if ride is None or ride.state != "stranded" or ride.stranded_cart != cart.cart_id or cart.task is not None:
+            return False
+        if st.order_status == "completed" or st.stops_done >= 2:
+            outcome = "completed"
+        elif st.order_status == "active" and st.stops_done >= 1:
+            outcome = "to_dropoff"
+        else:
+            return False
+        if ride.cart_id is not None:
+            self._release_cart(ride.cart_id, now, cancel=True)  # call the rescue off
+        other.status = "active" if outcome == "to_dropoff" else "done"
+        self._persist_order(other)
+        ride.cart_id, ride.order_id = cart.cart_id, other.order_id
+        ride.rescue, ride.stranded_cart = False, None
+        if outcome == "to_dropoff":
+            cart.task, cart.ride_id, cart.order_id = "ride", ride.ride_id, other.order_id
+        self._transition(ride, outcome, now, reason=f"{cart.cart_id} came back with the rider")
+        if ride.incident_id:
+            self._resolve_incident(ride.incident_id, now, f"{cart.cart_id} came back online with the rider")
+        return True
+
+    def _cancel_cart_order(self, cart_id: str, rec: OrderRecord, update_id: int, now: float) -> None:
+        last = self._cancel_sent.get(rec.order_id)
+        if last is not None and now - last < self.cfg.retry_s:
+            return
+        self._cancel_sent[rec.order_id] = now
+        self._count("orders_cancelled")
+        self._notice(now, "info", f"{cart_id} still runs order {rec.order_id}, which is no longer its job: "
+                     "cancelling it")
+        rec.update_id = max(rec.update_id, update_id)
+        self._persist_order(rec)
+        self._out.append(PublishOrder(cart_id, self.stamp(Order(order_id=rec.order_id, order_update_id=rec.update_id,
+                                                                 cart_id=cart_id, cancel=True))))
+
+    def _release_cart(self, cart_id: str, now: float, cancel: bool) -> None:
+        """Take the cart off its current job (the ride is handled by the caller)."""
+        cart = self.carts.get(cart_id)
+        if cart is None:
+            return
+        rec = self.orders.get(cart.order_id) if cart.order_id else None
+        if rec is not None:
+            rec.status = "revoked"
+            if rec.charger:
+                self._charger_use.pop(rec.charger, None)
+            if cancel:
+                rec.update_id += 1
+                self._out.append(PublishOrder(cart_id, self.stamp(Order(order_id=rec.order_id,
+                                                                         order_update_id=rec.update_id,
+                                                                         cart_id=cart_id, cancel=True))))
+            self._persist_order(rec)
+        cart.order_id = cart.ride_id = cart.task = None
+
+    # --- availability and assignment ---------------------------------------------------------------------------
+    def _available(self, cart: Cart) -> bool:
+        st = cart.state
+        if not cart.online or st is None or cart.task is not None or st.mode == "fault":
+            return False
+        if st.battery < self.cfg.battery_reserve:
+            return False
+        # A cart still running an order we do not know (after a journal loss) is busy until it ends.
+        return not (st.order_status == "active" and (st.order_id not in self.orders))
+
+    def _waiting(self) -> list[Ride]:
+        rides = [r for r in self.rides.values() if (r.state == "queued" or (r.state == "stranded" and r.cart_id is None))]
+        rides.sort(key=lambda r: (not r.rescue, r.queued_ts))
+        return rides
+
+    def _dispatch(self, now: float) -> None:
+        if self._settling(now):
+            return
+        waiting = self._waiting()
+        free = [c for c in self.carts.values() if self._available(c) and c.xy is not None]
+        if waiting and free:
+            window = waiting[: min(self.cfg.match_window, len(free) + 4)]
+            cells = [self.planner.cell_of_xy(*c.xy) for c in free]
+            times = np.vstack([self.planner.travel_times_to(self.planner.cell_of_xy(*r.pickup_xy), cells)
+                               for r in window])
+            ages = np.array([self.sim(now - r.queued_ts) for r in window])
+            priority = np.array([r.rescue for r in window])
+            for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
+                try:
+                    self._assign(window[ri], free[ci], cells[ci], now)
+                except RouteError as exc:
+                    self._notice(now, "warning", f"could not route {free[ci].cart_id} to {window[ri].ride_id}: {exc}")
+        self._send_to_charge(now)
+
+    def _ride_route(self, start, pickup, dropoff):
+        leg1 = self.planner.plan(start, pickup)
+        key = ("ride", pickup, dropoff)
+        leg2 = self._route_cache.get(key)
+        if leg2 is None:
+            leg2 = self.planner.plan(pickup, dropoff)
+            if len(self._route_cache) > 512:
+                self._route_cache.clear()
+            self._route_cache[key] = leg2
+        return leg1, leg2
+
+    def _assign(self, ride: Ride, cart: Cart, start: tuple[int, int], now: float) -> None:
+        pickup = self.planner.cell_of_xy(*ride.pickup_xy)
+        dropoff = self.planner.cell_of_xy(*ride.dropoff_xy)
+        leg1, leg2 = self._ride_route(start, pickup, dropoff)
+        ride.legs += 1
+        order_id = f"{ride.ride_id}.{ride.legs}"
+        wp = np.vstack([leg1.waypoints, leg2.waypoints[1:]]) if len(leg2.waypoints) > 1 else leg1.waypoints
+        pickup_index = len(leg1.waypoints) - 1
+        stops = [{"index": pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
+                 {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}]
+        rec = OrderRecord(order_id=order_id, cart_id=cart.cart_id, kind="ride", update_id=0,
+                          waypoints=[(float(x), float(y)) for x, y in wp], stops=stops, ride_id=ride.ride_id,
+                          sent_ts=now, length_m=leg1.length_m + leg2.length_m, pickup_index=pickup_index,
+                          boot_id=cart.state.boot_id if cart.state else None)
+        self.orders[order_id] = rec
+        self._persist_order(rec)
+        cart.task, cart.ride_id, cart.order_id = "ride", ride.ride_id, order_id
+        ride.cart_id, ride.order_id = cart.cart_id, order_id
+        ride.eta_s = leg1.travel_s(self.planner.cruise_mps)
+        self._count("assignments")
+        self._transition(ride, "assigned", now, reason=f"{cart.cart_id}, {leg1.length_m:.0f} m away"
+                         + (" (rescue)" if ride.rescue else ""))
+        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+
+    def _replan_ride_order(self, cart: Cart, ride: Ride, rec: OrderRecord, now: float) -> None:
+        start = self.planner.cell_of_xy(*cart.xy)
+        leg1, leg2 = self._ride_route(start, self.planner.cell_of_xy(*ride.pickup_xy),
+                                      self.planner.cell_of_xy(*ride.dropoff_xy))
+        wp = np.vstack([leg1.waypoints, leg2.waypoints[1:]]) if len(leg2.waypoints) > 1 else leg1.waypoints
+        rec.waypoints = [(float(x), float(y)) for x, y in wp]
+        rec.pickup_index = len(leg1.waypoints) - 1
+        rec.stops = [{"index": rec.pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
+                     {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}]
+        rec.update_id += 1
+        rec.done_before = 0
+        rec.sent_ts = now
+        rec.acked = False
+        rec.boot_id = cart.state.boot_id if cart.state else None
+        self._persist_order(rec)
+        self._count("orders_replanned")
+        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+
+    def _order_message(self, rec: OrderRecord) -> Order:
+        return self.stamp(Order(order_id=rec.order_id, order_update_id=rec.update_id, cart_id=rec.cart_id,
+                                ride_id=rec.ride_id, waypoints=tuple(rec.waypoints),
+                                stops=tuple(Stop(**s) for s in rec.stops), max_speed_mps=5.5))
+
+    def _send_to_charge(self, now: float) -> None:
+        for cart in self.carts.values():
+            st = cart.state
+            if not (cart.online and st is not None and cart.task is None and cart.xy is not None):
+                continue
+            if st.battery >= self.cfg.battery_reserve or st.mode == "fault" or st.order_status == "active":
+                continue
+            free = [c for c in self._chargers if c not in self._charger_use]
+            if not free:
+                continue
+            start = self.planner.cell_of_xy(*cart.xy)
+            cells = [self.grid.cell_of(c) for c in free]
+            times = [self.planner.travel_times_to(c, [start])[0] for c in cells]
+            best = int(np.argmin(times))
+            if not math.isfinite(times[best]):
+                continue
+            try:
+                route = self.planner.plan(start, cells[best])
+            except RouteError as exc:
+                log.warning("cannot route %s to a charger: %s", cart.cart_id, exc)
+                continue
+            order_id = self._next_id("next_order", f"charge.{cart.cart_id}.", width=4)
+            rec = OrderRecord(order_id=order_id, cart_id=cart.cart_id, kind="charge", update_id=0,
+                              waypoints=[(float(x), float(y)) for x, y in route.waypoints],
+                              stops=[{"index": len(route.waypoints) - 1, "action": "charge", "dwell_s": 60.0}],
+                              sent_ts=now, length_m=route.length_m, charger=free[best])
+            self.orders[order_id] = rec
+            self._charger_use[free[best]] = cart.cart_id
+            self._persist_order(rec)
+            cart.task, cart.order_id = "charge", order_id
+            self._count("charge_orders")
+            self._notice(now, "info", f"{cart.cart_id} battery {st.battery:.0%}: sent to {free[best]}")
+            self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+
+    # --- losses ---------------------------------------------------------------------------------------------
+    def _handle_lost(self, cart: Cart, now: float) -> None:
+        ride = self.rides.get(cart.ride_id) if cart.ride_id else None
+        if cart.task == "charge":
+            self._release_cart(cart.cart_id, now, cancel=False)
+            return
+        if ride is None or not ride.open:
+            self._release_cart(cart.cart_id, now, cancel=False)
+            return
+        if ride.state in ("assigned", "to_pickup"):
+            self._release_cart(cart.cart_id, now, cancel=False)
+            ride.cart_id = None
+            ride.eta_s = None
+            self._count("rides_requeued")
+            self._transition(ride, "queued", now, reason=f"{cart.cart_id} went offline before the pickup")
+        elif ride.state in ABOARD:
+            xy = cart.xy or ride.pickup_xy
+            iid = self._next_id("next_incident", "inc-", width=4)
+            inc = Incident(incident_id=iid, kind="stranded_rider", ts=now, cart_id=cart.cart_id, ride_id=ride.ride_id,
+                           text=f"{cart.cart_id} went offline with the rider of {ride.ride_id} aboard at "
+                                f"({xy[0]:.0f}, {xy[1]:.0f}) m; the nearest free cart is sent there")
+            self.incidents[iid] = inc
+            self._out.append(Persist("incident", iid, inc.to_json()))
+            self._count("incidents")
+            self._notice(now, "error", inc.text)
+            self._release_cart(cart.cart_id, now, cancel=False)
+            ride.cart_id = None
+            ride.incident_id = iid
+            ride.rescue = True
+            ride.stranded_cart = cart.cart_id
+            ride.pickup_xy = (float(xy[0]), float(xy[1]))
+            ride.pickup = Location(x=float(xy[0]), y=float(xy[1]))
+            ride.queued_ts = now
+            self._transition(ride, "stranded", now, reason=f"{cart.cart_id} went offline with the rider aboard")
+        else:
+            self._release_cart(cart.cart_id, now, cancel=False)
+
+    def _resolve_incident(self, iid: str, now: float, text: str) -> None:
+        inc = self.incidents.get(iid)
+        if inc is None or inc.resolved:
+            return
+        inc.resolved = True
+        inc.text = f"{inc.text} -- resolved: {text}"[:1000]
+        self._out.append(Persist("incident", iid, inc.to_json()))
+        self._notice(now, "info", f"incident {iid} resolved: {text}")
+
+    # --- clock ----------------------------------------------------------------------------------------------
+    def tick(self, now: float) -> list:
+        """Time passes: handle losses whose grace is over, resend unacknowledged orders, fail stale rides, assign."""
+        if now >= self.grace_until:
+            for cid, since in list(self._pending_lost.items()):
+                if now - since < self.cfg.loss_window_s:
+                    continue  # wait a little: this may be the start of a mass loss
+                del self._pending_lost[cid]
+                cart = self.carts.get(cid)
+                if cart is not None and not cart.online:
+                    self._handle_lost(cart, now)
+        if not self._settling(now):
+            for cart in self.carts.values():
+                rec = self.orders.get(cart.order_id) if cart.order_id else None
+                if rec is not None and not rec.acked and cart.online and now - rec.sent_ts >= self.cfg.retry_s:
+                    self._resend(cart, rec, now)
+                if not cart.online and cart.task is not None and cart.cart_id not in self._pending_lost:
+                    self._handle_lost(cart, now)  # e.g. a cart of a journaled ride that never came back
+            for ride in list(self.rides.values()):
+                if ride.state == "queued" and self.sim(now - ride.queued_ts) > self.cfg.max_queue_s:
+                    self._transition(ride, "failed", now, reason="no cart became available in time")
+        self._dispatch(now)
+        return self._take()
+
+    # --- recovery -------------------------------------------------------------------------------------------
+    def _recover(self, rec: Recovered, now: float) -> None:
+        self.meta.update(rec.meta)
+        for ride in rec.rides:
+            self.rides[ride.ride_id] = ride
+            self.by_request[ride.request_id] = ride.ride_id
+        for order in rec.orders:
+            self.orders[order.order_id] = order
+        for inc in rec.incidents:
+            self.incidents[inc.incident_id] = inc
+        for order in self.orders.values():
+            if order.status != "active":
+                continue
+            ride = self.rides.get(order.ride_id) if order.ride_id else None
+            if order.kind == "ride" and (ride is None or not ride.open or ride.order_id != order.order_id):
+                continue
+            cart = self._cart(order.cart_id)
+            cart.task = order.kind
+            cart.order_id = order.order_id
+            cart.ride_id = order.ride_id
+            order.acked = False
+            order.sent_ts = now  # give the cart time to report before resending
+            if order.charger:
+                self._charger_use[order.charger] = order.cart_id
+        for ride in self.rides.values():
+            if ride.state == "requested":
+                self._transition(ride, "queued", now, reason="recovered after a dispatcher restart")
+        open_rides = sum(1 for r in self.rides.values() if r.open)
+        self._notice(now, "info", f"recovered {open_rides} open rides and {len(self.carts)} busy carts from the journal")

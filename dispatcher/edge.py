@@ -1,0 +1,252 @@
+"""The dispatcher's Zenoh edge: queryables, presence, telemetry in; journal, orders, events, replies out.
+
+All decisions are the core's (:mod:`dispatcher.core`); this module only moves bytes. Zenoh callbacks run on
+their own threads and only enqueue; one main loop decodes, calls the core, writes the journal (committed before
+anything else of the batch leaves), then publishes orders and ride events (BLOCK) and replies. Poses come through
+a ring channel (only the newest matter). A malformed or hostile payload is rejected, logged and counted; nothing
+a client sends can raise out of the loop or stall it (the event queue is bounded; when it is full, queries are
+answered "unavailable" at once).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+import schemas
+from schemas import CartState, FleetStatusQuery, Pose, RideCancel, RideRejected, RideRequest, RideStatusQuery
+
+from .core import Dispatcher, Persist, PublishEvent, PublishOrder, Reply
+from .errors import JournalError
+from .journal import Journal
+
+log = logging.getLogger(__name__)
+
+ENCODING = "application/msgpack"
+MAX_QUEUE = 5000
+POSE_RING = 4096
+QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery}
+
+
+class DispatcherNode:
+    """Runs the core over an open session until ``stop`` is set. ``viz`` (optional) gets a snapshot per tick."""
+
+    def __init__(self, session: zenoh.Session, keys: schemas.Keys, core: Dispatcher, journal: Journal,
+                 viz=None, tick_s: float = 0.1, on_tick: Callable[[float], None] | None = None):
+        self.session = session
+        self.keys = keys
+        self.core = core
+        self.journal = journal
+        self.viz = viz
+        self.tick_s = tick_s
+        self.on_tick = on_tick
+        self.events: queue.Queue = queue.Queue(MAX_QUEUE)
+        self.stamp = schemas.Stamper(core.cfg.dispatcher_id)
+        self.rejected = 0
+        self.fatal: str | None = None
+        self.loop_busy_s = 0.0
+
+    # --- callbacks (zenoh threads): enqueue only ------------------------------------------------------------
+    def _enqueue(self, item) -> bool:
+        try:
+            self.events.put_nowait(item)
+            return True
+        except queue.Full:
+            return False
+
+    def _on_query(self, kind: str):
+        def cb(query: zenoh.Query):
+            if not self._enqueue(("query", kind, query)):
+                msg = self.stamp(RideRejected(code="unavailable", message="the dispatcher is overloaded; retry in a "
+                                              "few seconds"))
+                with query:
+                    query.reply_err(schemas.encode(msg), encoding=ENCODING)
+
+        return cb
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self._enqueue(("alive", str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE))
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        size = len(sample.payload)
+        payload = sample.payload.to_bytes() if size <= schemas.MAX_PAYLOAD else None
+        self._enqueue(("state", str(sample.key_expr), payload, size))
+
+    # --- main loop ----------------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        s = self.session
+        entities = []
+        try:
+            entities.append(s.liveliness().declare_token(self.keys.dispatcher_alive))
+            for kind, key in (("request", self.keys.ride_request), ("cancel", self.keys.ride_cancel),
+                              ("status", self.keys.ride_status), ("fleet", self.keys.fleet_status)):
+                entities.append(s.declare_queryable(key, self._on_query(kind)))
+            entities.append(s.liveliness().declare_subscriber(self.keys.all_carts_alive, self._on_alive, history=True))
+            entities.append(s.declare_subscriber(self.keys.all_states, self._on_state))
+            poses = s.declare_subscriber(self.keys.all_poses, zenoh.handlers.RingChannel(POSE_RING))
+            entities.append(poses)
+            log.info("dispatcher %s serving site %s", self.core.cfg.dispatcher_id, self.keys.site)
+            print("READY", flush=True)
+            next_tick = time.monotonic()
+            while not stop.is_set() and self.fatal is None:
+                timeout = max(0.0, next_tick - time.monotonic())
+                batch = []
+                try:
+                    batch.append(self.events.get(timeout=min(timeout, 0.2)))
+                    while len(batch) < 256:
+                        batch.append(self.events.get_nowait())
+                except queue.Empty:
+                    pass
+                t0 = time.perf_counter()
+                now = time.time()
+                commands = []
+                for item in batch:
+                    commands += self._handle(item, now)
+                self._drain_poses(poses, now)
+                if time.monotonic() >= next_tick:
+                    next_tick += self.tick_s
+                    if time.monotonic() - next_tick > 1.0:
+                        next_tick = time.monotonic()  # fell far behind: do not try to catch up
+                    commands += self.core.tick(now)
+                    if self.viz is not None:
+                        self.viz.log_tick(self.core, now)
+                    if self.on_tick is not None:
+                        self.on_tick(now)
+                self._execute(commands)
+                self.loop_busy_s += time.perf_counter() - t0
+        finally:
+            for e in reversed(entities):
+                with contextlib.suppress(zenoh.ZError):
+                    e.undeclare()
+            self._drain_unanswered()
+
+    def _drain_poses(self, channel, now: float) -> None:
+        for _ in range(POSE_RING):
+            sample = channel.try_recv()
+            if sample is None:
+                return
+            try:
+                pose = schemas.decode(sample.payload.to_bytes(), expect=Pose)
+                if pose.cart_id != self.keys.cart_of(str(sample.key_expr)):
+                    raise schemas.SchemaError("cart_id does not match the key it was published on", "cart_id")
+            except schemas.SchemaError as exc:
+                self._count_bad("pose", exc)
+                continue
+            self.core.cart_pose(pose, now)
+
+    def _count_bad(self, what: str, exc) -> None:
+        self.rejected += 1
+        self.core.count("bad_messages")
+        if self.rejected <= 20 or self.rejected % 1000 == 0:
+            log.warning("rejected a malformed %s (%d so far): %s", what, self.rejected, exc)
+
+    def _handle(self, item, now: float) -> list:
+        kind = item[0]
+        try:
+            if kind == "query":
+                return self._handle_query(item[1], item[2], now)
+            if kind == "alive":
+                try:
+                    cart = self.keys.cart_of(item[1])
+                except schemas.SchemaError as exc:
+                    self._count_bad("liveliness token", exc)
+                    return []
+                return self.core.cart_online(cart, now) if item[2] else self.core.cart_offline(cart, now)
+            if kind == "state":
+                _, key, payload, size = item
+                if payload is None:
+                    self._count_bad("cart state", f"{size} bytes is over the {schemas.MAX_PAYLOAD} byte limit")
+                    return []
+                try:
+                    st = schemas.decode(payload, expect=CartState)
+                    if st.cart_id != self.keys.cart_of(key):
+                        raise schemas.SchemaError("cart_id does not match the key it was published on", "cart_id")
+                except schemas.SchemaError as exc:
+                    self._count_bad("cart state", exc)
+                    return []
+                return self.core.cart_state(st, now)
+        except JournalError:
+            raise
+        except Exception:  # a bug must not take the site down: log it, keep serving
+            log.exception("internal error handling %s", kind)
+            self.core.count("internal_errors")
+            if kind == "query":
+                self._reply(item[2], self.stamp(RideRejected(code="internal", message="internal dispatcher error; "
+                                                             "the operator has been told")), ok=False)
+        return []
+
+    def _handle_query(self, kind: str, query: zenoh.Query, now: float) -> list:
+        payload = query.payload
+        expected = QUERY_KINDS[kind]
+        if payload is None:
+            if kind == "fleet":
+                return self.core.fleet_status(FleetStatusQuery(), query, now)
+            return self.core.bad_request(query, f"empty query: send a msgpack {expected.TYPE} message", now)
+        size = len(payload)
+        if size > schemas.MAX_PAYLOAD:
+            self._count_bad("query", f"{size} bytes")
+            return self.core.bad_request(query, f"payload of {size} bytes is over the {schemas.MAX_PAYLOAD} limit", now)
+        try:
+            msg = schemas.decode(payload.to_bytes(), expect=expected)
+        except schemas.SchemaError as exc:
+            self._count_bad("query", exc)
+            return self.core.bad_request(query, f"not a valid {expected.TYPE} message: {exc}", now)
+        handler = {"request": self.core.request, "cancel": self.core.cancel, "status": self.core.ride_status,
+                   "fleet": self.core.fleet_status}[kind]
+        return handler(msg, query, now)
+
+    # --- output -------------------------------------------------------------------------------------------
+    def _execute(self, commands: list) -> None:
+        persists = [c for c in commands if isinstance(c, Persist)]
+        try:
+            self.journal.apply(persists)
+        except JournalError as exc:
+            log.critical("%s; refusing to go on without a journal (restart on a writable --db)", exc)
+            self.fatal = str(exc)
+            for c in commands:
+                if isinstance(c, Reply):
+                    self._reply(c.token, self.stamp(RideRejected(code="internal", message="the ride journal cannot "
+                                                                 "be written; nothing was accepted")), ok=False)
+            return
+        for c in commands:
+            if isinstance(c, PublishOrder):
+                self._put(self.keys.order(c.cart_id), schemas.encode(c.order))
+            elif isinstance(c, PublishEvent):
+                self._put(self.keys.ride_event(c.event.ride_id), schemas.encode(c.event))
+                if self.viz is not None:
+                    self.viz.event(c.event, time.time())
+            elif isinstance(c, Reply):
+                self._reply(c.token, c.message, c.ok)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        try:
+            self.session.put(key, payload, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+        except zenoh.ZError as exc:
+            log.warning("could not publish on %s: %s", key, exc)
+
+    def _reply(self, query: zenoh.Query, msg: schemas.Message, ok: bool) -> None:
+        try:
+            with query:
+                if ok:
+                    query.reply(query.key_expr, schemas.encode(msg), encoding=ENCODING)
+                else:
+                    query.reply_err(schemas.encode(msg), encoding=ENCODING)
+        except zenoh.ZError as exc:
+            log.debug("reply failed (the querier may have gone): %s", exc)
+
+    def _drain_unanswered(self) -> None:
+        """Answer queries still waiting at shutdown, so no client waits for its timeout."""
+        while True:
+            try:
+                item = self.events.get_nowait()
+            except queue.Empty:
+                return
+            if item[0] == "query":
+                self._reply(item[2], self.stamp(RideRejected(code="unavailable", message="the dispatcher is "
+                                                             "shutting down; retry in a moment")), ok=False)

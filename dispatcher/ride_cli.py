@@ -1,0 +1,242 @@
+"""``fleet-ride``: ask for, follow, cancel and inspect rides from a terminal (what a kiosk does).
+
+    fleet-ride request --from clubhouse --to tee-7 [--passengers 2] [--wait]
+    fleet-ride cancel RIDE
+    fleet-ride status [RIDE]
+    fleet-ride fleet
+
+Locations are place names, ``x,y`` in course metres, or ``geo:LAT,LON``. Exit status: 0 done, 1 the dispatcher
+refused (the reason is printed), 2 bad usage, 3 no dispatcher answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import queue
+import sys
+import time
+import uuid
+
+import zenoh
+
+import schemas
+from cart_agent.zenoh_session import SessionError, open_session
+from schemas import (
+    FleetStatus,
+    FleetStatusQuery,
+    Location,
+    RideAccepted,
+    RideCancel,
+    RideEvent,
+    RideRejected,
+    RideRequest,
+    RideStatus,
+    RideStatusQuery,
+)
+from schemas.transport import TransportConfigError, session_settings
+
+ENCODING = "application/msgpack"
+
+
+class Unavailable(Exception):
+    """No dispatcher answered."""
+
+
+class Refused(Exception):
+    """The dispatcher answered with a RideRejected."""
+
+    def __init__(self, msg: RideRejected):
+        self.msg = msg
+        super().__init__(f"{msg.code}: {msg.message}")
+
+
+def parse_location(text: str) -> Location:
+    """A place name, ``x,y`` course metres, or ``geo:lat,lon`` WGS84 degrees."""
+    if text.startswith("geo:"):
+        lat, lon = (float(v) for v in text[4:].split(","))
+        return Location(lat=lat, lon=lon)
+    if "," in text:
+        x, y = (float(v) for v in text.split(","))
+        return Location(x=x, y=y)
+    return Location(place=text)
+
+
+class Client:
+    """A rider client over one Zenoh session (also used by fleet-demo and the benchmarks)."""
+
+    def __init__(self, session: zenoh.Session, site: str, timeout: float = 5.0, sender: str | None = None):
+        self.session = session
+        self.keys = schemas.Keys(site)
+        self.timeout = timeout
+        self.stamp = schemas.Stamper(sender or f"rider-{uuid.uuid4().hex[:8]}")
+
+    def call(self, key: str, msg: schemas.Message, expect) -> schemas.Message:
+        """Send one query; return the reply message, raise Refused or Unavailable."""
+        replies = self.session.get(key, payload=schemas.encode(self.stamp(msg)), encoding=ENCODING,
+                                   timeout=self.timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    return schemas.decode(reply.ok.payload.to_bytes(), expect=expect)
+                except schemas.SchemaError as exc:
+                    raise Unavailable(f"the dispatcher sent a reply this client cannot read: {exc}") from None
+            data = reply.err.payload.to_bytes()
+            if data == b"Timeout":
+                break
+            try:
+                raise Refused(schemas.decode(data, expect=RideRejected))
+            except schemas.SchemaError:
+                raise Unavailable(f"error reply: {data[:200]!r}") from None
+        raise Unavailable(f"no dispatcher answered on {key} within {self.timeout:.0f} s: is fleet-dispatcher running "
+                          f"for site {self.keys.site!r}?")
+
+    def request(self, pickup: Location, dropoff: Location, passengers: int = 1, request_id: str | None = None,
+                rider: str | None = None) -> RideAccepted:
+        msg = RideRequest(request_id=request_id or f"r-{uuid.uuid4().hex[:16]}", pickup=pickup, dropoff=dropoff,
+                          passengers=passengers, rider=rider)
+        return self.call(self.keys.ride_request, msg, RideAccepted)
+
+    def cancel(self, ride_id: str, reason: str | None = None) -> RideStatus:
+        return self.call(self.keys.ride_cancel, RideCancel(ride_id=ride_id, reason=reason), RideStatus)
+
+    def status(self, ride_id: str) -> RideStatus:
+        return self.call(self.keys.ride_status, RideStatusQuery(ride_id=ride_id), RideStatus)
+
+    def fleet(self, include_finished: bool = False) -> FleetStatus:
+        return self.call(self.keys.fleet_status, FleetStatusQuery(include_finished=include_finished), FleetStatus)
+
+
+def _fmt_eta(eta):
+    return "" if eta is None else f" eta {eta:.0f} s"
+
+
+def print_fleet(fs: FleetStatus) -> None:
+    print(f"{'cart':<14} {'online':<6} {'mode':<9} {'battery':>7}  {'ride':<14} position (m)")
+    for c in fs.carts:
+        pos = f"({c.x:.0f}, {c.y:.0f})" if c.x is not None else "-"
+        bat = f"{c.battery:.0%}" if c.battery is not None else "-"
+        print(f"{c.cart_id:<14} {'yes' if c.online else 'NO':<6} {c.mode or '-':<9} {bat:>7}  {c.ride_id or '-':<14} {pos}")
+    print(f"\n{len(fs.rides)} open rides; counters: " + ", ".join(f"{k}={v}" for k, v in fs.counters))
+    for inc in fs.incidents:
+        if not inc.resolved:
+            print(f"INCIDENT {inc.incident_id}: {inc.text}")
+
+
+def follow(session, client: Client, ride_id: str, events: queue.Queue, seen: set[int]) -> int:
+    """Print every event of ``ride_id`` until it ends; return the exit status."""
+    while True:
+        try:
+            ev: RideEvent = events.get(timeout=30.0)
+        except queue.Empty:
+            st = client.status(ride_id)  # still alive? also catches events missed while not subscribed
+            print(f"{time.strftime('%H:%M:%S')} {ride_id} {st.state} (no event for 30 s){_fmt_eta(st.eta_s)}")
+            if st.state in schemas.TERMINAL_RIDE_STATES:
+                return 0 if st.state == "completed" else 1
+            continue
+        if ev.ride_id != ride_id or ev.event_index in seen:
+            continue
+        seen.add(ev.event_index)
+        extra = f" cart {ev.cart_id}" if ev.cart_id else ""
+        print(f"{time.strftime('%H:%M:%S')} {ride_id} {ev.state}{extra}{_fmt_eta(ev.eta_s)}"
+              f"{' - ' + ev.reason if ev.reason else ''}", flush=True)
+        if ev.state in schemas.TERMINAL_RIDE_STATES:
+            return 0 if ev.state == "completed" else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="fleet-ride", description="Request, follow and cancel golf-cart rides.")
+    p.add_argument("--site", default="demo")
+    p.add_argument("--connect", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", help="a Zenoh JSON5 client config (TLS, credentials)")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the dispatcher")
+    p.add_argument("--json", action="store_true", help="print replies as JSON")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("request", help="ask for a ride")
+    r.add_argument("--from", dest="pickup", required=True, help="place name, x,y (course metres) or geo:lat,lon")
+    r.add_argument("--to", dest="dropoff", required=True)
+    r.add_argument("--passengers", type=int, default=1)
+    r.add_argument("--request-id", help="idempotency key (default: a new one)")
+    r.add_argument("--rider", help="a name to show the operator")
+    r.add_argument("--wait", action="store_true", help="print each ride event until the ride ends")
+    c = sub.add_parser("cancel", help="cancel a ride (before boarding)")
+    c.add_argument("ride")
+    c.add_argument("--reason")
+    s = sub.add_parser("status", help="a ride's state, or every open ride")
+    s.add_argument("ride", nargs="?")
+    sub.add_parser("fleet", help="a table of carts: mode, battery, ride")
+    args = p.parse_args(argv)
+    try:
+        schemas.check_id(args.site, "site")
+        settings = session_settings("client", connect=args.connect or ["tcp/127.0.0.1:7447"], lease_ms=None,
+                                    from_file=bool(args.zenoh_config))
+        if args.cmd == "request":
+            pickup, dropoff = parse_location(args.pickup), parse_location(args.dropoff)
+    except (ValueError, TransportConfigError, schemas.SchemaError) as exc:
+        print(f"fleet-ride: {exc}", file=sys.stderr)
+        return 2
+    try:
+        session = open_session(settings, args.zenoh_config, what="the site router")
+    except SessionError as exc:
+        print(f"fleet-ride: {exc}", file=sys.stderr)
+        return 3
+    try:
+        client = Client(session, args.site, timeout=args.timeout)
+        events: queue.Queue = queue.Queue()
+        if args.cmd == "request" and args.wait:
+            def on_event(sample):
+                with contextlib.suppress(schemas.SchemaError):
+                    events.put(schemas.decode(sample.payload.to_bytes(), expect=RideEvent))
+            _sub = session.declare_subscriber(client.keys.all_ride_events, on_event)
+        try:
+            if args.cmd == "request":
+                acc = client.request(pickup, dropoff, args.passengers, args.request_id, args.rider)
+                if args.json:
+                    print(json.dumps(acc.to_wire()))
+                else:
+                    where = f"cart {acc.cart_id}" if acc.cart_id else f"queued (position {acc.queue_position})"
+                    print(f"ride {acc.ride_id} accepted: {acc.state}, {where}{_fmt_eta(acc.eta_s)}", flush=True)
+                if args.wait:
+                    return follow(session, client, acc.ride_id, events, set())
+                return 0
+            if args.cmd == "cancel":
+                st = client.cancel(args.ride, args.reason)
+                print(json.dumps(st.to_wire()) if args.json else f"ride {st.ride_id}: {st.state}")
+                return 0
+            if args.cmd == "status":
+                if args.ride:
+                    st = client.status(args.ride)
+                    if args.json:
+                        print(json.dumps(st.to_wire()))
+                    else:
+                        print(f"ride {st.ride_id}: {st.state}{' cart ' + st.cart_id if st.cart_id else ''}"
+                              f"{_fmt_eta(st.eta_s)}  {st.pickup} -> {st.dropoff}")
+                        for h in st.history:
+                            print(f"  {time.strftime('%H:%M:%S', time.localtime(h.ts))} {h.state}")
+                    return 0
+                fs = client.fleet()
+                for ride in fs.rides:
+                    print(f"{ride.ride_id:<14} {ride.state:<11} {ride.cart_id or '-':<12} {ride.pickup} -> "
+                          f"{ride.dropoff}{_fmt_eta(ride.eta_s)}")
+                return 0
+            fs = client.fleet()
+            if args.json:
+                print(json.dumps(fs.to_wire()))
+            else:
+                print_fleet(fs)
+            return 0
+        except Refused as exc:
+            print(f"fleet-ride: refused ({exc.msg.code}): {exc.msg.message}", file=sys.stderr)
+            return 1
+        except Unavailable as exc:
+            print(f"fleet-ride: {exc}", file=sys.stderr)
+            return 3
+        except KeyboardInterrupt:
+            return 130
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,149 @@
+"""Routes for orders: the planner behind the dispatcher, with the costs it needs for assignment.
+
+Frames: cells (row, col) of the course's planning grid; waypoints in course metres. Costs are the planner's
+terrain-weighted cells (1 per metre on cart paths at 1 m resolution); travel times are cost x resolution /
+``cruise_mps`` seconds (simulated time).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner import PlanningError, astar, distance_field, segmented_astar, shortcut, to_waypoints
+from planner.smoothing import drop_jogs
+
+from .errors import RouteError
+
+log = logging.getLogger(__name__)
+
+METHODS = ("guided", "exact", "line")
+CRUISE_MPS = 4.5  # average over a route: 5.5 m/s on straights, slower in corners and at stops
+FIELD_CACHE = 48
+
+
+@dataclass(frozen=True)
+class Route:
+    """A drivable route: ``waypoints`` (K, 2) course metres, ``length_m``, grid ``cost``, planning time in ms."""
+
+    waypoints: np.ndarray
+    length_m: float
+    cost: float
+    planning_ms: float
+
+    def travel_s(self, cruise_mps: float = CRUISE_MPS) -> float:
+        return self.length_m / cruise_mps
+
+
+class RoutePlanner:
+    """Plans cart routes on one course's planning grid (``method``: guided, exact or line)."""
+
+    def __init__(self, course, method: str = "guided", segments: int = 6, spacing_m: float = 2.0,
+                 corner_radius_m: float = 3.0, cruise_mps: float = CRUISE_MPS):
+        if method not in METHODS:
+            raise RouteError(f"planner method must be one of {', '.join(METHODS)}, got {method!r}")
+        self.course = course
+        self.grid = course.planning_grid()
+        self.method = method
+        self.segments = segments
+        self.spacing_m = spacing_m
+        self.corner_radius_m = corner_radius_m
+        self.cruise_mps = cruise_mps
+        self._fields: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self.planning_ms: list[float] = []  # recent planning times, for metrics
+
+    # --- locations -----------------------------------------------------------------------------------------
+    def cell_of_xy(self, x: float, y: float) -> tuple[int, int]:
+        """The reachable planning cell nearest to course metres (x, y)."""
+        return self.grid.snap_xy(x, y)
+
+    def xy_of_cell(self, cell: tuple[int, int]) -> tuple[float, float]:
+        return self.course.cell_to_xy(*cell)
+
+    # --- routes --------------------------------------------------------------------------------------------
+    def plan(self, start: tuple[int, int], goal: tuple[int, int]) -> Route:
+        """A smoothed, drivable route between two reachable cells. Raises RouteError when there is none."""
+        t0 = time.perf_counter()
+        try:
+            if start == goal:
+                cells = np.array([start], dtype=np.int64)
+                cost = 0.0
+            else:
+                if self.method == "exact":
+                    path = astar(self.grid, start, goal)
+                else:
+                    split = "guided" if self.method == "guided" else "line"
+                    path = segmented_astar(self.grid, start, goal, segments=self.segments, split=split)
+                cells = drop_jogs(self.grid, shortcut(self.grid, path))
+                cost = path.cost
+        except PlanningError as exc:
+            raise RouteError(str(exc)) from None
+        wp = to_waypoints(self.course, cells, spacing_m=self.spacing_m, corner_radius_m=self.corner_radius_m,
+                          cost=self.grid)[:, :2]
+        length = float(np.sum(np.hypot(*np.diff(wp, axis=0).T))) if len(wp) > 1 else 0.0
+        ms = (time.perf_counter() - t0) * 1000.0
+        self.planning_ms.append(ms)
+        del self.planning_ms[:-200]
+        return Route(wp, length, float(cost) * self.course.resolution_m, ms)
+
+    def travel_times_to(self, goal: tuple[int, int], starts: list[tuple[int, int]]) -> np.ndarray:
+        """Travel time (s) from each start cell to ``goal`` from one reverse distance field (inf if unreachable).
+
+        Fields are cached per goal cell (most pickups are named places), so a busy tee costs one Dijkstra.
+        """
+        field = self._fields.get(goal)
+        if field is None:
+            field = distance_field(self.grid, goal, reverse=True).astype(np.float32)
+            self._fields[goal] = field
+            while len(self._fields) > FIELD_CACHE:
+                self._fields.popitem(last=False)
+        else:
+            self._fields.move_to_end(goal)
+        if not starts:
+            return np.zeros(0)
+        idx = np.asarray(starts, dtype=np.int64)
+        cost = field[idx[:, 0], idx[:, 1]].astype(np.float64)
+        return cost * self.course.resolution_m / self.cruise_mps
+
+    def reachable(self, a: tuple[int, int], b: tuple[int, int]) -> bool:
+        return self.grid.grid.connected(a, b)
+
+    def remaining_m(self, waypoints: list[tuple[float, float]], start_index: int, end_index: int) -> float:
+        """Metres along ``waypoints`` from index ``start_index`` to ``end_index``."""
+        if end_index <= start_index:
+            return 0.0
+        pts = np.asarray(waypoints[start_index : end_index + 1], dtype=float)
+        return float(np.sum(np.hypot(*np.diff(pts, axis=0).T))) if len(pts) > 1 else 0.0
+
+
+def resolve_location(course, grid, loc, max_snap_m: float = 30.0) -> tuple[float, float, str | None]:
+    """A Location -> course metres of a reachable point, or raise LocationError with a helpful message."""
+    from .errors import LocationError
+
+    if loc.place is not None:
+        if loc.place not in course.places:
+            suggestions = course.suggest_places(loc.place)
+            hint = f"; did you mean {', '.join(suggestions)}?" if suggestions else ""
+            raise LocationError(f"no place {loc.place!r} on course {course.name}{hint} "
+                                f"(places: {', '.join(sorted(course.places)[:40])})")
+        cell = grid.cell_of(loc.place)
+        x, y = course.cell_to_xy(*cell)
+        return x, y, loc.place
+    if loc.x is not None:
+        x, y = loc.x, loc.y
+    else:
+        x, y = course.latlon_to_xy(loc.lat, loc.lon)
+    if not course.contains_xy(x, y):
+        raise LocationError(f"({x:.1f}, {y:.1f}) m is outside the course ({course.width_m:.0f} x "
+                            f"{course.height_m:.0f} m)")
+    cell = grid.snap_xy(x, y)
+    sx, sy = course.cell_to_xy(*cell)
+    if math.hypot(sx - x, sy - y) > max_snap_m:
+        raise LocationError(f"({x:.1f}, {y:.1f}) m is {math.hypot(sx - x, sy - y):.0f} m from the nearest ground a "
+                            f"cart can reach (limit {max_snap_m:.0f} m); choose a point on a cart path or a place")
+    return sx, sy, None
