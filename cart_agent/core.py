@@ -135,7 +135,7 @@ class CartCore:
             order_id=order.order_id if order else None, order_update_id=ex.update_id,
             order_status=ex.status, ride_id=order.ride_id if order else None, waypoint_index=ex.waypoint_index,
             stops_done=ex.stops_done, last_action=ex.last_action, errors=ex.errors,
-            rejected_messages=self.rejected_messages,
+            rejected_messages=self.rejected_messages, odometer_m=getattr(self.vehicle, "odometer_m", 0.0),
         )
         return self._stamp(msg, wall)
 

@@ -128,6 +128,7 @@ class Dispatcher:
         self.carts: dict[str, Cart] = {}
         self.meta: dict[str, Any] = {"next_ride": 1, "next_order": 1, "next_incident": 1}
         self.counters: dict[str, int] = {}
+        self.metrics: dict[str, float] = {}  # set by the edge (e.g. journal commit time)
         self.started = now
         self.settle_until = now + config.settle_s
         self.grace_until = 0.0
@@ -245,7 +246,7 @@ class Dispatcher:
             px, py, _ = resolve_location(self.course, self.grid, msg.pickup)
             dx, dy, _ = resolve_location(self.course, self.grid, msg.dropoff)
         except LocationError as exc:
-            self._reject(token, "invalid_location", str(exc), request_id=msg.request_id)
+            self._reject(token, exc.code, str(exc), request_id=msg.request_id)
             return self._take()
         pc = self.planner.cell_of_xy(px, py)
         dc = self.planner.cell_of_xy(dx, dy)
@@ -326,7 +327,8 @@ class Dispatcher:
                 mode=st.mode if st else None, battery=st.battery if st else None,
                 x=xy[0] if xy else None, y=xy[1] if xy else None,
                 heading=(c.pose.heading if c.pose else st.heading if st else None),
-                ride_id=c.ride_id, order_id=c.order_id, last_seen_ts=c.last_seen_ts or None))
+                ride_id=c.ride_id, order_id=c.order_id, last_seen_ts=c.last_seen_ts or None,
+                odometer_m=st.odometer_m if st else None))
         rides = [r for r in self.rides.values() if r.open or include_finished]
         rides.sort(key=lambda r: r.created_ts)
         if include_finished:
@@ -339,8 +341,15 @@ class Dispatcher:
         counters["carts_online"] = sum(1 for c in self.carts.values() if c.online)
         counters["rides_waiting"] = sum(1 for r in self.rides.values() if r.state in ("queued", "stranded")
                                         and r.cart_id is None)
+        metrics = dict(self.metrics)
+        ms = self.planner.planning_ms
+        if ms:
+            metrics["planning_ms_p50"] = float(np.percentile(ms, 50))
+            metrics["planning_ms_p95"] = float(np.percentile(ms, 95))
+            metrics["planning_ms_max"] = float(np.max(ms))
         return self.stamp(FleetStatus(carts=tuple(carts), rides=summaries, incidents=incidents,
-                                      counters=tuple(sorted(counters.items()))))
+                                      counters=tuple(sorted(counters.items())),
+                                      metrics=tuple(sorted(metrics.items()))))
 
     def bad_request(self, token, text: str, now: float) -> list:
         """A query whose payload is not a valid message of the right type."""

@@ -114,6 +114,9 @@ class DispatcherNode:
                     if time.monotonic() - next_tick > 1.0:
                         next_tick = time.monotonic()  # fell far behind: do not try to catch up
                     commands += self.core.tick(now)
+                    if self.journal.writes:
+                        self.core.metrics["journal_commit_ms_mean"] = self.journal.commit_ms / max(self.journal.batches, 1)
+                    self.core.metrics["loop_busy_s"] = self.loop_busy_s
                     if self.viz is not None:
                         self.viz.log_tick(self.core, now)
                     if self.on_tick is not None:

@@ -16,7 +16,12 @@ class RouteError(DispatcherError):
 
 
 class LocationError(DispatcherError):
-    """A pickup or drop-off that is not on the course or not reachable; the message says what is valid."""
+    """A pickup or drop-off that is not on the course or not reachable; the message says what is valid.
+    ``code`` is the rejection code to answer with (invalid_location or unreachable)."""
+
+    def __init__(self, message: str, code: str = "invalid_location"):
+        self.code = code
+        super().__init__(message)
 
 
 class JournalError(DispatcherError):

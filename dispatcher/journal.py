@@ -45,6 +45,7 @@ class Journal:
         except sqlite3.Error as exc:
             raise JournalError(f"{self.path}: cannot open the ride journal: {exc}") from None
         self.writes = 0
+        self.batches = 0
         self.commit_ms = 0.0
 
     def apply(self, persists: list[Persist]) -> None:
@@ -68,6 +69,7 @@ class Journal:
                 self.db.execute("ROLLBACK")
             raise JournalError(f"{self.path}: cannot write the ride journal: {exc}") from None
         self.writes += len(persists)
+        self.batches += 1
         self.commit_ms += (time.perf_counter() - t0) * 1000.0
 
     def load(self) -> Recovered:

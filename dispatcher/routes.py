@@ -141,6 +141,11 @@ def resolve_location(course, grid, loc, max_snap_m: float = 30.0) -> tuple[float
     if not course.contains_xy(x, y):
         raise LocationError(f"({x:.1f}, {y:.1f}) m is outside the course ({course.width_m:.0f} x "
                             f"{course.height_m:.0f} m)")
+    raw = course.xy_to_cell(x, y)
+    label = grid.grid.components[raw]
+    if label != 0 and label != grid.main_component:
+        raise LocationError(f"({x:.1f}, {y:.1f}) m is on ground that no cart path reaches (an island or a fenced "
+                            "area); choose a point on a cart path or a named place", code="unreachable")
     cell = grid.snap_xy(x, y)
     sx, sy = course.cell_to_xy(*cell)
     if math.hypot(sx - x, sy - y) > max_snap_m:

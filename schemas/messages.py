@@ -251,6 +251,7 @@ class CartSummary(Struct):
     ride_id: str | None = spec(opt(check_id), None)
     order_id: str | None = spec(opt(check_id), None)
     last_seen_ts: float | None = spec(opt(TS), None)
+    odometer_m: float | None = spec(opt(real(0.0, 1.0e9)), None)
 
 
 @structure
@@ -459,6 +460,7 @@ class CartState(Message):
     late_s: float = spec(real(-1.0e7, 1.0e7), 0.0)
     errors: tuple[ErrorItem, ...] = spec(array(struct_check(ErrorItem), 50), ())
     rejected_messages: int = spec(integer(), 0)
+    odometer_m: float = spec(real(0.0, 1.0e9), 0.0)
 
 
 @message("pose")
@@ -481,18 +483,24 @@ class FleetStatusQuery(Message):
 
 @message("fleet_status")
 class FleetStatus(Message):
-    """A snapshot: every known cart, the open rides (and finished ones if asked), incidents and counters."""
+    """A snapshot: every known cart, the open rides (and finished ones if asked), incidents, counters (events
+    since start) and metrics (e.g. ``planning_ms_p50``, ``planning_ms_p95``, ``journal_commit_ms_mean``)."""
 
     carts: tuple[CartSummary, ...] = spec(array(struct_check(CartSummary), 10_000), ())
     rides: tuple[RideSummary, ...] = spec(array(struct_check(RideSummary), 100_000), ())
     incidents: tuple[Incident, ...] = spec(array(struct_check(Incident), 10_000), ())
     counters: tuple[tuple[str, int], ...] = spec(str_map(integer(), 200), ())
+    metrics: tuple[tuple[str, float], ...] = spec(str_map(real(-1.0e12, 1.0e12), 200), ())
 
     def to_wire(self) -> dict:
         out = Message.to_wire(self)
         out["counters"] = dict(self.counters)
+        out["metrics"] = dict(self.metrics)
         return out
 
     def counter(self, name: str, default: int = 0) -> int:
         return dict(self.counters).get(name, default)
+
+    def metric(self, name: str, default: float | None = None) -> float | None:
+        return dict(self.metrics).get(name, default)
 

@@ -83,7 +83,8 @@ EXAMPLES = [
                                    dropoff=Location(x=3.0, y=4.0)),),
                 incidents=(Incident(incident_id="inc-1", kind="stranded_rider", cart_id="cart-02", ride_id="ride-1",
                                     ts=3.0, text="cart-02 lost with a rider aboard"),),
-                counters=(("rejected_messages", 3), ("rides_completed", 10)), **ENV),
+                counters=(("rejected_messages", 3), ("rides_completed", 10)),
+                metrics=(("planning_ms_p50", 4.25),), **ENV),
 ]
 
 

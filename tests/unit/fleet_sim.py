@@ -1,0 +1,169 @@
+"""An in-process fleet for dispatcher tests: the real dispatcher core and real cart cores, no network.
+
+Commands the dispatcher returns are carried out at once (orders to the carts' executors via their encoded
+payloads, so the wire format is exercised too); cart states flow back as decoded messages. A fake clock keeps
+everything deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import schemas
+from cart_agent.core import CartCore
+from cart_agent.vehicle import SimulatedVehicle
+from dispatcher.core import Config, Dispatcher, Persist, PublishEvent, PublishOrder, Recovered, Reply
+from dispatcher.routes import RoutePlanner
+from planner import Course, GeoReference, Place, Terrain
+
+INF = math.inf
+TERRAINS = (Terrain(0, "rough", (100, 140, 40), 3.0), Terrain(1, "cart_path", (160, 160, 160), 1.0),
+            Terrain(2, "water", (40, 100, 220), INF), Terrain(3, "trees", (20, 80, 20), INF))
+
+
+def small_course() -> Course:
+    """A 120 x 200 m course: a path loop around a pond, a spur, places on the paths, two chargers."""
+    rows, cols = 120, 200
+    g = np.zeros((rows, cols), dtype=np.uint8)
+    g[18:21, 10:190] = 1  # north path (rows 18-20)
+    g[98:101, 10:190] = 1  # south path
+    g[18:101, 10:13] = 1  # west path
+    g[18:101, 187:190] = 1  # east path
+    g[40:80, 40:160] = 2  # the pond in the middle
+    g[55:64, 96:105] = 0  # an island in it: dry ground no cart can reach
+    g[0:2, :] = 3
+    places = {
+        "a": Place("a", (99, 20), "tee"), "b": Place("b", (99, 180), "tee"), "c": Place("c", (19, 20), "green"),
+        "d": Place("d", (19, 180), "green"), "e": Place("e", (60, 11), "green"), "f": Place("f", (60, 188), "tee"),
+        "clubhouse": Place("clubhouse", (99, 100), "clubhouse"),
+        "charger-1": Place("charger-1", (104, 100), "charger"), "charger-2": Place("charger-2", (104, 110), "charger"),
+    }
+    g[101:106, 95:115] = 1
+    return Course(name="small", resolution_m=1.0, terrain=g, terrains=TERRAINS,
+                  georef=GeoReference(46.5, 6.6, 0.0), places=places, source="tests:small")
+
+
+_COURSE = None
+
+
+def course() -> Course:
+    global _COURSE
+    if _COURSE is None:
+        _COURSE = small_course()
+    return _COURSE
+
+
+class Fleet:
+    """Dispatcher + carts in one process. ``t`` is the fake wall clock (unix seconds)."""
+
+    def __init__(self, carts: dict[str, str | tuple[float, float]], speedup: float = 10.0, recovered=None,
+                 journal=None, cfg: Config | None = None, battery: dict[str, float] | None = None, t0: float = 1.0e9,
+                 start_online: bool = True):
+        self.course = course()
+        self.t = t0
+        self.speedup = speedup
+        self.keys = schemas.Keys("test")
+        self.cfg = cfg or Config(site="test", speedup=speedup, settle_s=0.0, boarding_s=10.0, alighting_s=5.0)
+        self.planner = RoutePlanner(self.course)
+        self.journal = journal
+        self.core = Dispatcher(self.cfg, self.planner, recovered, now=self.t)
+        self.carts: dict[str, CartCore] = {}
+        self.online: set[str] = set()
+        self.events: dict[str, list[schemas.RideEvent]] = {}
+        self.replies: list[Reply] = []
+        self.batches: list[list] = []
+        self.orders_sent: list[tuple[str, schemas.Order]] = []
+        grid = self.planner.grid
+        for cid, where in carts.items():
+            cell = grid.cell_of(where) if isinstance(where, str) else grid.snap_xy(*where)
+            x, y = self.course.cell_to_xy(*cell)
+            vehicle = SimulatedVehicle(x, y, 0.0, battery=(battery or {}).get(cid, 1.0))
+            self.carts[cid] = CartCore(cid, self.keys, vehicle, speedup=speedup, mono=self.t)
+            if start_online:
+                self.bring_online(cid)
+
+    # --- plumbing -------------------------------------------------------------------------------------------
+    def apply(self, commands: list) -> list:
+        self.batches.append(commands)
+        persists = [c for c in commands if isinstance(c, Persist)]
+        if self.journal is not None:
+            self.journal.apply(persists)
+        for c in commands:
+            if isinstance(c, PublishOrder):
+                self.orders_sent.append((c.cart_id, c.order))
+                cart = self.carts.get(c.cart_id)
+                if cart is not None and c.cart_id in self.online:
+                    cart.on_order(schemas.encode(c.order), self.t)
+            elif isinstance(c, PublishEvent):
+                self.events.setdefault(c.event.ride_id, []).append(c.event)
+            elif isinstance(c, Reply):
+                self.replies.append(c)
+        return commands
+
+    def bring_online(self, cid: str) -> None:
+        self.online.add(cid)
+        self.apply(self.core.cart_online(cid, self.t))
+        self._report(cid)
+
+    def take_offline(self, cid: str) -> None:
+        self.online.discard(cid)
+        self.apply(self.core.cart_offline(cid, self.t))
+
+    def _report(self, cid: str) -> None:
+        core = self.carts[cid]
+        st = core.state_message(self.t)
+        self.apply(self.core.cart_state(schemas.decode(schemas.encode(st)), self.t))
+
+    def step(self, dt: float = 0.1) -> None:
+        """Advance the clock by ``dt`` wall seconds: carts move and report, the dispatcher ticks."""
+        self.t += dt
+        for cid, core in self.carts.items():
+            if cid not in self.online:
+                core.vehicle.step(dt * self.speedup)  # an offline cart still drives (network outage)
+                core._last_mono = self.t
+                core.executor.step(core.sim_time(self.t))
+                continue
+            for out in core.tick(self.t, self.t):
+                msg = schemas.decode(out.payload)
+                if out.reliable:
+                    self.apply(self.core.cart_state(msg, self.t))
+                else:
+                    self.core.cart_pose(msg, self.t)
+        self.apply(self.core.tick(self.t))
+
+    def run_until(self, predicate, max_s: float = 600.0, dt: float = 0.1) -> bool:
+        end = self.t + max_s
+        while self.t < end:
+            if predicate():
+                return True
+            self.step(dt)
+        return bool(predicate())
+
+    # --- rider side ------------------------------------------------------------------------------------------
+    def request(self, pickup, dropoff, request_id: str, passengers: int = 1) -> schemas.Message:
+        loc = lambda v: schemas.Location(place=v) if isinstance(v, str) else schemas.Location(x=v[0], y=v[1])  # noqa: E731
+        msg = schemas.RideRequest(request_id=request_id, pickup=loc(pickup), dropoff=loc(dropoff),
+                                  passengers=passengers)
+        token = object()
+        cmds = self.apply(self.core.request(msg, token, self.t))
+        return next(c.message for c in cmds if isinstance(c, Reply) and c.token is token)
+
+    def cancel(self, ride_id: str) -> Reply:
+        token = object()
+        cmds = self.apply(self.core.cancel(schemas.RideCancel(ride_id=ride_id), token, self.t))
+        return next(c for c in cmds if isinstance(c, Reply) and c.token is token)
+
+    def states(self, ride_id: str) -> list[str]:
+        return [e.state for e in self.events.get(ride_id, [])]
+
+    def ride(self, ride_id: str):
+        return self.core.rides[ride_id]
+
+    def done(self, *ride_ids: str) -> bool:
+        return all(not self.core.rides[r].open for r in ride_ids)
+
+
+def recovered_from(journal) -> Recovered:
+    return journal.load()
