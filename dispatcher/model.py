@@ -8,6 +8,7 @@ course). Rides, orders and incidents are what the journal stores (as JSON, see :
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,6 +30,17 @@ TRANSITIONS: dict[str, tuple[str, ...]] = {
 # The forward path of a ride; intermediate states are emitted when a cart's report skips some.
 FORWARD = ("assigned", "to_pickup", "boarding", "to_dropoff", "completed")
 CANCELLABLE = ("requested", "queued", "assigned", "to_pickup")
+
+
+def lifecycle_errors(states: list[str]) -> list[str]:
+    """What is wrong with a ride's sequence of states (empty when it follows TRANSITIONS from 'requested')."""
+    problems = []
+    if not states or states[0] != "requested":
+        problems.append(f"does not start with 'requested': {states[:3]}")
+    for a, b in itertools.pairwise(states):
+        if b not in TRANSITIONS.get(a, ()):
+            problems.append(f"illegal transition {a} -> {b}")
+    return problems
 ABOARD = ("boarding", "to_dropoff")
 TERMINAL = ("completed", "cancelled", "failed")
 

@@ -12,7 +12,7 @@ import schemas
 from dispatcher.assignment import match
 from dispatcher.core import Config, Persist, PublishEvent, PublishOrder, Reply
 from dispatcher.journal import Journal
-from dispatcher.model import TRANSITIONS
+from dispatcher.model import lifecycle_errors
 
 from .fleet_sim import Fleet
 
@@ -20,9 +20,13 @@ FULL = ["requested", "queued", "assigned", "to_pickup", "boarding", "to_dropoff"
 
 
 def assert_lifecycle(states):
-    assert states[0] == "requested"
-    for a, b in zip(states, states[1:], strict=False):
-        assert b in TRANSITIONS[a], f"illegal transition {a} -> {b} in {states}"
+    assert not lifecycle_errors(states), (lifecycle_errors(states), states)
+
+
+def test_lifecycle_checker_catches_illegal_sequences():
+    assert lifecycle_errors(FULL) == []
+    assert lifecycle_errors(["requested", "queued", "completed"]) == ["illegal transition queued -> completed"]
+    assert lifecycle_errors(["queued"])
 
 
 def test_a_ride_goes_through_its_whole_lifecycle():
