@@ -6,13 +6,7 @@ fails, and is ended by its pid/process group only. Waiting is always for an even
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -22,85 +16,21 @@ from typing import Any
 import zenoh
 
 import schemas
+from dispatcher import launch
+from dispatcher.launch import Process, free_port
 from schemas.transport import session_settings
 
-BIN = Path(sys.executable).parent
+__all__ = ["Probe", "Process", "Processes", "free_port", "wait_until"]
+
 ENCODING = "application/msgpack"
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.05):
-    """Poll ``predicate`` until it returns something truthy; fail with ``what`` after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
-        time.sleep(interval)
-
-
-class Proc:
-    """One child process, in its own process group, with its output in a log file."""
-
-    def __init__(self, name: str, args: list[str], log_dir: Path, env: dict | None = None):
-        self.name = name
-        self.args = args
-        self.log_path = log_dir / f"{name}.log"
-        self._log = open(self.log_path, "ab")  # noqa: SIM115 - closed in stop()
-        full_env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="false", CI="1")
-        full_env.update(env or {})
-        self.popen = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                      start_new_session=True, env=full_env)
-        self.pid = self.popen.pid
-
-    def log_text(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def wait_log(self, text: str, timeout: float) -> None:
-        wait_until(lambda: text in self.log_text() or self._dead(text), timeout, f"{self.name} to log {text!r}")
-        if text not in self.log_text():
-            raise AssertionError(f"{self.name} exited ({self.popen.returncode}) before logging {text!r}")
-
-    def _dead(self, _text: str) -> bool:
-        return self.popen.poll() is not None
-
-    def alive(self) -> bool:
-        return self.popen.poll() is None
-
-    def signal(self, sig: int) -> None:
-        if self.alive():
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.pid, sig)
-
-    def stop(self, timeout: float = 5.0) -> int | None:
-        """SIGTERM, wait up to ``timeout``, then SIGKILL the process group. Returns the exit code."""
-        if self.alive():
-            self.signal(signal.SIGCONT)
-            self.signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.signal(signal.SIGKILL)
-                self.popen.wait(5)
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.pid, signal.SIGKILL)  # anything the child left in its group
-        self._log.close()
-        return self.popen.returncode
-
-    def kill(self) -> None:
-        self.signal(signal.SIGKILL)
-        self.popen.wait(5)
+    """Poll ``predicate`` until truthy; fail the test naming ``what`` after ``timeout`` seconds."""
+    try:
+        return launch.wait_until(predicate, timeout, what, interval)
+    except TimeoutError as exc:
+        raise AssertionError(str(exc)) from None
 
 
 class Processes:
@@ -108,15 +38,14 @@ class Processes:
 
     def __init__(self, log_dir: Path):
         self.log_dir = log_dir
-        self.procs: list[Proc] = []
+        self.procs: list[Process] = []
 
-    def start(self, name: str, *args: str, env: dict | None = None) -> Proc:
-        exe = str(BIN / args[0]) if (BIN / args[0]).exists() else args[0]
-        proc = Proc(name, [exe, *args[1:]], self.log_dir, env)
+    def start(self, name: str, *args: str, env: dict | None = None) -> Process:
+        proc = Process(name, list(args), self.log_dir / f"{name}.log", env)
         self.procs.append(proc)
         return proc
 
-    def router(self, port: int, name: str = "router") -> Proc:
+    def router(self, port: int, name: str = "router") -> Process:
         proc = self.start(name, "fleet-router", "--listen", f"tcp/127.0.0.1:{port}")
         proc.wait_log("READY", 20)
         return proc

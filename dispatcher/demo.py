@@ -1,0 +1,252 @@
+"""``fleet-demo``: a live local fleet on the built-in course, from one command.
+
+    fleet-demo --carts 6 --rides 30 --speedup 10 --rrd demo.rrd [--seed S] [--course default]
+
+It starts a dispatcher (the site router, on a free loopback port) and one ``fleet-cart`` process per cart,
+sends a stream of realistic ride requests (clubhouse to tee 1, green k to tee k+1, to and from the halfway hut,
+some cancelled), shows progress, waits until every ride has ended, prints a summary and stops every process.
+Exit status 0 only when every ride that was not cancelled was completed. Logs and the journal go to ``--workdir``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import random
+import shutil
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+import schemas
+from cart_agent.zenoh_session import open_session
+from schemas import Location, RideEvent
+from schemas.transport import session_settings
+
+from .launch import Process, free_port, wait_until
+from .ride_cli import Client, Refused, Unavailable
+
+log = logging.getLogger("fleet-demo")
+
+START_PLACES = ("clubhouse", "parking", "halfway-hut", "charger-1", "tee-5", "green-3", "tee-8", "green-6",
+                "charger-2", "tee-2", "green-7", "tee-4")
+
+
+def ride_stream(rng: random.Random, n: int) -> list[tuple[str, str]]:
+    """Golfers' rides: to the first tee, from each green to the next tee, the halfway hut, back home."""
+    trips = [("clubhouse", "tee-1"), ("parking", "clubhouse"), ("green-4", "halfway-hut"), ("halfway-hut", "tee-5"),
+             ("green-9", "clubhouse"), ("clubhouse", "halfway-hut")]
+    trips += [(f"green-{k}", f"tee-{k + 1}") for k in range(1, 9)]
+    trips += [(f"tee-{k}", f"green-{k}") for k in (3, 6, 8)]
+    weights = [4, 1, 2, 2, 3, 1] + [3] * 8 + [1, 1, 1]
+    return [rng.choices(trips, weights)[0] for _ in range(n)]
+
+
+def pct(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
+    s = sorted(values)
+    k = min(len(s) - 1, max(0, round(q / 100 * (len(s) - 1))))
+    return s[k]
+
+
+class EventLog:
+    """Every ride event seen, with the wall time it arrived."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.events: dict[str, list[tuple[float, RideEvent]]] = {}
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        try:
+            ev = schemas.decode(sample.payload.to_bytes(), expect=RideEvent)
+        except schemas.SchemaError:
+            return
+        with self.lock:
+            self.events.setdefault(ev.ride_id, []).append((time.time(), ev))
+
+    def states(self, ride_id: str) -> list[str]:
+        with self.lock:
+            evs = sorted(self.events.get(ride_id, []), key=lambda e: e[1].event_index)
+        seen, out = set(), []
+        for _, e in evs:
+            if e.event_index not in seen:
+                seen.add(e.event_index)
+                out.append(e.state)
+        return out
+
+    def first(self, ride_id: str, state: str) -> float | None:
+        with self.lock:
+            return next((t for t, e in self.events.get(ride_id, []) if e.state == state), None)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="fleet-demo", description="Run a live local fleet on the built-in course.")
+    p.add_argument("--carts", type=int, default=6)
+    p.add_argument("--rides", type=int, default=30)
+    p.add_argument("--speedup", type=float, default=10.0)
+    p.add_argument("--rrd", default="demo.rrd", help="rerun recording to write ('' for none)")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--course", default="default")
+    p.add_argument("--cancel-fraction", type=float, default=0.1)
+    p.add_argument("--mean-gap-s", type=float, default=40.0, help="mean simulated seconds between requests")
+    p.add_argument("--workdir", default=".demo", help="logs and the ride journal go here (recreated)")
+    p.add_argument("--timeout-s", type=float, default=1200.0, help="give up after this many wall seconds")
+    p.add_argument("--planner", default="guided")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    if not (1 <= args.carts <= 100 and 1 <= args.rides <= 10000 and 0.1 <= args.speedup <= 100):
+        print("fleet-demo: use 1-100 carts, 1-10000 rides and a speed-up of 0.1-100", file=sys.stderr)
+        return 2
+    work = Path(args.workdir)
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    speed = str(args.speedup)
+    procs: list[Process] = []
+    rng = random.Random(args.seed)
+    t_start = time.time()
+    try:
+        disp_args = ["fleet-dispatcher", "--site", "demo", "--course", args.course, "--listen", endpoint,
+                     "--db", str(work / "rides.sqlite"), "--speedup", speed, "--planner", args.planner]
+        if args.rrd:
+            disp_args += ["--rrd", args.rrd]
+        dispatcher = Process("dispatcher", disp_args, work / "dispatcher.log")
+        procs.append(dispatcher)
+        log.info("starting the dispatcher on %s (log: %s)", endpoint, dispatcher.log_path)
+        dispatcher.wait_log("READY", 120)
+        for i in range(args.carts):
+            cid = f"cart-{i + 1:02d}"
+            battery = "0.22" if i == 2 else f"{rng.uniform(0.6, 1.0):.2f}"  # one cart starts low: it charges first
+            cart = Process(cid, ["fleet-cart", "--id", cid, "--site", "demo", "--connect", endpoint, "--course",
+                                 args.course, "--start", START_PLACES[i % len(START_PLACES)], "--speedup", speed,
+                                 "--battery", battery, "--wait"], work / f"{cid}.log")
+            procs.append(cart)
+        session = open_session(session_settings("client", connect=[endpoint], lease_ms=None, wait=True))
+        try:
+            return run_rides(args, session, procs, rng, t_start)
+        finally:
+            session.close()
+    except (TimeoutError, RuntimeError) as exc:
+        print(f"fleet-demo: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("fleet-demo: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        codes = {p.name: p.stop() for p in reversed(procs)}
+        bad = {n: c for n, c in codes.items() if c not in (0, None)}
+        if bad:
+            print(f"fleet-demo: processes that did not stop cleanly: {bad}", file=sys.stderr)
+        else:
+            log.info("all %d processes stopped cleanly", len(procs))
+
+
+def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: float) -> int:
+    client = Client(session, "demo", timeout=10.0, sender="fleet-demo")
+    events = EventLog()
+    _sub = session.declare_subscriber(client.keys.all_ride_events, events)
+    wait_until(lambda: sum(c.online for c in client.fleet().carts) >= args.carts, 120,
+               f"{args.carts} carts to come online")
+    log.info("%d carts online; sending %d rides (one every %.0f simulated s on average, %d%% cancelled)",
+             args.carts, args.rides, args.mean_gap_s, round(100 * args.cancel_fraction))
+    plan = ride_stream(rng, args.rides)
+    to_cancel = set(rng.sample(range(len(plan)), round(args.cancel_fraction * len(plan))))
+    rides: dict[str, tuple[str, str]] = {}
+    requested_at: dict[str, float] = {}
+    cancel_at: dict[str, float] = {}
+    cancelled: set[str] = set()
+    next_request = time.time()
+    last_progress = 0.0
+    deadline = time.time() + args.timeout_s
+    i = 0
+    while True:
+        now = time.time()
+        if now > deadline:
+            log.error("giving up after %.0f s: rides still open", args.timeout_s)
+            break
+        if i < len(plan) and now >= next_request:
+            pickup, dropoff = plan[i]
+            try:
+                acc = client.request(Location(place=pickup), Location(place=dropoff), request_id=f"demo-{args.seed}-{i}")
+            except (Refused, Unavailable) as exc:
+                log.error("request %d (%s -> %s) failed: %s", i, pickup, dropoff, exc)
+                return 1
+            rides[acc.ride_id] = (pickup, dropoff)
+            requested_at[acc.ride_id] = now
+            if i in to_cancel:  # the rider changes plans a little while after asking
+                cancel_at[acc.ride_id] = now + rng.uniform(2.0, 15.0) / args.speedup
+            i += 1
+            next_request = now + rng.expovariate(1.0 / args.mean_gap_s) / args.speedup
+        for ride_id, when in list(cancel_at.items()):
+            if now >= when:
+                del cancel_at[ride_id]
+                try:
+                    client.cancel(ride_id, "changed plans")
+                    cancelled.add(ride_id)
+                except Refused as exc:
+                    log.info("cancel of %s refused (%s): the rider kept the ride", ride_id, exc.msg.code)
+        done = [r for r in rides if (s := events.states(r)) and s[-1] in schemas.TERMINAL_RIDE_STATES]
+        if now - last_progress >= 5.0:
+            last_progress = now
+            fs = client.fleet()
+            modes: dict[str, int] = {}
+            for c in fs.carts:
+                modes[c.mode or "unknown"] = modes.get(c.mode or "unknown", 0) + 1
+            log.info("t=%4.0fs  rides %d/%d requested, %d ended, %d waiting | carts: %s", now - t_start, i, len(plan),
+                     len(done), fs.counter("rides_waiting"), ", ".join(f"{n} {m}" for m, n in sorted(modes.items())))
+            dead = [p.name for p in procs if not p.alive()]
+            if dead:
+                log.error("processes died: %s; see their logs in %s", ", ".join(dead), args.workdir)
+                return 1
+        if i == len(plan) and len(done) == len(rides) and not cancel_at:
+            break
+        time.sleep(0.05)
+    return summary(args, client, events, rides, requested_at, t_start)
+
+
+def summary(args, client: Client, events: EventLog, rides, requested_at, t_start: float) -> int:
+    final = {r: (events.states(r) or ["?"])[-1] for r in rides}
+    completed = [r for r, s in final.items() if s == "completed"]
+    cancelled = [r for r, s in final.items() if s == "cancelled"]
+    failed = [r for r, s in final.items() if s not in ("completed", "cancelled")]
+    k = args.speedup
+    waits = [(events.first(r, "boarding") - requested_at[r]) * k for r in completed if events.first(r, "boarding")]
+    trips = [(events.first(r, "completed") - events.first(r, "boarding")) * k for r in completed
+             if events.first(r, "boarding") and events.first(r, "completed")]
+    fs = client.fleet(include_finished=True)
+    print()
+    print("=" * 72)
+    print(f"fleet-demo summary ({len(rides)} rides, {args.carts} carts, speed-up {k:g}, "
+          f"{time.time() - t_start:.0f} s wall)")
+    print(f"  rides: {len(completed)} completed, {len(cancelled)} cancelled, {len(failed)} failed or unfinished")
+    if waits:
+        print(f"  wait (request to boarding), simulated s: mean {statistics.mean(waits):.0f}, p95 {pct(waits, 95):.0f}")
+    if trips:
+        print(f"  trip (boarding to drop-off), simulated s: mean {statistics.mean(trips):.0f}, p95 {pct(trips, 95):.0f}")
+    p50, p95 = fs.metric("planning_ms_p50"), fs.metric("planning_ms_p95")
+    if p50 is not None:
+        print(f"  route planning per leg: p50 {p50:.1f} ms, p95 {p95:.1f} ms, max {fs.metric('planning_ms_max'):.1f} ms")
+    dist = ", ".join(f"{c.cart_id} {c.odometer_m / 1000:.2f} km" for c in fs.carts if c.odometer_m is not None)
+    print(f"  distance per cart: {dist}")
+    print(f"  charging orders: {fs.counter('charge_orders')}, incidents: {len(fs.incidents)}, "
+          f"malformed messages: {fs.counter('bad_messages')}")
+    for r in failed:
+        print(f"  NOT COMPLETED: {r} {rides[r][0]} -> {rides[r][1]}: {events.states(r)}")
+    print("=" * 72)
+    (Path(args.workdir) / "summary.json").write_text(json.dumps({
+        "completed": len(completed), "cancelled": len(cancelled), "failed": len(failed),
+        "wait_s": waits, "trip_s": trips, "states": {r: events.states(r) for r in rides}}, indent=1))
+    if args.rrd:
+        print(f"Recording: {args.rrd}  (open it with: rerun {args.rrd})")
+    return 0 if not failed else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
