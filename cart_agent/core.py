@@ -24,6 +24,7 @@ POSE_PERIOD_SIM_S = 0.1  # 10 Hz of simulated time
 POSE_MIN_WALL_S = 0.02  # but never more than 50 poses per wall second
 STATE_PERIOD_SIM_S = 1.0  # a CartState at least once a simulated second
 STATE_MIN_WALL_S = 0.1  # and at most 10 periodic states per wall second
+MAX_TICK_WALL_S = 0.25  # longest wall-time step simulated in one tick
 
 
 @dataclass(frozen=True)
@@ -100,8 +101,18 @@ class CartCore:
 
     # --- time -----------------------------------------------------------------------------------------------
     def tick(self, mono: float, wall: float) -> list[Outgoing]:
-        """Advance the simulation to ``mono`` and return the messages due."""
-        dt = max(0.0, mono - self._last_mono) * self.speedup
+        """Advance the simulation to ``mono`` and return the messages due.
+
+        A jump of the wall clock (the process was frozen, or starved of CPU) is not turned into a jump of the
+        cart: at most ``MAX_TICK_WALL_S`` of wall time is simulated per tick, the rest is skipped.
+        """
+        gap = max(0.0, mono - self._last_mono)
+        if gap > MAX_TICK_WALL_S:
+            self._mono0 += gap - MAX_TICK_WALL_S  # simulated time does not pass while frozen
+            if gap > 1.0:
+                log.warning("the agent was not scheduled for %.1f s (frozen?); the cart did not move meanwhile", gap)
+            gap = MAX_TICK_WALL_S
+        dt = gap * self.speedup
         self._last_mono = mono
         self.vehicle.step(dt)
         now = self.sim_time(mono)

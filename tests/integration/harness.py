@@ -130,3 +130,62 @@ class Probe:
 
     def close(self) -> None:
         self.session.close()
+
+
+class Site:
+    """A dispatcher (the router) and carts on one free port, plus a probe and a rider client."""
+
+    def __init__(self, procs: Processes, port: int, tmp_path: Path, probe_factory, speedup: float = 20.0):
+        self.procs = procs
+        self.port = port
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.tmp = tmp_path
+        self.speedup = str(speedup)
+        self.db = tmp_path / "rides.sqlite"
+        self.probe_factory = probe_factory
+        self.probe: Probe | None = None
+        self.client = None
+
+    def dispatcher(self, name: str = "dispatcher", *extra: str) -> Process:
+        proc = self.procs.start(name, "fleet-dispatcher", "--site", "demo", "--listen", self.endpoint, "--db",
+                                str(self.db), "--speedup", self.speedup, "--no-warmup", "--settle-s", "1.5",
+                                "--boarding-s", "10", "--alighting-s", "5", *extra)
+        proc.wait_log("READY", 60)
+        if self.probe is None:
+            from dispatcher.ride_cli import Client
+
+            self.probe = self.probe_factory(self.port)
+            self.client = Client(self.probe.session, "demo", timeout=10.0, sender="test-rider")
+        return proc
+
+    def cart(self, cid: str, start: str, *extra: str) -> Process:
+        return self.procs.start(cid, "fleet-cart", "--id", cid, "--site", "demo", "--connect", self.endpoint,
+                                "--start", start, "--speedup", self.speedup, "--wait", *extra)
+
+    def wait_online(self, n: int, timeout: float = 60.0) -> None:
+        wait_until(lambda: sum(c.online and c.mode is not None for c in self.client.fleet().carts) >= n, timeout,
+                   f"{n} carts online at the dispatcher")
+
+    def request(self, pickup: str, dropoff: str, request_id: str):
+        return self.client.request(schemas.Location(place=pickup), schemas.Location(place=dropoff),
+                                   request_id=request_id)
+
+    def states(self, ride_id: str) -> list[str]:
+        """The ride's distinct events in order (de-duplicated by event_index, across dispatcher restarts)."""
+        with self.probe.lock:
+            events = list(self.probe.events.get(ride_id, []))
+        by_index = {}
+        for e in events:
+            by_index.setdefault(e.event_index, e)
+        return [by_index[i].state for i in sorted(by_index)]
+
+    def events(self, ride_id: str) -> list[schemas.RideEvent]:
+        with self.probe.lock:
+            events = list(self.probe.events.get(ride_id, []))
+        by_index = {}
+        for e in events:
+            by_index.setdefault(e.event_index, e)
+        return [by_index[i] for i in sorted(by_index)]
+
+    def ended(self, *ride_ids: str) -> bool:
+        return all((s := self.states(r)) and s[-1] in schemas.TERMINAL_RIDE_STATES for r in ride_ids)

@@ -117,7 +117,14 @@ class Fleet:
         self.apply(self.core.cart_state(schemas.decode(schemas.encode(st)), self.t))
 
     def step(self, dt: float = 0.1) -> None:
-        """Advance the clock by ``dt`` wall seconds: carts move and report, the dispatcher ticks."""
+        """Advance the clock by ``dt`` wall seconds (in steps of at most 0.1 s): carts move and report, the
+        dispatcher ticks."""
+        while dt > 0.1 + 1e-9:
+            self._step(0.1)
+            dt -= 0.1
+        self._step(dt)
+
+    def _step(self, dt: float) -> None:
         self.t += dt
         for cid, core in self.carts.items():
             if cid not in self.online:

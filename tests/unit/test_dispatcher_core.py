@@ -212,7 +212,7 @@ def test_cart_lost_with_a_rider_aboard_raises_an_incident_and_sends_a_rescue():
     f.take_offline("cart-01")
     lost.hold()  # it really broke down
     f.step(1.5)
-    assert f.ride(ride).state in ("stranded", "assigned")
+    assert f.ride(ride).state in ("stranded", "assigned", "to_pickup")
     incident = next(iter(f.core.incidents.values()))
     assert incident.kind == "stranded_rider" and incident.cart_id == "cart-01" and not incident.resolved
     status = f.core.fleet_snapshot()
