@@ -1,0 +1,1 @@
+"""fairway benchmarks: ``make bench`` (python -m bench.run) writes docs/benchmarks.md."""
