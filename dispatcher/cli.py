@@ -69,10 +69,14 @@ def build_core(args, course, now: float, journal: Journal) -> Dispatcher:
 
 
 def warm_up(core: Dispatcher, enabled: bool) -> None:
-    """Compile the planner's kernels and precompute the distance field of every named place (progress logged)."""
+    """Compile the planner's kernels, prepare the landmark heuristic and the distance field of every named place
+    (progress logged)."""
     t0 = time.perf_counter()
     grid = core.grid
     names = sorted(core.course.places)
+    if enabled:
+        grid.grid.prepare_landmarks(8)  # exact A* (and each segment of segmented A*) then expands far fewer cells
+        log.info("landmark heuristic ready (%.1f s)", time.perf_counter() - t0)
     try:
         core.planner.plan(grid.cell_of(names[0]), grid.cell_of(names[-1]))
     except RouteError as exc:

@@ -385,3 +385,99 @@ def shortcut_kernel(cost, rows, cols, cells, step_cost):
         nkeep += 1
         a = best
     return keep[:nkeep].copy()
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _landmark_h(lm, nb, gvals, act, na, margin):
+    """Differential heuristic: max over active landmarks L of d(L,goal) - d(L,n) and d(n,L) - d(goal,L).
+
+    ``lm[n, 2l]`` = d(L_l -> n), ``lm[n, 2l + 1]`` = d(n -> L_l) (float32). ``margin`` covers float32 rounding so
+    the estimate stays a lower bound (admissible).
+    """
+    best = 0.0
+    for j in range(na):
+        l2 = 2 * act[j]
+        a = gvals[2 * j] - lm[nb, l2]
+        b = lm[nb, l2 + 1] - gvals[2 * j + 1]
+        if a > best:
+            best = a
+        if b > best:
+            best = b
+    best -= margin
+    return best if best > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def astar_landmark_kernel(cost, rows, cols, start, goal, lm, act, margin, g, parent, stamp, pos, hcache,
+                          hf, hg, hn, gen):
+    """Exact A* with a landmark (ALT) heuristic; same work arrays as :func:`astar_kernel` plus ``hcache``.
+
+    The float32 landmark table makes the heuristic admissible but possibly a hair inconsistent, so a closed
+    cell that is reached more cheaply is reopened (rare); the result is optimal either way.
+    """
+    cap = hn.size
+    na = act.size
+    gvals = np.empty(2 * na)
+    for j in range(na):
+        gvals[2 * j] = lm[goal, 2 * act[j]]
+        gvals[2 * j + 1] = lm[goal, 2 * act[j] + 1]
+    stamp[start] = gen
+    g[start] = 0.0
+    parent[start] = -1
+    h0 = _landmark_h(lm, start, gvals, act, na, margin)
+    hcache[start] = h0
+    hf[0] = h0
+    hg[0] = 0.0
+    hn[0] = start
+    pos[start] = 0
+    size = 1
+    expanded = 0
+    while size > 0:
+        cur = hn[0]
+        size -= 1
+        if size > 0:
+            _pop(hf, hg, hn, pos, size)
+        pos[cur] = -1
+        expanded += 1
+        if cur == goal:
+            return FOUND, expanded
+        r = cur // cols
+        c = cur - r * cols
+        gcur = g[cur]
+        for k in range(8):
+            nr = r + DR[k]
+            nc = c + DC[k]
+            if nr < 0 or nr >= rows or nc < 0 or nc >= cols:
+                continue
+            nb = nr * cols + nc
+            w = cost[nb]
+            if not w < INF:
+                continue
+            if k >= 4:
+                if not (cost[r * cols + nc] < INF and cost[nr * cols + c] < INF):
+                    continue
+                ng = gcur + SQRT2 * w
+            else:
+                ng = gcur + w
+            if stamp[nb] == gen:
+                if ng >= g[nb]:
+                    continue
+                p = pos[nb]
+                if p < 0:  # reopen
+                    if size >= cap:
+                        return HEAP_FULL, expanded
+                    p = size
+                    size += 1
+                h = hcache[nb]
+            else:
+                if size >= cap:
+                    return HEAP_FULL, expanded
+                stamp[nb] = gen
+                h = _landmark_h(lm, nb, gvals, act, na, margin)
+                hcache[nb] = h
+                p = size
+                size += 1
+            g[nb] = ng
+            parent[nb] = cur
+            _rise(hf, hg, hn, pos, p, ng + h, ng, nb)
+    return NO_PATH, expanded

@@ -44,6 +44,16 @@ class CostGrid:
         self.passable_cells = int(finite)
         self._labels: np.ndarray | None = None
         self._coarse: dict[int, CostGrid] = {}
+        self.landmarks = None  # a planner.landmarks.Landmarks once prepare_landmarks() ran
+
+    def prepare_landmarks(self, count: int = 8):
+        """Precompute the landmark heuristic (one forward and one reverse Dijkstra per landmark); exact A* on
+        this grid then uses it by default. Returns the Landmarks."""
+        from .landmarks import Landmarks
+
+        if self.landmarks is None or self.landmarks.count != count:
+            self.landmarks = Landmarks(self, count)
+        return self.landmarks
 
     @classmethod
     def of(cls, cost: Any) -> CostGrid:

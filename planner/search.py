@@ -11,10 +11,11 @@ from typing import Any
 import numpy as np
 
 from . import _kernels, workspace
-from .errors import NoPathError
+from .errors import NoPathError, PlanningError
 from .grid import Cell, CostGrid
 
 SQRT2 = float(np.sqrt(2.0))
+_LM_MARGIN = 1.0e-3  # see planner.landmarks.MARGIN
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,16 +80,37 @@ def step_costs(grid: CostGrid, cells: np.ndarray) -> np.ndarray:
     return out
 
 
-def _run_astar(grid: CostGrid, s: int, t: int) -> tuple[np.ndarray, int]:
-    """Run the A* kernel between flat cells; return (cells, expanded) or raise NoPathError."""
+HEURISTICS = ("auto", "octile", "landmarks")
+
+
+def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto") -> tuple[np.ndarray, int]:
+    """Run the A* kernel between flat cells; return (cells, expanded) or raise NoPathError.
+
+    ``heuristic``: "octile" (octile distance x cheapest cost), "landmarks" (needs grid.prepare_landmarks()), or
+    "auto" (landmarks when prepared, else octile).
+    """
+    if heuristic not in HEURISTICS:
+        raise PlanningError(f"heuristic must be one of {', '.join(HEURISTICS)}, got {heuristic!r}")
+    lm = grid.landmarks if heuristic != "octile" else None
+    if heuristic == "landmarks" and lm is None:
+        raise PlanningError("heuristic='landmarks' needs grid.prepare_landmarks() first")
     ws = workspace.get(grid.rows * grid.cols)
     total_expanded = 0
+    if lm is not None:
+        act = lm.active(s, t)
+        hcache = ws.ensure_hcache()
     while True:
         gen = ws.next_gen()
-        status, expanded = _kernels.astar_kernel(
-            grid.flat, grid.rows, grid.cols, s, t, grid.min_cost,
-            ws.g, ws.parent, ws.stamp, ws.pos, ws.heap_f, ws.heap_g, ws.heap_n, gen,
-        )
+        if lm is not None:
+            status, expanded = _kernels.astar_landmark_kernel(
+                grid.flat, grid.rows, grid.cols, s, t, lm.table, act, _LM_MARGIN,
+                ws.g, ws.parent, ws.stamp, ws.pos, hcache, ws.heap_f, ws.heap_g, ws.heap_n, gen,
+            )
+        else:
+            status, expanded = _kernels.astar_kernel(
+                grid.flat, grid.rows, grid.cols, s, t, grid.min_cost,
+                ws.g, ws.parent, ws.stamp, ws.pos, ws.heap_f, ws.heap_g, ws.heap_n, gen,
+            )
         total_expanded += expanded
         if status == _kernels.HEAP_FULL:
             ws.grow_heap()
@@ -100,17 +122,19 @@ def _run_astar(grid: CostGrid, s: int, t: int) -> tuple[np.ndarray, int]:
         return _kernels.trace_path(ws.parent, s, t, grid.cols), expanded
 
 
-def astar(cost: Any, start: Any, goal: Any) -> Path:
+def astar(cost: Any, start: Any, goal: Any, heuristic: str = "auto") -> Path:
     """Optimal 8-neighbour path from ``start`` to ``goal`` (both ``(row, col)``), with no corner cutting.
 
     ``cost`` is a 2-D array (cost per metre, ``np.inf`` impassable), a :class:`CostGrid`, or a course (then its
     default planning grid is used and ``start``/``goal`` may be place names). Ties are broken deterministically.
+    ``heuristic``: "octile", "landmarks" (see :meth:`CostGrid.prepare_landmarks`) or "auto" (landmarks when
+    the grid has them). Every heuristic is admissible: the path is optimal whichever is used.
     Raises OutsideGridError, ImpassableError or NoPathError (all PlanningError).
     """
     grid, start, goal = _resolve(cost, start, goal)
     s = grid.check(start, "start")
     t = grid.check(goal, "goal")
-    cells, expanded = _run_astar(grid, s, t)
+    cells, expanded = _run_astar(grid, s, t, heuristic)
     return Path(cells=cells, cost=float(step_costs(grid, cells).sum()), expanded=int(expanded))
 
 

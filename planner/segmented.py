@@ -110,13 +110,14 @@ def join_cells(pieces: list[np.ndarray]) -> np.ndarray:
 
 
 def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: str = "line",
-                    coarse_factor: int | None = None) -> Path:
+                    coarse_factor: int | None = None, heuristic: str = "auto") -> Path:
     """A* in ``segments`` pieces joined at split points; feasible, near-optimal, and faster on long queries.
 
     ``split="line"`` is the paper's method; ``split="guided"`` places the split points on a coarse exact plan.
     ``cost``, ``start`` and ``goal`` are as for :func:`planner.astar`. If a segment has no path (a split point
     landed in a pocket cut off from the route), that split point is dropped and the segment extended to the next
-    one, so the result exists whenever start and goal are connected.
+    one, so the result exists whenever start and goal are connected. ``heuristic`` is passed to each segment's
+    A* (see :func:`planner.astar`).
     """
     if not isinstance(segments, int) or isinstance(segments, bool) or segments < 1:
         raise PlanningError(f"segments must be a positive integer, got {segments!r}")
@@ -146,7 +147,7 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
         while True:
             b = waypoints[j]
             try:
-                cells, n = _run_astar(grid, a[0] * grid.cols + a[1], b[0] * grid.cols + b[1])
+                cells, n = _run_astar(grid, a[0] * grid.cols + a[1], b[0] * grid.cols + b[1], heuristic)
                 expanded += n
                 break
             except NoPathError:

@@ -5,8 +5,8 @@ position and a target mark) plus a binary heap. Allocating and clearing those on
 than a short search itself, so one :class:`Workspace` per thread is kept and grown when a larger grid arrives.
 A generation counter makes the per-cell arrays valid for the current search only, so no clearing is needed.
 
-Memory: 24 bytes per cell (float64 + 4 x int32) plus 20 bytes per heap slot; the heap starts at a quarter of
-the grid and doubles only when a search needs it.
+Memory: 24 bytes per cell (float64 + 4 x int32), 8 more for landmark searches, plus 20 bytes per heap slot;
+the heap starts at a quarter of the grid and doubles only when a search needs it.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ class Workspace:
         self.stamp = np.empty(0, dtype=np.int32)
         self.pos = np.empty(0, dtype=np.int32)
         self.mark = np.empty(0, dtype=np.int32)
+        self.hcache = np.empty(0, dtype=np.float64)
         self.heap_f = np.empty(0, dtype=np.float64)
         self.heap_g = np.empty(0, dtype=np.float64)
         self.heap_n = np.empty(0, dtype=np.int32)
@@ -45,12 +46,19 @@ class Workspace:
         self.stamp = np.zeros(cells, dtype=np.int32)
         self.pos = np.empty(cells, dtype=np.int32)
         self.mark = np.zeros(cells, dtype=np.int32)
+        self.hcache = np.empty(0, dtype=np.float64)  # allocated on the first landmark search
         self.gen = 0
         heap = max(1024, cells // 4)
         if self.heap_n.size < heap:
             self.heap_f = np.empty(heap, dtype=np.float64)
             self.heap_g = np.empty(heap, dtype=np.float64)
             self.heap_n = np.empty(heap, dtype=np.int32)
+
+    def ensure_hcache(self) -> np.ndarray:
+        """Per-cell heuristic cache for landmark searches (8 bytes per cell, allocated on first use)."""
+        if self.hcache.size < self.capacity:
+            self.hcache = np.empty(self.capacity, dtype=np.float64)
+        return self.hcache
 
     def next_gen(self) -> int:
         """Start a new search: return a generation number not used since the stamps were last cleared."""
@@ -71,7 +79,8 @@ class Workspace:
     @property
     def nbytes(self) -> int:
         """Bytes held by all work arrays."""
-        return sum(a.nbytes for a in (self.g, self.parent, self.stamp, self.pos, self.mark, self.heap_f, self.heap_g, self.heap_n))
+        return sum(a.nbytes for a in (self.g, self.parent, self.stamp, self.pos, self.mark, self.hcache, self.heap_f,
+                                       self.heap_g, self.heap_n))
 
 
 _local = threading.local()

@@ -184,3 +184,41 @@ def test_workspace_is_reused_and_heap_grows_on_demand(monkeypatch):
     t.join()
     assert grows, "the heap never had to grow"
     assert result["path"].cost == pytest.approx(reference_cost(cost, (0, 0), (119, 119)), rel=1e-9)
+
+
+@given(grids(max_side=16))
+def test_landmark_heuristic_keeps_astar_optimal(case):
+    cost, start, goal = case
+    grid = CostGrid(cost)
+    grid.prepare_landmarks(count=3)
+    ref = reference_cost(cost, start, goal)
+    if not np.isfinite(ref):
+        with pytest.raises(NoPathError):
+            astar(grid, start, goal, heuristic="landmarks")
+        return
+    path = astar(grid, start, goal, heuristic="landmarks")
+    assert_valid_path(cost, path.cells, start, goal)
+    assert path.cost == pytest.approx(ref, rel=1e-9, abs=1e-9)
+
+
+def test_landmarks_expand_fewer_cells_on_the_course():
+    from planner import load_course
+
+    grid = load_course("default").planning_grid().grid
+    course = load_course("default")
+    start, goal = course.planning_grid().cell_of("charger-1"), course.planning_grid().cell_of("green-6")
+    plain = astar(grid, start, goal, heuristic="octile")
+    grid.prepare_landmarks(count=4)
+    try:
+        alt = astar(grid, start, goal)  # auto: uses the landmarks now
+        assert alt.cost == pytest.approx(plain.cost, rel=1e-9)
+        assert alt.expanded < 0.8 * plain.expanded
+    finally:
+        grid.landmarks = None  # the course is cached: leave it as other tests expect
+
+
+def test_landmark_heuristic_must_be_prepared():
+    with pytest.raises(PlanningError, match="prepare_landmarks"):
+        astar(np.ones((3, 3)), (0, 0), (2, 2), heuristic="landmarks")
+    with pytest.raises(PlanningError, match="heuristic must be one of"):
+        astar(np.ones((3, 3)), (0, 0), (2, 2), heuristic="magic")
