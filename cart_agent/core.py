@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import secrets
+import time
 from dataclasses import dataclass
 
 import schemas
@@ -68,8 +69,9 @@ class CartCore:
         return (mono - self._mono0) * self.speedup
 
     # --- inputs ---------------------------------------------------------------------------------------------
-    def on_order(self, payload: bytes, mono: float) -> str:
-        """Decode and apply an order payload; a malformed one is counted, logged and reported, never raised."""
+    def on_order(self, payload: bytes, mono: float, wall: float | None = None) -> str:
+        """Decode and apply an order payload; a malformed one is counted, logged and reported, never raised.
+        ``wall`` (unix seconds, default now) places the order's schedule on the cart's clock."""
         now = self.sim_time(mono)
         try:
             order = schemas.decode(payload, expect=Order)
@@ -78,7 +80,11 @@ class CartCore:
             log.warning("rejected malformed order payload (%d bytes): %s", len(payload), exc)
             self.executor.report_error("malformed_order", "warning", f"rejected a malformed order: {exc}"[:500], now)
             return "malformed"
-        return self.executor.receive(order, now)
+        origin = None
+        if order.schedule and order.schedule_t0 is not None:
+            # Schedule time 0 is wall time schedule_t0; schedule entries are simulated seconds after it.
+            origin = now - ((time.time() if wall is None else wall) - order.schedule_t0) * self.speedup
+        return self.executor.receive(order, now, origin)
 
     def on_oversized(self, size: int, mono: float) -> None:
         """An order payload too large to even read (over the protocol's 1 MiB)."""
@@ -147,6 +153,7 @@ class CartCore:
             order_status=ex.status, ride_id=order.ride_id if order else None, waypoint_index=ex.waypoint_index,
             stops_done=ex.stops_done, last_action=ex.last_action, errors=ex.errors,
             rejected_messages=self.rejected_messages, odometer_m=getattr(self.vehicle, "odometer_m", 0.0),
+            late_s=ex.late_s,
         )
         return self._stamp(msg, wall)
 

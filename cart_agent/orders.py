@@ -62,13 +62,21 @@ class OrderExecutor:
         self.dwell_until: float | None = None
         self.dwell_started: float | None = None
         self.pending: Order | None = None  # an update that arrived during a stop, applied when the stop ends
+        self.pending_origin: float | None = None
+        self.sched_origin: float | None = None  # executor time of the current order's schedule time 0
+        self.late_s = 0.0  # how far behind its schedule the cart passed its last waypoint (s; < 0 = early)
+        self._passed = -1
         self._finished: OrderedDict[str, int] = OrderedDict()  # order_id -> last update id, for ended orders
         self._errors: dict[str, tuple[ErrorItem, float]] = {}
         self._dirty = True
 
     # --- inputs ---------------------------------------------------------------------------------------------
-    def receive(self, order: Order, now: float) -> str:
-        """Apply an order; returns what happened: new, update, cancelled, stale, repeat, wrong_cart, unknown_cancel."""
+    def receive(self, order: Order, now: float, sched_origin: float | None = None) -> str:
+        """Apply an order; returns what happened: new, update, cancelled, stale, repeat, wrong_cart, unknown_cancel.
+
+        ``sched_origin`` is the executor time (simulated seconds) of the order's schedule time 0, when it has a
+        schedule: waypoint i must not be passed before ``sched_origin + order.schedule[i]``.
+        """
         if order.cart_id != self.cart_id:
             self._error("wrong_cart", "warning", f"order {order.order_id} is for {order.cart_id}, not {self.cart_id}", now)
             return "wrong_cart"
@@ -112,14 +120,15 @@ class OrderExecutor:
         if is_update and self.status == "active" and self.dwell_until is not None:
             # Finish the stop in progress (riders are boarding); the update takes effect when the dwell ends.
             self.pending = order
+            self.pending_origin = sched_origin
             self.update_id = order.order_update_id
             self._dirty = True
             log.info("order %s update %d: applied after the current stop", order.order_id, order.order_update_id)
             return "update"
-        self._apply(order, is_update)
+        self._apply(order, is_update, sched_origin)
         return "update" if is_update else "new"
 
-    def _apply(self, order: Order, is_update: bool) -> None:
+    def _apply(self, order: Order, is_update: bool, sched_origin: float | None = None) -> None:
         """Start driving ``order``: from its first waypoint if new, from the point nearest the cart if an update.
         ``stops_done`` counts the stops of this order update, so it restarts at 0."""
         self.order = order
@@ -127,6 +136,9 @@ class OrderExecutor:
         self.status = "active"
         self.stops_done = 0
         self.pending = None
+        self.sched_origin = sched_origin if order.schedule else None
+        self.late_s = 0.0
+        self._passed = -1
         if not is_update:
             self.last_action = None
         self.dwell_until = None
@@ -180,25 +192,57 @@ class OrderExecutor:
             self.stops_done += 1
             self._dirty = True
             if self.pending is not None:
-                self._apply(self.pending, True)
+                self._apply(self.pending, True, self.pending_origin)
             else:
                 self._next_leg()
             return
         if not self.vehicle.arrived:
+            self._keep_schedule(now)
             return
+        self.vehicle.set_speed_limit(None)
         leg = self.legs[self.leg_index]
         if leg.stop is None:
             self._next_leg()
             return
         stop = order.stops[leg.stop]
-        self.last_action = stop.action
+        self._note_passed(stop.index, now)
+        if stop.action != "wait":
+            self.last_action = stop.action
         self.dwell_started = now
         self.dwell_until = now + stop.dwell_s
+        if self.sched_origin is not None and stop.index < len(order.schedule):
+            # A timed hold (or any stop) lasts at least until the schedule lets the cart pass this waypoint.
+            self.dwell_until = max(self.dwell_until, self.sched_origin + order.schedule[stop.index])
         if stop.action == "charge":
             self.vehicle.set_charging(True)
         self._dirty = True
         log.info("order %s: at %s stop (waypoint %d), dwelling %.0f s", order.order_id, stop.action, stop.index,
                  stop.dwell_s)
+
+    def _note_passed(self, index: int, now: float) -> None:
+        if self.sched_origin is not None and index > self._passed and index < len(self.order.schedule):
+            self._passed = index
+            self.late_s = now - (self.sched_origin + self.order.schedule[index])
+
+    def _keep_schedule(self, now: float) -> None:
+        """Not ahead of schedule: cap the speed so the next waypoint is not reached before its time."""
+        order = self.order
+        if self.sched_origin is None:
+            return
+        j = self.waypoint_index
+        if 0 < j <= len(order.waypoints):
+            self._note_passed(j - 1, now)
+        if j >= len(order.waypoints):
+            self.vehicle.set_speed_limit(None)
+            return
+        due = self.sched_origin + order.schedule[j]
+        p = self.vehicle.pose()
+        dist = float(np.hypot(order.waypoints[j][0] - p.x, order.waypoints[j][1] - p.y))
+        spare = due - now
+        if spare > 0.2 and dist / max(p.speed, 0.1) < spare:
+            self.vehicle.set_speed_limit(max(0.5, dist / spare))
+        else:
+            self.vehicle.set_speed_limit(None)
 
     def _next_leg(self) -> None:
         self.leg_index += 1
@@ -236,6 +280,9 @@ class OrderExecutor:
             return "fault"
         if self.status == "active":
             if self.dwell_until is not None:
+                leg = self.legs[self.leg_index]
+                if leg.stop is not None and self.order.stops[leg.stop].action == "wait":
+                    return "waiting"
                 return "charging" if v.charging else "dwelling"
             return "driving"
         if v.pose().speed > 1e-3:

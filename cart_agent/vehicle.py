@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.kinematics import Limits, speed_limits
+
 from .errors import VehicleError
 
 
@@ -43,6 +45,10 @@ class Vehicle(abc.ABC):
     @abc.abstractmethod
     def hold(self) -> None:
         """Brake to a stop (within the deceleration limit) and stay stopped until the next :meth:`follow`."""
+
+    @abc.abstractmethod
+    def set_speed_limit(self, mps: float | None) -> None:
+        """Drive no faster than ``mps`` until changed (None: the path's own limits). Used to keep to a schedule."""
 
     @property
     @abc.abstractmethod
@@ -91,6 +97,11 @@ class VehicleConfig:
     charge_per_s: float = 1.0 / 3600.0  # empty to full in an hour
     max_step_s: float = 0.05
 
+    def limits(self) -> Limits:
+        """The driving limits in the form the planner's timing model uses (same model, same numbers)."""
+        return Limits(self.max_speed_mps, self.max_accel_mps2, self.max_decel_mps2, self.max_lateral_accel_mps2,
+                      corner_floor_mps=0.8)
+
 
 class TrackPath:
     """A polyline to follow, with arc lengths and a speed-limit profile (curvature and stopping at the end)."""
@@ -108,22 +119,8 @@ class TrackPath:
         seg = np.hypot(*np.diff(p, axis=0).T) if len(p) > 1 else np.zeros(0)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         self.length = float(self.s[-1])
-        # Curvature at interior points: turning angle over the mean of the adjacent segment lengths.
         vmax = min(max_speed, cfg.max_speed_mps)
-        limit = np.full(len(p), vmax)
-        if len(p) > 2:
-            d = np.diff(p, axis=0)
-            ang = np.arctan2(d[:, 1], d[:, 0])
-            turn = np.abs((np.diff(ang) + np.pi) % (2 * np.pi) - np.pi)
-            # A corner is driven as a turn over at most a few metres, however long the segments around it are.
-            span = np.clip(0.5 * (seg[:-1] + seg[1:]), 0.5, 4.0)
-            kappa = turn / span
-            limit[1:-1] = np.minimum(vmax, np.sqrt(cfg.max_lateral_accel_mps2 / np.maximum(kappa, 1e-9)))
-            limit[1:-1] = np.maximum(limit[1:-1], 0.8)  # never crawl slower than this through a corner
-        limit[-1] = 0.0
-        # Backward pass: be able to slow down for every limit ahead.
-        for i in range(len(p) - 2, -1, -1):
-            limit[i] = min(limit[i], math.sqrt(limit[i + 1] ** 2 + 2 * cfg.max_decel_mps2 * seg[i]))
+        limit = speed_limits(p, vmax, cfg.limits()) if len(p) > 1 else np.zeros(1)
         self.limit = limit
         self.vmax = vmax
         self.decel = cfg.max_decel_mps2
@@ -189,6 +186,7 @@ class SimulatedVehicle(Vehicle):
         self._seg = 0
         self._s = 0.0
         self._holding = False
+        self._cap: float | None = None
         self.odometer_m = 0.0
 
     # --- interface ----------------------------------------------------------------------------------------
@@ -203,6 +201,9 @@ class SimulatedVehicle(Vehicle):
 
     def hold(self) -> None:
         self._holding = True
+
+    def set_speed_limit(self, mps: float | None) -> None:
+        self._cap = None if mps is None else max(0.0, float(mps))
 
     @property
     def progress(self) -> int:
@@ -262,6 +263,8 @@ class SimulatedVehicle(Vehicle):
         else:
             self._seg, self._s = path.project(self.x, self.y, self._seg)
             target = 0.0 if self._holding else path.speed_limit(self._s)
+            if self._cap is not None:
+                target = min(target, self._cap)
             remaining = path.length - self._s
             end = path.p[-1]
             if not self._holding and (remaining <= cfg.arrive_tolerance_m

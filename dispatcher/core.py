@@ -45,6 +45,7 @@ from .assignment import match
 from .errors import LocationError, RouteError
 from .model import ABOARD, CANCELLABLE, FORWARD, TERMINAL, TRANSITIONS, Cart, Incident, OrderRecord, Ride
 from .routes import RoutePlanner, resolve_location
+from .traffic import TrafficManager, blocked_grid, make_way_spot
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +101,8 @@ class Config:
     max_open_rides: int = 1000
     match_window: int = 24  # at most this many waiting rides are costed per matching round
     max_cancel_memory: int = 4096
+    traffic: bool = True  # keep carts apart with space-time reservations (holds, detours, make-way)
+    late_margin_s: float = 8.0  # (sim) a cart this far behind its schedule is replanned
 
 
 @dataclass
@@ -140,6 +143,10 @@ class Dispatcher:
         self._route_cache: dict[tuple, Any] = {}
         self._cancel_sent: dict[str, float] = {}
         self._chargers = [p.name for p in self.course.places_of_kind("charger")]
+        self.traffic = TrafficManager(config.speedup, now, late_margin_s=config.late_margin_s) if config.traffic else None
+        self.near_misses: deque[tuple[float, str, str, float, float, float]] = deque(maxlen=200)
+        self._close_pairs: set[tuple[str, str]] = set()
+        self._make_way_sent: dict[str, float] = {}
         self._charger_use: dict[str, str] = {}
         if recovered:
             self._recover(recovered, now)
@@ -396,6 +403,8 @@ class Dispatcher:
         cart.state = st
         cart.last_seen_ts = now
         self._track(cart, st, now)
+        if self.traffic is not None and cart.task is None:
+            self._reserve_idle(cart, now)
         if not self._settling(now):
             self._dispatch(now)
         return self._take()
@@ -428,6 +437,11 @@ class Dispatcher:
                 self._resend(cart, rec, now)
             return
         rec.acked = True
+        if (self.traffic is not None and st.order_status == "active" and self.traffic.late(st.late_s)
+                and now - rec.sent_ts > 2 * self.cfg.retry_s and cart.xy is not None):
+            self._count("late_replans")
+            self._replan(cart, rec, now, f"running {st.late_s:.0f} s behind its schedule")
+            return
         if rec.kind == "ride":
             self._ride_progress(cart, rec, st, now)
         elif rec.kind == "charge":
@@ -441,7 +455,8 @@ class Dispatcher:
         ride = self.rides.get(rec.ride_id)
         if ride is None or not ride.open:
             return
-        done = rec.done_before + st.stops_done  # stops of the whole ride done (pickup, then drop-off)
+        # Stops of the whole ride done (pickup, then drop-off); timed holds ("wait" stops) do not count.
+        done = rec.done_before + sum(1 for s in rec.stops[: st.stops_done] if s["action"] in ("pickup", "dropoff"))
         if st.order_status == "completed" or done >= 2:
             target = "completed"
         elif done >= 1:
@@ -484,13 +499,10 @@ class Dispatcher:
         restarted = rec.boot_id is not None and cart.state.boot_id != rec.boot_id
         stale = now - rec.sent_ts > 5 * self.cfg.retry_s
         ride = self.rides.get(rec.ride_id) if rec.ride_id else None
-        if rec.kind == "ride" and ride is not None and (restarted or stale):
-            # The cart lost the order (its agent restarted) or never took it: plan afresh from where it is.
-            try:
-                self._replan_ride_order(cart, ride, rec, now)
-                return
-            except RouteError as exc:
-                log.warning("cannot replan %s for %s: %s", rec.order_id, cart.cart_id, exc)
+        # The cart lost the order (its agent restarted) or never took it: plan afresh from where it is.
+        if ((restarted or stale) and cart.xy is not None and (rec.kind != "ride" or ride is not None)
+                and self._replan(cart, rec, now, "the cart did not take the order")):
+            return
         rec.sent_ts = now
         rec.boot_id = cart.state.boot_id
         self._count("orders_resent")
@@ -550,16 +562,18 @@ class Dispatcher:
                                                                          cart_id=cart_id, cancel=True))))
             self._persist_order(rec)
         cart.order_id = cart.ride_id = cart.task = None
+        if cancel and self.traffic is not None and cart.xy is not None:
+            self.traffic.stand(cart_id, cart.xy, now)  # it brakes to a stop about here
 
     # --- availability and assignment ---------------------------------------------------------------------------
     def _available(self, cart: Cart) -> bool:
         st = cart.state
-        if not cart.online or st is None or cart.task is not None or st.mode == "fault":
+        if not cart.online or st is None or cart.task not in (None, "park") or st.mode == "fault":
             return False
         if st.battery < self.cfg.battery_reserve:
             return False
         # A cart still running an order we do not know (after a journal loss) is busy until it ends.
-        return not (st.order_status == "active" and (st.order_id not in self.orders))
+        return not (st.order_status == "active" and (st.order_id not in self.orders) and cart.task is None)
 
     def _waiting(self) -> list[Ride]:
         rides = [r for r in self.rides.values() if (r.state == "queued" or (r.state == "stranded" and r.cart_id is None))]
@@ -585,70 +599,192 @@ class Dispatcher:
                     self._notice(now, "warning", f"could not route {free[ci].cart_id} to {window[ri].ride_id}: {exc}")
         self._send_to_charge(now)
 
-    def _ride_route(self, start, pickup, dropoff):
-        leg1 = self.planner.plan(start, pickup)
-        key = ("ride", pickup, dropoff)
-        leg2 = self._route_cache.get(key)
-        if leg2 is None:
-            leg2 = self.planner.plan(pickup, dropoff)
+    # --- routes and orders ---------------------------------------------------------------------------------
+    def _leg(self, a, b, grid=None):
+        """A route between two cells; legs between named places are cached (not on a modified grid)."""
+        if grid is not None:
+            return self.planner.plan(a, b, grid=grid)
+        key = ("leg", a, b)
+        leg = self._route_cache.get(key)
+        if leg is None:
+            leg = self.planner.plan(a, b)
             if len(self._route_cache) > 512:
                 self._route_cache.clear()
-            self._route_cache[key] = leg2
-        return leg1, leg2
+            self._route_cache[key] = leg
+        return leg
 
-    def _assign(self, ride: Ride, cart: Cart, start: tuple[int, int], now: float) -> None:
-        pickup = self.planner.cell_of_xy(*ride.pickup_xy)
-        dropoff = self.planner.cell_of_xy(*ride.dropoff_xy)
-        leg1, leg2 = self._ride_route(start, pickup, dropoff)
-        ride.legs += 1
-        order_id = f"{ride.ride_id}.{ride.legs}"
-        wp = np.vstack([leg1.waypoints, leg2.waypoints[1:]]) if len(leg2.waypoints) > 1 else leg1.waypoints
-        pickup_index = len(leg1.waypoints) - 1
-        stops = [{"index": pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
-                 {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}]
-        rec = OrderRecord(order_id=order_id, cart_id=cart.cart_id, kind="ride", update_id=0,
-                          waypoints=[(float(x), float(y)) for x, y in wp], stops=stops, ride_id=ride.ride_id,
-                          sent_ts=now, length_m=leg1.length_m + leg2.length_m, pickup_index=pickup_index,
-                          boot_id=cart.state.boot_id if cart.state else None)
+    def _build(self, kind: str, start: tuple[int, int], ride: Ride | None = None, target: tuple[int, int] | None = None,
+               grid=None) -> dict:
+        """Waypoints and stops of an order from ``start``: for a ride, to the pickup then the drop-off (or straight
+        to the drop-off once the rider is aboard); for charge/park, to ``target``."""
+        if kind == "ride":
+            dropoff = self.planner.cell_of_xy(*ride.dropoff_xy)
+            if ride.state in ("boarding", "to_dropoff"):
+                leg = self.planner.plan(start, dropoff, grid=grid)
+                return {"wp": leg.waypoints, "stops": [{"index": len(leg.waypoints) - 1, "action": "dropoff",
+                                                         "dwell_s": self.cfg.alighting_s}],
+                        "pickup_index": None, "done_before": 1, "length_m": leg.length_m, "eta_s": leg.travel_s()}
+            pickup = self.planner.cell_of_xy(*ride.pickup_xy)
+            leg1 = self.planner.plan(start, pickup, grid=grid)
+            leg2 = self._leg(pickup, dropoff, grid)
+            wp = np.vstack([leg1.waypoints, leg2.waypoints[1:]]) if len(leg2.waypoints) > 1 else leg1.waypoints
+            pickup_index = len(leg1.waypoints) - 1
+            return {"wp": wp, "stops": [{"index": pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
+                                        {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}],
+                    "pickup_index": pickup_index, "done_before": 0, "length_m": leg1.length_m + leg2.length_m,
+                    "eta_s": leg1.travel_s(self.planner.cruise_mps)}
+        leg = self.planner.plan(start, target, grid=grid)
+        action, dwell = ("charge", 60.0) if kind == "charge" else ("park", 0.0)
+        return {"wp": leg.waypoints, "stops": [{"index": len(leg.waypoints) - 1, "action": action, "dwell_s": dwell}],
+                "pickup_index": None, "done_before": 0, "length_m": leg.length_m, "eta_s": leg.travel_s()}
+
+    def _fit(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None) -> dict:
+        """Build the order's route and fit it into the traffic (holds, or a detour, or idle carts made to move).
+        Raises RouteError when no conflict-free route exists right now."""
+        built = self._build(kind, start, ride, target)
+        built["schedule"], built["t0"] = (), None
+        if self.traffic is None:
+            return built
+        ignore = (ride.stranded_cart,) if ride is not None and ride.rescue and ride.stranded_cart else ()
+        plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
+        if not plan.ok:
+            movers = [m for m in self.traffic.standing_near_route(built["wp"], {cart.cart_id, *ignore})
+                      if self._can_make_way(m)]
+            for m in movers:
+                self._make_way(self.carts[m], built["wp"], now)
+            if movers:
+                plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
+        if not plan.ok:
+            # Detour: around carts standing for good, and off the routes of the carts in the way where there is room.
+            ends = [start] + ([target] if target else []) + (
+                [self.planner.cell_of_xy(*ride.pickup_xy), self.planner.cell_of_xy(*ride.dropoff_xy)] if ride else [])
+            corridors = []
+            for _attempt in range(3):
+                blocker = self.traffic.table.get(plan.blocker) if plan.blocker else None
+                if blocker is not None and len(blocker.xy) > 1:
+                    corridors.append(blocker.xy)
+                standing = self.traffic.standing_points(exclude={cart.cart_id, *ignore})
+                try:
+                    grid = blocked_grid(self.planner, standing, self.traffic.separation + 2.0, ends, corridors)
+                    built = self._build(kind, start, ride, target, grid=grid)
+                except RouteError:
+                    break
+                built["schedule"], built["t0"] = (), None
+                plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
+                if plan.ok:
+                    self._count("traffic_detours")
+                    break
+                if blocker is None or plan.blocker is None:
+                    break
+        if not plan.ok:
+            self._count("traffic_unresolved")
+            raise RouteError(f"no route for {cart.cart_id} clear of the other carts right now"
+                             + (f" ({plan.blocker} is in the way)" if plan.blocker else ""))
+        if plan.holds:
+            self._count("traffic_holds", plan.holds)
+        built["stops"], built["schedule"], built["t0"] = plan.stops, plan.schedule, plan.t0_wall
+        built["delay_s"] = plan.delay_s
+        return built
+
+    def _can_make_way(self, cart_id: str) -> bool:
+        cart = self.carts.get(cart_id)
+        st = cart.state if cart else None
+        return bool(cart and cart.online and st and cart.task in (None, "park") and st.mode in ("idle", "charging")
+                    and cart.xy is not None)
+
+    def _make_way(self, cart: Cart, route: np.ndarray, now: float) -> None:
+        """Send an idle cart standing in the way of ``route`` to a nearby spot off it."""
+        avoid = self.traffic.standing_points(exclude=cart.cart_id)
+        spot = make_way_spot(self.planner, cart.xy, route, avoid, self.traffic.separation + 2.0)
+        if spot is None:
+            return
+        try:
+            self._send_order(cart, "park", self.planner.cell_of_xy(*cart.xy), now, target=spot)
+            self._count("traffic_make_way")
+            self._notice(now, "info", f"{cart.cart_id} moves out of the way of another cart's route")
+        except RouteError as exc:
+            log.info("%s cannot make way: %s", cart.cart_id, exc)
+
+    def _send_order(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None,
+                    charger: str | None = None) -> OrderRecord:
+        built = self._fit(cart, kind, start, now, ride, target)
+        old = self.orders.get(cart.order_id) if cart.order_id else None
+        if old is not None and old.status == "active":
+            old.status = "revoked"  # replaced by the new order id (no cancel needed)
+            self._persist_order(old)
+        if kind == "ride":
+            ride.legs += 1
+            order_id = f"{ride.ride_id}.{ride.legs}"
+        else:
+            order_id = self._next_id("next_order", f"{kind}.{cart.cart_id}.", width=4)
+        rec = OrderRecord(order_id=order_id, cart_id=cart.cart_id, kind=kind, update_id=0, waypoints=[],
+                          stops=[], ride_id=ride.ride_id if ride else None, sent_ts=now, charger=charger)
+        self._apply_built(rec, built, cart, now)
         self.orders[order_id] = rec
+        cart.task, cart.order_id = kind, order_id
+        cart.ride_id = ride.ride_id if ride else None
         self._persist_order(rec)
-        cart.task, cart.ride_id, cart.order_id = "ride", ride.ride_id, order_id
-        ride.cart_id, ride.order_id = cart.cart_id, order_id
-        ride.eta_s = leg1.travel_s(self.planner.cruise_mps)
-        self._count("assignments")
-        self._transition(ride, "assigned", now, reason=f"{cart.cart_id}, {leg1.length_m:.0f} m away"
-                         + (" (rescue)" if ride.rescue else ""))
         self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+        return rec
 
-    def _replan_ride_order(self, cart: Cart, ride: Ride, rec: OrderRecord, now: float) -> None:
-        start = self.planner.cell_of_xy(*cart.xy)
-        leg1, leg2 = self._ride_route(start, self.planner.cell_of_xy(*ride.pickup_xy),
-                                      self.planner.cell_of_xy(*ride.dropoff_xy))
-        wp = np.vstack([leg1.waypoints, leg2.waypoints[1:]]) if len(leg2.waypoints) > 1 else leg1.waypoints
-        rec.waypoints = [(float(x), float(y)) for x, y in wp]
-        rec.pickup_index = len(leg1.waypoints) - 1
-        rec.stops = [{"index": rec.pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
-                     {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}]
-        rec.update_id += 1
-        rec.done_before = 0
+    def _apply_built(self, rec: OrderRecord, built: dict, cart: Cart, now: float) -> None:
+        rec.waypoints = [(float(x), float(y)) for x, y in built["wp"]]
+        rec.stops = built["stops"]
+        rec.pickup_index = built["pickup_index"]
+        rec.done_before = built["done_before"]
+        rec.length_m = built["length_m"]
+        rec.schedule = [float(v) for v in built["schedule"]]
+        rec.schedule_t0 = built["t0"]
         rec.sent_ts = now
         rec.acked = False
         rec.boot_id = cart.state.boot_id if cart.state else None
+
+    def _assign(self, ride: Ride, cart: Cart, start: tuple[int, int], now: float) -> None:
+        rec = self._send_order(cart, "ride", start, now, ride=ride)
+        ride.cart_id, ride.order_id = cart.cart_id, rec.order_id
+        ride.eta_s = (rec.schedule[rec.pickup_index] if rec.schedule and rec.pickup_index is not None
+                      else self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index or 0) / self.planner.cruise_mps)
+        self._count("assignments")
+        self._transition(ride, "assigned", now, reason=f"{cart.cart_id}, {self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index or 0):.0f} m away"
+                         + (" (rescue)" if ride.rescue else ""))
+
+    def _replan(self, cart: Cart, rec: OrderRecord, now: float, why: str) -> bool:
+        """Replace the rest of an order by a route from where the cart is now (an order update)."""
+        ride = self.rides.get(rec.ride_id) if rec.ride_id else None
+        if rec.kind == "ride" and (ride is None or not ride.open):
+            return False
+        target = None
+        if rec.kind != "ride":
+            target = self.planner.cell_of_xy(*rec.waypoints[-1]) if rec.waypoints else None
+            if target is None:
+                return False
+        try:
+            built = self._fit(cart, rec.kind, self.planner.cell_of_xy(*cart.xy), now, ride, target)
+        except RouteError as exc:
+            log.info("cannot replan %s (%s): %s", rec.order_id, why, exc)
+            return False
+        self._apply_built(rec, built, cart, now)
+        rec.update_id += 1
         self._persist_order(rec)
         self._count("orders_replanned")
+        log.info("replanned %s for %s: %s", rec.order_id, cart.cart_id, why)
         self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+        return True
 
     def _order_message(self, rec: OrderRecord) -> Order:
         return self.stamp(Order(order_id=rec.order_id, order_update_id=rec.update_id, cart_id=rec.cart_id,
                                 ride_id=rec.ride_id, waypoints=tuple(rec.waypoints),
-                                stops=tuple(Stop(**s) for s in rec.stops), max_speed_mps=5.5))
+                                stops=tuple(Stop(**s) for s in rec.stops), max_speed_mps=5.5,
+                                schedule_t0=rec.schedule_t0 if rec.schedule else None,
+                                schedule=tuple(rec.schedule)))
 
     def _send_to_charge(self, now: float) -> None:
         for cart in self.carts.values():
             st = cart.state
-            if not (cart.online and st is not None and cart.task is None and cart.xy is not None):
+            if not (cart.online and st is not None and cart.task in (None, "park") and cart.xy is not None):
                 continue
-            if st.battery >= self.cfg.battery_reserve or st.mode == "fault" or st.order_status == "active":
+            if st.battery >= self.cfg.battery_reserve or st.mode == "fault" or (
+                    st.order_status == "active" and cart.task is None):
                 continue
             free = [c for c in self._chargers if c not in self._charger_use]
             if not free:
@@ -660,25 +796,24 @@ class Dispatcher:
             if not math.isfinite(times[best]):
                 continue
             try:
-                route = self.planner.plan(start, cells[best])
+                self._send_order(cart, "charge", start, now, target=cells[best], charger=free[best])
             except RouteError as exc:
-                log.warning("cannot route %s to a charger: %s", cart.cart_id, exc)
+                log.info("cannot send %s to a charger yet: %s", cart.cart_id, exc)
                 continue
-            order_id = self._next_id("next_order", f"charge.{cart.cart_id}.", width=4)
-            rec = OrderRecord(order_id=order_id, cart_id=cart.cart_id, kind="charge", update_id=0,
-                              waypoints=[(float(x), float(y)) for x, y in route.waypoints],
-                              stops=[{"index": len(route.waypoints) - 1, "action": "charge", "dwell_s": 60.0}],
-                              sent_ts=now, length_m=route.length_m, charger=free[best])
-            self.orders[order_id] = rec
             self._charger_use[free[best]] = cart.cart_id
-            self._persist_order(rec)
-            cart.task, cart.order_id = "charge", order_id
             self._count("charge_orders")
             self._notice(now, "info", f"{cart.cart_id} battery {st.battery:.0%}: sent to {free[best]}")
-            self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
 
     # --- losses ---------------------------------------------------------------------------------------------
     def _handle_lost(self, cart: Cart, now: float) -> None:
+        if self.traffic is not None and cart.xy is not None:
+            # A vanished cart is an obstacle where it was last seen; routes passing it are planned around it.
+            self.traffic.stand(cart.cart_id, cart.xy, now)
+            for owner in self.traffic.owners_near(cart.xy, now, exclude=cart.cart_id):
+                other = self.carts.get(owner)
+                rec = self.orders.get(other.order_id) if other and other.order_id else None
+                if other is not None and other.online and rec is not None and rec.status == "active" and other.xy:
+                    self._replan(other, rec, now, f"{cart.cart_id} stands in its way")
         ride = self.rides.get(cart.ride_id) if cart.ride_id else None
         if cart.task == "charge":
             self._release_cart(cart.cart_id, now, cancel=False)
@@ -744,8 +879,49 @@ class Dispatcher:
             for ride in list(self.rides.values()):
                 if ride.state == "queued" and self.sim(now - ride.queued_ts) > self.cfg.max_queue_s:
                     self._transition(ride, "failed", now, reason="no cart became available in time")
+        if self.traffic is not None:
+            self._traffic_tick(now)
         self._dispatch(now)
         return self._take()
+
+    def _reserve_idle(self, cart: Cart, now: float) -> None:
+        """An idle cart holds the spot it stands on (refreshed when it has moved)."""
+        if cart.xy is None:
+            return
+        traj = self.traffic.table.get(cart.cart_id)
+        x, y = cart.xy
+        if traj is None or len(traj.xy) != 1 or math.hypot(traj.xy[0, 0] - x, traj.xy[0, 1] - y) > 0.5:
+            self.traffic.stand(cart.cart_id, cart.xy, now)
+
+    def _traffic_tick(self, now: float) -> None:
+        """Keep the reservations of idle carts where they stand, and watch for carts coming too close."""
+        online = [c for c in self.carts.values() if c.online and c.xy is not None]
+        for cart in online:
+            if cart.task is None:
+                self._reserve_idle(cart, now)
+                last = self._make_way_sent.get(cart.cart_id, -1e18)
+                if (now - last > 3 * self.cfg.retry_s and self._can_make_way(cart.cart_id)
+                        and self.traffic.needed_elsewhere(cart.cart_id, cart.xy, now)):
+                    self._make_way_sent[cart.cart_id] = now
+                    others = [t for o, t in self.traffic.table.trajectories.items() if o != cart.cart_id and len(t.xy) > 1]
+                    route = np.vstack([t.xy for t in others]) if others else np.zeros((0, 2))
+                    self._make_way(cart, route, now)
+        if len(online) < 2:
+            return
+        xy = np.array([c.xy for c in online])
+        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+        limit = self.traffic.separation - 1.0  # centre distance at which two cart bodies are 1 m apart... minus slack
+        close = set()
+        for i, j in zip(*np.nonzero(np.triu(d < limit, 1)), strict=True):
+            pair = (online[i].cart_id, online[j].cart_id)
+            close.add(pair)
+            if pair not in self._close_pairs:
+                self._count("near_misses")
+                mx, my = (xy[i] + xy[j]) / 2
+                self.near_misses.append((now, pair[0], pair[1], float(d[i, j]), float(mx), float(my)))
+                self._notice(now, "warning", f"near miss: {pair[0]} and {pair[1]} {d[i, j]:.1f} m apart "
+                             f"at ({mx:.0f}, {my:.0f}) m")
+        self._close_pairs = close
 
     # --- recovery -------------------------------------------------------------------------------------------
     def _recover(self, rec: Recovered, now: float) -> None:

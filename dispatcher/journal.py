@@ -61,6 +61,7 @@ class Journal:
                     data = dict(data)
                     if data.get("status") != "active":
                         data["waypoints"] = []
+                        data["schedule"] = []
                 self.db.execute(f"INSERT OR REPLACE INTO {_table(p.table)} (key, data) VALUES (?, ?)",
                                 (p.key, json.dumps(data, separators=(",", ":"))))
             self.db.execute("COMMIT")

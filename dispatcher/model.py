@@ -104,7 +104,7 @@ def _location(v) -> Location:
 
 @dataclass
 class OrderRecord:
-    """An order the dispatcher gave a cart. ``kind``: ride or charge. A ride order's stops are the pickup then
+    """An order the dispatcher gave a cart. ``kind``: ride, charge or park. A ride order's stops are the pickup then
     the drop-off; the cart's ``stops_done`` (per order update) plus ``done_before`` tells how far the ride got."""
 
     order_id: str
@@ -122,6 +122,8 @@ class OrderRecord:
     acked: bool = False  # the cart has reported this order (at this or a later update)
     done_before: int = 0  # stops of the ride completed before this update's first stop
     boot_id: str | None = None  # the cart agent's boot id when the order was sent
+    schedule_t0: float | None = None  # wall unix seconds of schedule time 0
+    schedule: list[float] = field(default_factory=list)  # earliest pass time per waypoint (simulated s after t0)
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -130,6 +132,8 @@ class OrderRecord:
     def from_json(cls, d: dict[str, Any]) -> OrderRecord:
         d = dict(d)
         d["waypoints"] = [tuple(p) for p in d["waypoints"]]
+        if d.get("status") != "active":
+            d["schedule"] = []  # dropped with the waypoints once an order has ended
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 

@@ -66,25 +66,27 @@ class RoutePlanner:
         return self.course.cell_to_xy(*cell)
 
     # --- routes --------------------------------------------------------------------------------------------
-    def plan(self, start: tuple[int, int], goal: tuple[int, int]) -> Route:
-        """A smoothed, drivable route between two reachable cells. Raises RouteError when there is none."""
+    def plan(self, start: tuple[int, int], goal: tuple[int, int], grid=None) -> Route:
+        """A smoothed, drivable route between two reachable cells (on ``grid``, a CostGrid, when given: e.g. with
+        standing carts blocked out). Raises RouteError when there is none."""
         t0 = time.perf_counter()
+        grid = self.grid if grid is None else grid
         try:
             if start == goal:
                 cells = np.array([start], dtype=np.int64)
                 cost = 0.0
             else:
                 if self.method == "exact":
-                    path = astar(self.grid, start, goal)
+                    path = astar(grid, start, goal)
                 else:
                     split = "guided" if self.method == "guided" else "line"
-                    path = segmented_astar(self.grid, start, goal, segments=self.segments, split=split)
-                cells = drop_jogs(self.grid, shortcut(self.grid, path))
+                    path = segmented_astar(grid, start, goal, segments=self.segments, split=split)
+                cells = drop_jogs(grid, shortcut(grid, path))
                 cost = path.cost
         except PlanningError as exc:
             raise RouteError(str(exc)) from None
         wp = to_waypoints(self.course, cells, spacing_m=self.spacing_m, corner_radius_m=self.corner_radius_m,
-                          cost=self.grid)[:, :2]
+                          cost=grid)[:, :2]
         length = float(np.sum(np.hypot(*np.diff(wp, axis=0).T))) if len(wp) > 1 else 0.0
         ms = (time.perf_counter() - t0) * 1000.0
         self.planning_ms.append(ms)

@@ -60,8 +60,8 @@ class Fleet:
 
     def __init__(self, carts: dict[str, str | tuple[float, float]], speedup: float = 10.0, recovered=None,
                  journal=None, cfg: Config | None = None, battery: dict[str, float] | None = None, t0: float = 1.0e9,
-                 start_online: bool = True):
-        self.course = course()
+                 start_online: bool = True, on_course=None, headings: dict[str, float] | None = None):
+        self.course = on_course or course()
         self.t = t0
         self.speedup = speedup
         self.keys = schemas.Keys("test")
@@ -75,11 +75,13 @@ class Fleet:
         self.replies: list[Reply] = []
         self.batches: list[list] = []
         self.orders_sent: list[tuple[str, schemas.Order]] = []
+        self.tracks: dict[str, list[tuple[float, float, float]]] = {}  # cart -> (sim time, x, y) every step
+        self.record = False
         grid = self.planner.grid
         for cid, where in carts.items():
             cell = grid.cell_of(where) if isinstance(where, str) else grid.snap_xy(*where)
             x, y = self.course.cell_to_xy(*cell)
-            vehicle = SimulatedVehicle(x, y, 0.0, battery=(battery or {}).get(cid, 1.0))
+            vehicle = SimulatedVehicle(x, y, (headings or {}).get(cid, 0.0), battery=(battery or {}).get(cid, 1.0))
             self.carts[cid] = CartCore(cid, self.keys, vehicle, speedup=speedup, mono=self.t)
             if start_online:
                 self.bring_online(cid)
@@ -95,7 +97,7 @@ class Fleet:
                 self.orders_sent.append((c.cart_id, c.order))
                 cart = self.carts.get(c.cart_id)
                 if cart is not None and c.cart_id in self.online:
-                    cart.on_order(schemas.encode(c.order), self.t)
+                    cart.on_order(schemas.encode(c.order), self.t, self.t)
             elif isinstance(c, PublishEvent):
                 self.events.setdefault(c.event.ride_id, []).append(c.event)
             elif isinstance(c, Reply):
@@ -126,6 +128,10 @@ class Fleet:
 
     def _step(self, dt: float) -> None:
         self.t += dt
+        if self.record:
+            for cid, core in self.carts.items():
+                v = core.vehicle
+                self.tracks.setdefault(cid, []).append(((self.t - 1.0e9) * self.speedup, v.x, v.y))
         for cid, core in self.carts.items():
             if cid not in self.online:
                 core.vehicle.step(dt * self.speedup)  # an offline cart still drives (network outage)

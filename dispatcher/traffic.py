@@ -1,0 +1,224 @@
+"""Keeping carts apart: the dispatcher's side of space-time planning (see :mod:`planner.traffic`).
+
+Every cart has one entry in a reservation table: its planned trajectory while it runs an order, or a
+stationary reservation where it stands (idle, or offline: a cart that vanished is an obstacle where it was last
+seen). A new route is fitted in by safe-interval planning along it: it gets timed holds at passing places, and
+the order carries its schedule (earliest pass time per waypoint) so the cart keeps to it. Routes are fitted one
+at a time: the cart planned first has priority, a replanned cart yields to everyone already in the table.
+
+When a route cannot be fitted (a cart stands on it for good), the route is replanned around the standing
+carts (a detour); an idle cart in the way of a route is first sent out of the way (a "make way" park order).
+Clock: the table runs on fleet time = (wall - epoch) x speedup simulated seconds; orders carry
+``schedule_t0`` (wall) and schedule entries in simulated seconds after it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.kinematics import Limits
+from planner.traffic import INF, ReservationTable, schedule_route, separation_m, stationary
+
+from .errors import RouteError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Plan:
+    """A fitted route: waypoints (course metres), stops with any timed holds added, the schedule (simulated
+    seconds after ``t0_wall``), the extra time the holds cost, and whether it is clear of every other cart."""
+
+    waypoints: np.ndarray
+    stops: list[dict]
+    schedule: tuple[float, ...]
+    t0_wall: float
+    ok: bool
+    delay_s: float = 0.0
+    holds: int = 0
+    blocker: str | None = None  # the cart whose reservation could not be avoided
+
+
+class TrafficManager:
+    """The fleet's reservation table and the rules for fitting routes into it."""
+
+    def __init__(self, speedup: float, epoch_wall: float, separation: float | None = None,
+                 time_buffer_s: float = 2.0, late_margin_s: float = 8.0, limits: Limits | None = None,
+                 park_s: float = 30.0):
+        self.speedup = speedup
+        self.epoch = epoch_wall
+        self.table = ReservationTable(separation if separation is not None else separation_m(), time_buffer_s)
+        self.late_margin_s = late_margin_s
+        self.park_s = park_s  # a route's end stays reserved this long; then an idle cart makes way when asked
+        self.limits = limits or Limits()
+        self.plans = 0
+        self.failures = 0
+        self.delays: list[float] = []
+
+    @property
+    def separation(self) -> float:
+        return self.table.separation
+
+    def fleet_time(self, wall: float) -> float:
+        """Simulated seconds since the epoch (the table's clock)."""
+        return (wall - self.epoch) * self.speedup
+
+    def stand(self, cart_id: str, xy: tuple[float, float], wall: float, until_wall: float | None = None) -> None:
+        """Reserve the spot a cart stands on from now (until ``until_wall``, default: until it gets a route)."""
+        until = INF if until_wall is None else self.fleet_time(until_wall)
+        self.table.put(stationary(cart_id, float(xy[0]), float(xy[1]), self.fleet_time(wall), until))
+
+    def forget(self, cart_id: str) -> None:
+        self.table.remove(cart_id)
+
+    def plan(self, cart_id: str, waypoints: np.ndarray, stops: list[dict], wall: float, vmax: float = 5.5,
+             min_hold_index: int = 0, ignore: tuple[str, ...] = ()) -> Plan:
+        """Fit a route for ``cart_id`` starting now; on success its reservation replaces the cart's old one.
+        Carts in ``ignore`` are not kept clear of (the stranded cart a rescue drives up to)."""
+        wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        t0 = self.fleet_time(wall)
+        dwell = {int(s["index"]): float(s.get("dwell_s", 0.0)) for s in stops}
+        sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
+                               min_hold_index=min_hold_index, ignore=ignore)
+        self.plans += 1
+        if not sched.ok:
+            self.failures += 1
+            blocker = sched.conflict[1] if sched.conflict else None
+            return Plan(wp, list(stops), (), wall, False, blocker=blocker)
+        self.table.put(sched.trajectory(cart_id, wp))
+        out_stops = [dict(s) for s in stops]
+        have = {int(s["index"]) for s in stops}
+        for i in sorted(sched.holds):
+            if i not in have and 0 < i < len(wp) - 1:
+                out_stops.append({"index": int(i), "action": "wait", "dwell_s": 0.0})
+        out_stops.sort(key=lambda s: (s["index"], s["action"] == "wait"))
+        leave = sched.t_out.copy()
+        leave[-1] = sched.t_in[-1]
+        schedule = tuple(float(max(0.0, v - t0)) for v in leave)
+        self.delays.append(sched.delay_s)
+        del self.delays[:-500]
+        return Plan(wp, out_stops, schedule, wall, True, sched.delay_s, len(sched.holds))
+
+    def needed_elsewhere(self, cart_id: str, xy: tuple[float, float], wall: float) -> bool:
+        """True when another cart's reserved future passes within the separation of where this one stands."""
+        return bool(self.owners_near(xy, wall, exclude=cart_id))
+
+    def owners_near(self, xy: tuple[float, float], wall: float, exclude: str | None = None) -> list[str]:
+        """Carts whose reserved future passes within the separation of a point (they must replan around it)."""
+        now = self.fleet_time(wall)
+        out = []
+        for owner, traj in self.table.trajectories.items():
+            if owner == exclude or len(traj.xy) < 2:
+                continue
+            idx = traj.tree.query_ball_point([xy[0], xy[1]], self.separation + 1.0)
+            if any(traj.t_out[i] >= now for i in idx):
+                out.append(owner)
+        return out
+
+    def standing_near_route(self, waypoints: np.ndarray, exclude) -> list[str]:
+        """Carts with a stationary reservation (idle or offline) within the separation of a route."""
+        out = []
+        pts = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        skip = {exclude} if isinstance(exclude, str) else set(exclude)
+        for owner, traj in self.table.trajectories.items():
+            if owner in skip or len(traj.xy) != 1:
+                continue
+            d = np.hypot(pts[:, 0] - traj.xy[0, 0], pts[:, 1] - traj.xy[0, 1])
+            if d.min() < self.separation + 1.0:
+                out.append(owner)
+        return out
+
+    def standing_points(self, exclude=None) -> list[tuple[float, float]]:
+        skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
+        return [(float(t.xy[0, 0]), float(t.xy[0, 1])) for o, t in self.table.trajectories.items()
+                if o not in skip and len(t.xy) == 1]
+
+    def late(self, late_s: float) -> bool:
+        return late_s > self.late_margin_s
+
+
+def make_way_spot(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
+                  clearance: float) -> tuple[int, int] | None:
+    """A reachable cell near ``xy`` at least ``clearance`` metres from the route and from the ``avoid`` points,
+    for an idle cart to wait at out of the way (nearest first, within 60 m)."""
+    grid = planner.grid
+    course = planner.course
+    r0, c0 = course.xy_to_cell(*xy)
+    res = course.resolution_m
+    route = np.asarray(route, dtype=float).reshape(-1, 2)
+    labels = grid.grid.components
+    for radius_m in (6, 9, 12, 16, 20, 25, 30, 40, 50, 60):
+        rad = int(math.ceil(radius_m / res))
+        best = None
+        for k in range(0, 360, 15):
+            a = math.radians(k)
+            r = int(round(r0 - rad * math.sin(a)))
+            c = int(round(c0 + rad * math.cos(a)))
+            if not grid.grid.inside((r, c)) or labels[r, c] != grid.main_component:
+                continue
+            x, y = course.cell_to_xy(r, c)
+            if np.min(np.hypot(route[:, 0] - x, route[:, 1] - y)) < clearance:
+                continue
+            if any(math.hypot(px - x, py - y) < clearance for px, py in avoid):
+                continue
+            d = math.hypot(x - xy[0], y - xy[1])
+            if best is None or d < best[0]:
+                best = (d, (r, c))
+        if best is not None:
+            return best[1]
+    return None
+
+
+def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float, keep: list[tuple[int, int]],
+                 corridors: list[np.ndarray] = (), corridor_factor: float = 25.0):
+    """The planning grid changed for a detour: the surroundings of carts standing at ``obstacles`` (course metres)
+    impassable, and the cells within ``radius_m`` of other carts' routes (``corridors``, (K, 2) arrays) made
+    ``corridor_factor`` times dearer so the detour keeps off them where there is room (alongside a path on the
+    rough) but may still share them where there is none. Cells near ``keep`` (the route's own start and goals)
+    are left as they are. Raises RouteError if a kept cell is cut off."""
+    from planner import CostGrid
+
+    course = planner.course
+    cost = np.array(planner.grid.cost, copy=True)
+    res = course.resolution_m
+    kept = [course.cell_to_xy(*c) for c in keep]
+    k = int(math.ceil(radius_m / res)) + 1
+    rows, cols = cost.shape
+
+    def disk(x, y):
+        r, c = course.xy_to_cell(x, y)
+        r0, r1 = max(r - k, 0), min(r + k + 1, rows)
+        c0, c1 = max(c - k, 0), min(c + k + 1, cols)
+        if r0 >= r1 or c0 >= c1:
+            return None
+        rr, cc = np.ogrid[r0:r1, c0:c1]
+        return (slice(r0, r1), slice(c0, c1)), (rr - r) ** 2 + (cc - c) ** 2 <= (radius_m / res) ** 2
+
+    def near_ends(x, y):
+        return any(math.hypot(x - ex, y - ey) < radius_m + 1.0 for ex, ey in kept)
+
+    dear = np.zeros(cost.shape, dtype=bool)
+    for pts in corridors:
+        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+        for x, y in pts[:: max(1, int(radius_m // 2))]:
+            if near_ends(x, y):
+                continue
+            d = disk(x, y)
+            if d is not None:
+                dear[d[0]] |= d[1]
+    cost[dear] *= corridor_factor
+    for x, y in obstacles:
+        if near_ends(x, y):
+            continue  # a cart standing at our own start or goal cannot be planned around
+        d = disk(x, y)
+        if d is not None:
+            cost[d[0]][d[1]] = np.inf
+    grid = CostGrid(cost, res)
+    for cell in keep:
+        if not grid.passable(cell) or not grid.connected(keep[0], cell):
+            raise RouteError("no way around the carts standing on the route")
+    return grid

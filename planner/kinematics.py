@@ -1,0 +1,84 @@
+"""How fast a cart can drive a polyline: the speed-limit profile and the times it implies.
+
+One model serves both sides: the simulated cart tracks its speed limit (``cart_agent.vehicle``) and the
+dispatcher predicts arrival times with it (``planner.traffic``), so schedules and driving agree.
+Units: metres, seconds (simulated), m/s, m/s^2; points in course metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Limits:
+    """A cart's driving limits (the defaults are those of the simulated golf cart)."""
+
+    max_speed_mps: float = 5.5
+    max_accel_mps2: float = 1.5
+    max_decel_mps2: float = 1.5
+    max_lateral_accel_mps2: float = 1.0
+    corner_floor_mps: float = 0.8  # never slower than this through a corner
+
+
+def segment_lengths(points: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    return np.hypot(*np.diff(pts, axis=0).T) if len(pts) > 1 else np.zeros(0)
+
+
+def corner_limits(points: np.ndarray, vmax: float, limits: Limits) -> np.ndarray:
+    """Speed allowed at each point by the turn there (curvature over at most a few metres) and ``vmax``."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    limit = np.full(len(pts), float(vmax))
+    if len(pts) > 2:
+        seg = segment_lengths(pts)
+        d = np.diff(pts, axis=0)
+        ang = np.arctan2(d[:, 1], d[:, 0])
+        turn = np.abs((np.diff(ang) + np.pi) % (2 * np.pi) - np.pi)
+        # A corner is driven as a turn over at most a few metres, however long the segments around it are.
+        span = np.clip(0.5 * (seg[:-1] + seg[1:]), 0.5, 4.0)
+        kappa = turn / span
+        inner = np.minimum(vmax, np.sqrt(limits.max_lateral_accel_mps2 / np.maximum(kappa, 1e-9)))
+        limit[1:-1] = np.maximum(inner, min(limits.corner_floor_mps, vmax))
+    return limit
+
+
+def speed_limits(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
+    """Highest speed at each point: corners, coming to rest at ``rest`` points (a boolean mask; the last point
+    always), and able to brake in time for every limit ahead."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    limit = corner_limits(pts, vmax, limits)
+    if rest is not None:
+        limit[np.asarray(rest, dtype=bool)] = 0.0
+    limit[-1] = 0.0
+    seg = segment_lengths(pts)
+    for i in range(len(pts) - 2, -1, -1):
+        limit[i] = min(limit[i], math.sqrt(limit[i + 1] ** 2 + 2 * limits.max_decel_mps2 * seg[i]))
+    return limit
+
+
+def pass_times(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
+    """Seconds from leaving the first point (at rest) to reaching each point, under the speed limits and the
+    acceleration limit, stopping at every ``rest`` point (dwell not included)."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    n = len(pts)
+    if n == 1:
+        return np.zeros(1)
+    vlim = speed_limits(pts, vmax, limits, rest)
+    seg = segment_lengths(pts)
+    rest_mask = np.zeros(n, dtype=bool) if rest is None else np.asarray(rest, dtype=bool)
+    v = np.zeros(n)
+    for i in range(1, n):
+        start = 0.0 if rest_mask[i - 1] else v[i - 1]
+        v[i] = min(vlim[i], math.sqrt(start**2 + 2 * limits.max_accel_mps2 * seg[i - 1]))
+    times = np.zeros(n)
+    for i in range(1, n):
+        v0 = 0.0 if rest_mask[i - 1] else v[i - 1]
+        avg = 0.5 * (v0 + v[i])
+        if avg < 1e-6:  # from rest to rest over a short gap: accelerate half way, brake the rest
+            avg = 0.5 * math.sqrt(limits.max_accel_mps2 * seg[i - 1])
+        times[i] = times[i - 1] + seg[i - 1] / max(avg, 0.05)
+    return times
