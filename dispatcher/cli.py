@@ -56,6 +56,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--alighting-s", type=float, default=15.0, help="dwell at a drop-off (simulated seconds)")
     p.add_argument("--battery-reserve", type=float, default=0.25, help="below this charge a cart goes to charge")
     p.add_argument("--no-warmup", action="store_true", help="skip precomputing distance fields of named places")
+    p.add_argument("--no-traffic", action="store_true", help="plan every cart alone (no space-time reservations: "
+                   "carts may meet head-on; for comparison only)")
     p.add_argument("--log-level", default="info")
     return p
 
@@ -63,7 +65,7 @@ def parser() -> argparse.ArgumentParser:
 def build_core(args, course, now: float, journal: Journal) -> Dispatcher:
     cfg = Config(site=args.site, dispatcher_id=args.id, speedup=args.speedup, battery_reserve=args.battery_reserve,
                  boarding_s=args.boarding_s, alighting_s=args.alighting_s, grace_s=args.grace_s,
-                 settle_s=args.settle_s)
+                 settle_s=args.settle_s, traffic=not args.no_traffic)
     planner = RoutePlanner(course, method=args.planner, segments=args.segments)
     return Dispatcher(cfg, planner, journal.load(), now=now)
 

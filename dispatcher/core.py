@@ -427,7 +427,8 @@ class Dispatcher:
             other = self.orders.get(st.order_id)
             if other is not None and self._resume_stranded(cart, other, st, now):
                 return
-            if st.order_status == "active" and other is not None and other.status == "revoked":
+            newer_pending = rec is not None and not rec.acked and now - rec.sent_ts < 2 * self.cfg.retry_s
+            if st.order_status == "active" and other is not None and other.status == "revoked" and not newer_pending:
                 # The cart drives an order that is no longer its job (revoked while it was away): stop it.
                 self._cancel_cart_order(cart.cart_id, other, max(st.order_update_id or 0, other.update_id) + 1, now)
         if rec is None:

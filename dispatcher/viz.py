@@ -53,6 +53,8 @@ class FleetViz:
         self.rec.set_sinks(*sinks)
         self.tick = 0
         self._routes_key = None
+        self._table_version = -1
+        self._near_seen = 0
         self._notice_seen = 0
         classes = [(t.id, t.name, t.color) for t in course.terrains]
         self.rec.log("/map", rr.AnnotationContext(classes), rr.SegmentationImage(course.terrain), static=True)
@@ -113,6 +115,9 @@ class FleetViz:
                 labels.append(o.order_id)
             rec.log("/fleet/routes", rr.LineStrips2D(strips, colors=colors, radii=0.5, labels=labels,
                                                      show_labels=False, draw_order=20.0))
+        traffic = getattr(core, "traffic", None)
+        if traffic is not None:
+            self._log_traffic(core, traffic, now)
         open_rides = [r for r in core.rides.values() if r.open]
         for name, attr, color in (("/rides/pickups", "pickup_xy", (0, 200, 80)),
                                   ("/rides/dropoffs", "dropoff_xy", (220, 40, 160))):
@@ -142,6 +147,44 @@ class FleetViz:
         for _ts, level, text in list(core.notices)[len(core.notices) - fresh:] if fresh > 0 else []:
             lvl = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN}.get(level, rr.TextLogLevel.ERROR)
             rec.log("/events", rr.TextLog(text, level=lvl))
+
+    def _log_traffic(self, core, traffic, now: float) -> None:
+        """Reservations (the future part of every planned trajectory, and its timed holds) and near misses."""
+        rr = self.rr
+        table = traffic.table
+        if table.version != self._table_version:
+            self._table_version = table.version
+            t_now = traffic.fleet_time(now)
+            strips, labels, holds, hold_labels = [], [], [], []
+            for owner, traj in table.trajectories.items():
+                if len(traj.xy) < 2:
+                    continue
+                ahead = traj.t_out >= t_now
+                pts = traj.xy[ahead] if ahead.sum() >= 2 else traj.xy[-2:]
+                px, py = self.px(pts[:, 0], pts[:, 1])
+                strips.append(np.column_stack([px, py]))
+                labels.append(owner)
+                wait = (traj.t_out - traj.t_in > 1.0) & np.isfinite(traj.t_out) & ahead
+                for i in np.nonzero(wait)[0]:
+                    hx, hy = self.px(traj.xy[i, 0], traj.xy[i, 1])
+                    holds.append((float(hx), float(hy)))
+                    hold_labels.append(f"{owner} waits {traj.t_out[i] - traj.t_in[i]:.0f} s")
+            self.rec.log("/traffic/reservations", rr.LineStrips2D(strips, colors=(120, 255, 120), radii=0.3,
+                                                                  labels=labels, show_labels=False, draw_order=15.0))
+            if holds:
+                self.rec.log("/traffic/holds", rr.Points2D(holds, radii=1.5, colors=(255, 255, 255),
+                                                          labels=hold_labels, draw_order=26.0))
+            else:
+                self.rec.log("/traffic/holds", rr.Clear(recursive=False))
+        total = core.counters.get("near_misses", 0)
+        if total > self._near_seen:
+            new = list(core.near_misses)[-(total - self._near_seen):]
+            pts = [self.px(m[4], m[5]) for m in new]
+            self.rec.log("/traffic/near_misses", rr.Points2D([(float(x), float(y)) for x, y in pts], radii=4.0,
+                                                            colors=(255, 40, 40),
+                                                            labels=[f"{m[1]}-{m[2]} {m[3]:.1f} m" for m in new]))
+            self.rec.log("/metrics/near_misses", rr.Scalars(float(total)))
+        self._near_seen = total
 
     def close(self) -> None:
         try:

@@ -105,14 +105,17 @@ class ReservationTable:
         self.separation = separation_m() if separation is None else separation
         self.time_buffer_s = time_buffer_s
         self.trajectories: dict[str, Trajectory] = {}
+        self.version = 0  # bumped on every change, so a viewer can tell when to redraw
 
     def put(self, traj: Trajectory) -> None:
         xy, t_in, t_out = densify(np.asarray(traj.xy, float), np.asarray(traj.t_in, float),
                                   np.asarray(traj.t_out, float))
         self.trajectories[traj.owner] = Trajectory(traj.owner, xy, t_in, t_out)
+        self.version += 1
 
     def remove(self, owner: str) -> None:
-        self.trajectories.pop(owner, None)
+        if self.trajectories.pop(owner, None) is not None:
+            self.version += 1
 
     def get(self, owner: str) -> Trajectory | None:
         return self.trajectories.get(owner)
