@@ -189,6 +189,7 @@ class OrderExecutor:
                 return
             self.dwell_until = None
             self.vehicle.set_charging(False)
+            self._note_passed(self.order.stops[self.legs[self.leg_index].stop].index, now)  # lateness on leaving
             self.stops_done += 1
             self._dirty = True
             if self.pending is not None:
@@ -205,7 +206,6 @@ class OrderExecutor:
             self._next_leg()
             return
         stop = order.stops[leg.stop]
-        self._note_passed(stop.index, now)
         if stop.action != "wait":
             self.last_action = stop.action
         self.dwell_started = now

@@ -45,9 +45,19 @@ from .assignment import match
 from .errors import LocationError, RouteError
 from .model import ABOARD, CANCELLABLE, FORWARD, TERMINAL, TRANSITIONS, Cart, Incident, OrderRecord, Ride
 from .routes import RoutePlanner, resolve_location
-from .traffic import TrafficManager, blocked_grid, make_way_spot
+from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make_way_spot
 
 log = logging.getLogger(__name__)
+
+TURN_S_PER_RAD = 9.4 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s
+
+
+def _turn_angle(heading: float, here, there) -> float | None:
+    """How far (radians, 0..pi) a cart heading ``heading`` at ``here`` must turn to drive toward ``there``."""
+    dx, dy = there[0] - here[0], there[1] - here[1]
+    if math.hypot(dx, dy) < 0.5:
+        return None
+    return abs((math.atan2(dy, dx) - heading + math.pi) % (2 * math.pi) - math.pi)
 
 
 # --- commands ---------------------------------------------------------------------------------------------------
@@ -102,7 +112,7 @@ class Config:
     match_window: int = 24  # at most this many waiting rides are costed per matching round
     max_cancel_memory: int = 4096
     traffic: bool = True  # keep carts apart with space-time reservations (holds, detours, make-way)
-    late_margin_s: float = 8.0  # (sim) a cart this far behind its schedule is replanned
+    late_margin_s: float = 2.0  # (sim) a cart this far behind its schedule is replanned
 
 
 @dataclass
@@ -144,9 +154,14 @@ class Dispatcher:
         self._cancel_sent: dict[str, float] = {}
         self._chargers = [p.name for p in self.course.places_of_kind("charger")]
         self.traffic = TrafficManager(config.speedup, now, late_margin_s=config.late_margin_s) if config.traffic else None
+        # Far enough off the paths that a cart turning round on a path (a sweep of 2 turning radii) passes clear.
+        self._clear_m = self.traffic.separation + 1.5 + 2 * TURN_RADIUS_M if self.traffic else 0.0
+        self._pull_offs = PullOffs(planner, self._clear_m) if self.traffic else None
         self.near_misses: deque[tuple[float, str, str, float, float, float]] = deque(maxlen=200)
         self._close_pairs: set[tuple[str, str]] = set()
         self._make_way_sent: dict[str, float] = {}
+        self._moving: set[str] = set()  # carts whose route is being fitted (never asked to make way meanwhile)
+        self._fit_backoff: dict[tuple[str, str], float] = {}  # (ride, cart) -> when a failed fit may be retried
         self._charger_use: dict[str, str] = {}
         if recovered:
             self._recover(recovered, now)
@@ -594,10 +609,16 @@ class Dispatcher:
             ages = np.array([self.sim(now - r.queued_ts) for r in window])
             priority = np.array([r.rescue for r in window])
             for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
+                key = (window[ri].ride_id, free[ci].cart_id)
+                if self._fit_backoff.get(key, 0.0) > now:
+                    continue
                 try:
                     self._assign(window[ri], free[ci], cells[ci], now)
                 except RouteError as exc:
-                    self._notice(now, "warning", f"could not route {free[ci].cart_id} to {window[ri].ride_id}: {exc}")
+                    self._fit_backoff[key] = now + 2 * self.cfg.retry_s
+                    if len(self._fit_backoff) > 4096:
+                        self._fit_backoff = {k: v for k, v in self._fit_backoff.items() if v > now}
+                    log.info("could not route %s to %s yet: %s", free[ci].cart_id, window[ri].ride_id, exc)
         self._send_to_charge(now)
 
     # --- routes and orders ---------------------------------------------------------------------------------
@@ -622,22 +643,44 @@ class Dispatcher:
             dropoff = self.planner.cell_of_xy(*ride.dropoff_xy)
             if ride.state in ("boarding", "to_dropoff"):
                 leg = self.planner.plan(start, dropoff, grid=grid)
-                return {"wp": leg.waypoints, "stops": [{"index": len(leg.waypoints) - 1, "action": "dropoff",
-                                                         "dwell_s": self.cfg.alighting_s}],
-                        "pickup_index": None, "done_before": 1, "length_m": leg.length_m, "eta_s": leg.travel_s()}
+                built = {"wp": leg.waypoints, "stops": [{"index": len(leg.waypoints) - 1, "action": "dropoff",
+                                                          "dwell_s": self.cfg.alighting_s}],
+                         "pickup_index": None, "done_before": 1, "length_m": leg.length_m, "eta_s": leg.travel_s()}
+                return self._pull_off(built, dropoff, grid)
             pickup = self.planner.cell_of_xy(*ride.pickup_xy)
             leg1 = self.planner.plan(start, pickup, grid=grid)
             leg2 = self._leg(pickup, dropoff, grid)
             wp = np.vstack([leg1.waypoints, leg2.waypoints[1:]]) if len(leg2.waypoints) > 1 else leg1.waypoints
             pickup_index = len(leg1.waypoints) - 1
-            return {"wp": wp, "stops": [{"index": pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
-                                        {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}],
-                    "pickup_index": pickup_index, "done_before": 0, "length_m": leg1.length_m + leg2.length_m,
-                    "eta_s": leg1.travel_s(self.planner.cruise_mps)}
+            built = {"wp": wp, "stops": [{"index": pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
+                                         {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}],
+                     "pickup_index": pickup_index, "done_before": 0, "length_m": leg1.length_m + leg2.length_m,
+                     "eta_s": leg1.travel_s(self.planner.cruise_mps)}
+            return self._pull_off(built, dropoff, grid)
         leg = self.planner.plan(start, target, grid=grid)
         action, dwell = ("charge", 60.0) if kind == "charge" else ("park", 0.0)
         return {"wp": leg.waypoints, "stops": [{"index": len(leg.waypoints) - 1, "action": action, "dwell_s": dwell}],
                 "pickup_index": None, "done_before": 0, "length_m": leg.length_m, "eta_s": leg.travel_s()}
+
+    def _pull_off(self, built: dict, dropoff: tuple[int, int], grid=None) -> dict:
+        """With traffic on, a ride ends with the cart pulling off the path beside the drop-off (a park stop), so
+        that it does not stand in the way of the carts coming by while it waits for its next job."""
+        if self.traffic is None or self._pull_offs is None:
+            return built
+        spot = self._pull_offs.near(dropoff)
+        if spot is None or spot == dropoff:
+            return built
+        try:
+            leg = self._leg(dropoff, spot, grid)
+        except RouteError:
+            return built
+        if len(leg.waypoints) < 2:
+            return built
+        wp = np.vstack([built["wp"], leg.waypoints[1:]])
+        built["stops"] = [*built["stops"], {"index": len(wp) - 1, "action": "park", "dwell_s": 0.0}]
+        built["wp"] = wp
+        built["length_m"] += leg.length_m
+        return built
 
     def _fit(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None) -> dict:
         """Build the order's route and fit it into the traffic (holds, or a detour, or idle carts made to move).
@@ -647,12 +690,17 @@ class Dispatcher:
         if self.traffic is None:
             return built
         ignore = (ride.stranded_cart,) if ride is not None and ride.rescue and ride.stranded_cart else ()
+        built["stops"] = self._with_turn(cart, built["wp"], built["stops"])
         plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
-        if not plan.ok:
+        if not plan.ok and kind != "park":  # a cart making way never asks others to make way (no ping-pong)
             movers = [m for m in self.traffic.standing_near_route(built["wp"], {cart.cart_id, *ignore})
-                      if self._can_make_way(m)]
-            for m in movers:
-                self._make_way(self.carts[m], built["wp"], now)
+                      if self._can_make_way(m) and m not in self._moving]
+            self._moving.add(cart.cart_id)
+            try:
+                for m in movers:
+                    self._make_way(self.carts[m], built["wp"], now)
+            finally:
+                self._moving.discard(cart.cart_id)
             if movers:
                 plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
         if not plan.ok:
@@ -660,7 +708,7 @@ class Dispatcher:
             ends = [start] + ([target] if target else []) + (
                 [self.planner.cell_of_xy(*ride.pickup_xy), self.planner.cell_of_xy(*ride.dropoff_xy)] if ride else [])
             corridors = []
-            for _attempt in range(3):
+            for _attempt in range(2):
                 blocker = self.traffic.table.get(plan.blocker) if plan.blocker else None
                 if blocker is not None and len(blocker.xy) > 1:
                     corridors.append(blocker.xy)
@@ -671,6 +719,7 @@ class Dispatcher:
                 except RouteError:
                     break
                 built["schedule"], built["t0"] = (), None
+                built["stops"] = self._with_turn(cart, built["wp"], built["stops"])
                 plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
                 if plan.ok:
                     self._count("traffic_detours")
@@ -687,24 +736,50 @@ class Dispatcher:
         built["delay_s"] = plan.delay_s
         return built
 
+    def _with_turn(self, cart: Cart, wp: np.ndarray, stops: list[dict]) -> list[dict]:
+        """Allow in the timing for turning round: at the start when the cart faces away from its route, and at a
+        stop where the route doubles back. At full lock and a crawl a U-turn takes about 10 simulated seconds.
+        Modelled as "turn" dwells, which shape the schedule but are not sent to the cart as stops."""
+        extra = []
+        heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
+        pts = np.asarray(wp, dtype=float)
+        if heading is not None and len(pts) >= 2:
+            turn = _turn_angle(heading, pts[0], pts[min(3, len(pts) - 1)])
+            if turn is not None and turn > math.radians(45):
+                extra.append({"index": 0, "action": "turn", "dwell_s": TURN_S_PER_RAD * turn})
+        for s in stops:
+            i = int(s["index"])
+            if 0 < i < len(pts) - 1:
+                back, ahead = pts[max(i - 3, 0)], pts[min(i + 3, len(pts) - 1)]
+                inbound = math.atan2(pts[i][1] - back[1], pts[i][0] - back[0])
+                turn = _turn_angle(inbound, pts[i], ahead)
+                if turn is not None and turn > math.radians(45):
+                    extra.append({"index": i, "action": "turn", "dwell_s": TURN_S_PER_RAD * turn})
+        return [*extra, *stops] if extra else stops
+
     def _can_make_way(self, cart_id: str) -> bool:
         cart = self.carts.get(cart_id)
         st = cart.state if cart else None
         return bool(cart and cart.online and st and cart.task in (None, "park") and st.mode in ("idle", "charging")
                     and cart.xy is not None)
 
-    def _make_way(self, cart: Cart, route: np.ndarray, now: float) -> None:
-        """Send an idle cart standing in the way of ``route`` to a nearby spot off it."""
+    def _make_way(self, cart: Cart, route: np.ndarray, now: float) -> bool:
+        """Send an idle cart standing in the way of ``route`` to a nearby spot off it; False if it cannot go."""
         avoid = self.traffic.standing_points(exclude=cart.cart_id)
-        spot = make_way_spot(self.planner, cart.xy, route, avoid, self.traffic.separation + 2.0)
+        spot = make_way_spot(self.planner, cart.xy, route, avoid, self._clear_m)
         if spot is None:
-            return
+            return False
+        self._moving.add(cart.cart_id)
         try:
             self._send_order(cart, "park", self.planner.cell_of_xy(*cart.xy), now, target=spot)
-            self._count("traffic_make_way")
-            self._notice(now, "info", f"{cart.cart_id} moves out of the way of another cart's route")
         except RouteError as exc:
             log.info("%s cannot make way: %s", cart.cart_id, exc)
+            return False
+        finally:
+            self._moving.discard(cart.cart_id)
+        self._count("traffic_make_way")
+        self._notice(now, "info", f"{cart.cart_id} moves out of the way of another cart's route")
+        return True
 
     def _send_order(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None,
                     charger: str | None = None) -> OrderRecord:
@@ -886,8 +961,9 @@ class Dispatcher:
         return self._take()
 
     def _reserve_idle(self, cart: Cart, now: float) -> None:
-        """An idle cart holds the spot it stands on (refreshed when it has moved)."""
-        if cart.xy is None:
+        """An idle cart holds the spot it stands on (refreshed when it has moved). A cart still finishing an order
+        (pulling off after a drop-off) keeps the reservation of that order's route."""
+        if cart.xy is None or (cart.state is not None and cart.state.order_status == "active"):
             return
         traj = self.traffic.table.get(cart.cart_id)
         x, y = cart.xy
@@ -904,9 +980,15 @@ class Dispatcher:
                 if (now - last > 3 * self.cfg.retry_s and self._can_make_way(cart.cart_id)
                         and self.traffic.needed_elsewhere(cart.cart_id, cart.xy, now)):
                     self._make_way_sent[cart.cart_id] = now
-                    others = [t for o, t in self.traffic.table.trajectories.items() if o != cart.cart_id and len(t.xy) > 1]
-                    route = np.vstack([t.xy for t in others]) if others else np.zeros((0, 2))
-                    self._make_way(cart, route, now)
+                    needers = self.traffic.owners_near(cart.xy, now, exclude=cart.cart_id)
+                    route = np.vstack([self.traffic.table.get(o).xy for o in needers])
+                    if not self._make_way(cart, route, now):
+                        # It cannot move: the carts that need its spot plan around it instead.
+                        for owner in needers:
+                            other = self.carts.get(owner)
+                            rec = self.orders.get(other.order_id) if other and other.order_id else None
+                            if other and other.online and other.xy and rec is not None and rec.status == "active":
+                                self._replan(other, rec, now, f"{cart.cart_id} cannot leave its spot")
         if len(online) < 2:
             return
         xy = np.array([c.xy for c in online])

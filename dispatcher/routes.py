@@ -70,16 +70,17 @@ class RoutePlanner:
         """A smoothed, drivable route between two reachable cells (on ``grid``, a CostGrid, when given: e.g. with
         standing carts blocked out). Raises RouteError when there is none."""
         t0 = time.perf_counter()
+        method = self.method if grid is None else "exact"  # a one-off grid: no coarse grid to guide with
         grid = self.grid if grid is None else grid
         try:
             if start == goal:
                 cells = np.array([start], dtype=np.int64)
                 cost = 0.0
             else:
-                if self.method == "exact":
+                if method == "exact":
                     path = astar(grid, start, goal)
                 else:
-                    split = "guided" if self.method == "guided" else "line"
+                    split = "guided" if method == "guided" else "line"
                     path = segmented_astar(grid, start, goal, segments=self.segments, split=split)
                 cells = drop_jogs(grid, shortcut(grid, path))
                 cost = path.cost

@@ -19,13 +19,16 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from planner.kinematics import Limits
-from planner.traffic import INF, ReservationTable, schedule_route, separation_m, stationary
+from planner.traffic import INF, ReservationTable, halo, schedule_route, separation_m, stationary
 
 from .errors import RouteError
 
 log = logging.getLogger(__name__)
+
+TURN_RADIUS_M = 2.4  # the simulated cart's turning radius at full lock (wheelbase 1.65 m, 0.6 rad)
 
 
 @dataclass
@@ -47,13 +50,15 @@ class TrafficManager:
     """The fleet's reservation table and the rules for fitting routes into it."""
 
     def __init__(self, speedup: float, epoch_wall: float, separation: float | None = None,
-                 time_buffer_s: float = 2.0, late_margin_s: float = 8.0, limits: Limits | None = None,
+                 time_buffer_s: float = 4.0, late_margin_s: float = 2.0, limits: Limits | None = None,
                  park_s: float = 30.0):
         self.speedup = speedup
         self.epoch = epoch_wall
         self.table = ReservationTable(separation if separation is not None else separation_m(), time_buffer_s)
         self.late_margin_s = late_margin_s
-        self.park_s = park_s  # a route's end stays reserved this long; then an idle cart makes way when asked
+        # A route checks its own end against earlier plans for this long; after that an idle cart makes way for
+        # anyone planned earlier who needs the spot. Later plans see the end as taken until the cart moves.
+        self.park_s = park_s
         self.limits = limits or Limits()
         self.plans = 0
         self.failures = 0
@@ -81,23 +86,39 @@ class TrafficManager:
         Carts in ``ignore`` are not kept clear of (the stranded cart a rescue drives up to)."""
         wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
         t0 = self.fleet_time(wall)
-        dwell = {int(s["index"]): float(s.get("dwell_s", 0.0)) for s in stops}
+        dwell: dict[int, float] = {}
+        for s in stops:  # several entries at one waypoint add up (a stop and the turn after it)
+            dwell[int(s["index"])] = dwell.get(int(s["index"]), 0.0) + float(s.get("dwell_s", 0.0))
+        turns = {int(s["index"]) for s in stops if s["action"] == "turn"}
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
-                               min_hold_index=min_hold_index, ignore=ignore)
+                               min_hold_index=min_hold_index, ignore=ignore,
+                               extra_radius={i: 2 * TURN_RADIUS_M for i in turns})
         self.plans += 1
         if not sched.ok:
             self.failures += 1
             blocker = sched.conflict[1] if sched.conflict else None
-            return Plan(wp, list(stops), (), wall, False, blocker=blocker)
-        self.table.put(sched.trajectory(cart_id, wp))
-        out_stops = [dict(s) for s in stops]
-        have = {int(s["index"]) for s in stops}
+            return Plan(wp, [s for s in stops if s["action"] != "turn"], (), wall, False, blocker=blocker)
+        traj = sched.trajectory(cart_id, wp)
+        # For everyone planned after us we stand at the end until we are moved: an end that someone planned
+        # earlier needs is cleared by an explicit make-way order (see the dispatcher's traffic tick).
+        traj.t_out[-1] = INF
+        if turns:  # a cart turning round sweeps a circle around the point: reserve it while it turns
+            parts = [halo(wp[i], TURN_RADIUS_M, sched.t_in[i], sched.t_out[i]) for i in turns]
+            traj.halo_xy = np.vstack([p[0] for p in parts])
+            traj.halo_in = np.concatenate([p[1] for p in parts])
+            traj.halo_out = np.concatenate([p[2] for p in parts])
+        self.table.put(traj)
+        out_stops = [dict(s) for s in stops if s["action"] != "turn"]  # turning is timed, not a stop
+        have = {int(s["index"]) for s in out_stops}
         for i in sorted(sched.holds):
             if i not in have and 0 < i < len(wp) - 1:
                 out_stops.append({"index": int(i), "action": "wait", "dwell_s": 0.0})
         out_stops.sort(key=lambda s: (s["index"], s["action"] == "wait"))
         leave = sched.t_out.copy()
         leave[-1] = sched.t_in[-1]
+        for s in stops:  # the cart may start turning round as soon as the stop itself is over
+            if s["action"] == "turn":
+                leave[int(s["index"])] -= float(s["dwell_s"])
         schedule = tuple(float(max(0.0, v - t0)) for v in leave)
         self.delays.append(sched.delay_s)
         del self.delays[:-500]
@@ -115,7 +136,8 @@ class TrafficManager:
             if owner == exclude or len(traj.xy) < 2:
                 continue
             idx = traj.tree.query_ball_point([xy[0], xy[1]], self.separation + 1.0)
-            if any(traj.t_out[i] >= now for i in idx):
+            t_out = traj.windows[1]
+            if any(t_out[i] >= now for i in idx):
                 out.append(owner)
         return out
 
@@ -139,6 +161,43 @@ class TrafficManager:
 
     def late(self, late_s: float) -> bool:
         return late_s > self.late_margin_s
+
+
+class PullOffs:
+    """Spots beside the cart-path network where a cart can wait without standing in anyone's way.
+
+    A cart that has dropped its rider pulls off to the nearest such spot (at least ``clearance_m`` from any cart
+    path, bridge or parking cell, reachable, within ``search_m``), so that the path past a tee stays free.
+    """
+
+    def __init__(self, planner, clearance_m: float, search_m: float = 40.0):
+        course = planner.course
+        grid = planner.grid
+        cheap = np.zeros(course.terrain.shape, dtype=bool)
+        for t in course.terrains:
+            if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
+                cheap |= course.terrain == t.id
+        dist = ndimage.distance_transform_edt(~cheap, sampling=course.resolution_m)
+        self.ok = (dist >= clearance_m) & (grid.grid.components == grid.main_component)
+        self.course = course
+        self.search_cells = int(math.ceil(search_m / course.resolution_m))
+        self._cache: dict[tuple[int, int], tuple[int, int] | None] = {}
+
+    def near(self, cell: tuple[int, int]) -> tuple[int, int] | None:
+        """The pull-off spot nearest to ``cell`` (row, col), or None when there is none close by."""
+        if cell in self._cache:
+            return self._cache[cell]
+        r, c = cell
+        k = self.search_cells
+        r0, c0 = max(r - k, 0), max(c - k, 0)
+        window = self.ok[r0 : r + k + 1, c0 : c + k + 1]
+        rr, cc = np.nonzero(window)
+        spot = None
+        if len(rr):
+            i = int(np.argmin((rr + r0 - r) ** 2 + (cc + c0 - c) ** 2))
+            spot = (int(rr[i] + r0), int(cc[i] + c0))
+        self._cache[cell] = spot
+        return spot
 
 
 def make_way_spot(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
@@ -201,16 +260,20 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
     def near_ends(x, y):
         return any(math.hypot(x - ex, y - ey) < radius_m + 1.0 for ex, ey in kept)
 
-    dear = np.zeros(cost.shape, dtype=bool)
-    for pts in corridors:
-        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
-        for x, y in pts[:: max(1, int(radius_m // 2))]:
-            if near_ends(x, y):
-                continue
-            d = disk(x, y)
-            if d is not None:
-                dear[d[0]] |= d[1]
-    cost[dear] *= corridor_factor
+    centres = [np.asarray(pts, dtype=float).reshape(-1, 2) for pts in corridors]
+    centres = np.vstack(centres) if centres else np.zeros((0, 2))
+    if len(centres):
+        centres = centres[[not near_ends(x, y) for x, y in centres]]
+    if len(centres):
+        # Mark the corridor centres on a window around them and grow them by the radius in one distance transform.
+        rows_c, cols_c = course.xy_to_cell(centres[:, 0], centres[:, 1])
+        r0, r1 = max(int(rows_c.min()) - k, 0), min(int(rows_c.max()) + k + 1, rows)
+        c0, c1 = max(int(cols_c.min()) - k, 0), min(int(cols_c.max()) + k + 1, cols)
+        seeds = np.ones((r1 - r0, c1 - c0), dtype=bool)
+        inside = (rows_c >= r0) & (rows_c < r1) & (cols_c >= c0) & (cols_c < c1)
+        seeds[rows_c[inside] - r0, cols_c[inside] - c0] = False
+        near = ndimage.distance_transform_edt(seeds) <= radius_m / res
+        cost[r0:r1, c0:c1][near] *= corridor_factor
     for x, y in obstacles:
         if near_ends(x, y):
             continue  # a cart standing at our own start or goal cannot be planned around
@@ -218,7 +281,9 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
         if d is not None:
             cost[d[0]][d[1]] = np.inf
     grid = CostGrid(cost, res)
+    # Costs only went up, so the planning grid's landmark bounds stay admissible: exact A* keeps its speed.
+    grid.landmarks = planner.grid.grid.landmarks
     for cell in keep:
-        if not grid.passable(cell) or not grid.connected(keep[0], cell):
+        if not grid.passable(cell):
             raise RouteError("no way around the carts standing on the route")
     return grid

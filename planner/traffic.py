@@ -39,19 +39,38 @@ def separation_m(cart_radius_m: float = CART_RADIUS_M, margin_m: float = SAFETY_
 @dataclass
 class Trajectory:
     """A cart's plan: ``xy`` (M, 2) course metres; the cart is at point m from ``t_in[m]`` to ``t_out[m]``
-    (simulated seconds; equal while driving, ``inf`` for a final park)."""
+    (simulated seconds; equal while driving, later while it dwells or holds).
+
+    ``halo`` points (with their own time windows) widen the reservation where the cart leaves its line, e.g. a
+    circle around a point where it turns round; they count for conflicts but not for :meth:`position`.
+    """
 
     owner: str
     xy: np.ndarray
     t_in: np.ndarray
     t_out: np.ndarray
+    halo_xy: np.ndarray | None = None
+    halo_in: np.ndarray | None = None
+    halo_out: np.ndarray | None = None
     _tree: cKDTree | None = field(default=None, repr=False)
+
+    def _all(self):
+        if self.halo_xy is None or len(self.halo_xy) == 0:
+            return self.xy, self.t_in, self.t_out
+        return (np.vstack([self.xy, self.halo_xy]), np.concatenate([self.t_in, self.halo_in]),
+                np.concatenate([self.t_out, self.halo_out]))
 
     @property
     def tree(self) -> cKDTree:
         if self._tree is None:
-            self._tree = cKDTree(self.xy)
+            self._tree = cKDTree(self._all()[0])
         return self._tree
+
+    @property
+    def windows(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t_in, t_out) of every point the tree holds (line points, then halo points)."""
+        _, t_in, t_out = self._all()
+        return t_in, t_out
 
     @property
     def t_start(self) -> float:
@@ -73,6 +92,13 @@ class Trajectory:
         a = (t - self.t_out[i]) / span if span > 0 else 1.0
         p = self.xy[i] + a * (self.xy[i + 1] - self.xy[i])
         return float(p[0]), float(p[1])
+
+
+def halo(centre, radius: float, t_in: float, t_out: float, n: int = 8):
+    """Points on a circle around ``centre`` held from ``t_in`` to ``t_out`` (a turning cart's sweep)."""
+    a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    pts = np.column_stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)])
+    return pts, np.full(n, t_in), np.full(n, t_out)
 
 
 def stationary(owner: str, x: float, y: float, t_from: float, t_to: float = INF) -> Trajectory:
@@ -110,7 +136,8 @@ class ReservationTable:
     def put(self, traj: Trajectory) -> None:
         xy, t_in, t_out = densify(np.asarray(traj.xy, float), np.asarray(traj.t_in, float),
                                   np.asarray(traj.t_out, float))
-        self.trajectories[traj.owner] = Trajectory(traj.owner, xy, t_in, t_out)
+        self.trajectories[traj.owner] = Trajectory(traj.owner, xy, t_in, t_out, traj.halo_xy, traj.halo_in,
+                                                   traj.halo_out)
         self.version += 1
 
     def remove(self, owner: str) -> None:
@@ -120,37 +147,66 @@ class ReservationTable:
     def get(self, owner: str) -> Trajectory | None:
         return self.trajectories.get(owner)
 
-    def unsafe_windows(self, points: np.ndarray, exclude=None, radius: float | None = None
+    def unsafe_windows(self, points: np.ndarray, exclude=None, radius=None, t_from: float = -INF
                        ) -> list[list[tuple[float, float, str]]]:
         """For each point, merged time windows (start, end, owner) when another cart is within ``radius``
-        (default: the separation plus one metre for the spacing of points), widened by the time buffer.
-        ``exclude``: an owner or a collection of owners to leave out (the cart itself, a cart being rescued)."""
+        (default: the separation plus one metre for the spacing of points; a per-point array is allowed),
+        widened by the time buffer. ``exclude``: an owner or a collection of owners to leave out (the cart
+        itself, a cart being rescued). Windows that end before ``t_from`` are of no interest and skipped."""
         skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        r = (self.separation + 1.0) if radius is None else radius
+        r = np.full(len(pts), self.separation + 1.0) if radius is None else np.broadcast_to(
+            np.asarray(radius, dtype=float), (len(pts),))
         out: list[list[tuple[float, float, str]]] = [[] for _ in range(len(pts))]
+        if len(pts) == 0:
+            return out
         buf = self.time_buffer_s
+        rmax = float(r.max())
+        lo_xy = pts.min(axis=0) - rmax
+        hi_xy = pts.max(axis=0) + rmax
+        route_tree = None
         for owner, traj in self.trajectories.items():
             if owner in skip:
                 continue
-            hits = traj.tree.query_ball_point(pts, r)
-            for i, idx in enumerate(hits):
-                if not idx:
-                    continue
-                idx = np.asarray(idx)
-                lo = traj.t_in[idx] - buf
-                hi = traj.t_out[idx] + buf
-                out[i].extend(_merge(lo, hi, owner))
-        for i in range(len(out)):
-            if len(out[i]) > 1:
-                out[i].sort()
+            t_in, t_out = traj.windows
+            if float(t_out.max()) + buf < t_from:
+                continue  # over before this route starts
+            all_xy = traj.tree.data
+            if (all_xy[:, 0].max() < lo_xy[0] or all_xy[:, 0].min() > hi_xy[0]
+                    or all_xy[:, 1].max() < lo_xy[1] or all_xy[:, 1].min() > hi_xy[1]):
+                continue  # nowhere near
+            if route_tree is None:
+                route_tree = cKDTree(pts)
+            pairs = route_tree.sparse_distance_matrix(traj.tree, rmax, output_type="ndarray")
+            if len(pairs) == 0:
+                continue
+            i, j, d = pairs["i"], pairs["j"], pairs["v"]
+            keep = d <= r[i]
+            i, j = i[keep], j[keep]
+            lo = t_in[j] - buf
+            hi = t_out[j] + buf
+            keep = hi >= t_from
+            i, lo, hi = i[keep], lo[keep], hi[keep]
+            if len(i) == 0:
+                continue
+            order = np.lexsort((lo, i))
+            i, lo, hi = i[order], lo[order], hi[order]
+            starts = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+            ends = np.r_[starts[1:], len(i)]
+            for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+                out[int(i[a])].extend(_merge(lo[a:b], hi[a:b], owner, presorted=True))
+        for k in range(len(out)):
+            if len(out[k]) > 1:
+                out[k].sort()
         return out
 
 
-def _merge(lo: np.ndarray, hi: np.ndarray, owner: str) -> list[tuple[float, float, str]]:
-    order = np.argsort(lo)
+def _merge(lo: np.ndarray, hi: np.ndarray, owner: str, presorted: bool = False) -> list[tuple[float, float, str]]:
+    if not presorted:
+        order = np.argsort(lo)
+        lo, hi = lo[order], hi[order]
     merged: list[tuple[float, float, str]] = []
-    for a, b in zip(lo[order].tolist(), hi[order].tolist(), strict=True):
+    for a, b in zip(lo.tolist(), hi.tolist(), strict=True):
         if merged and a <= merged[-1][1]:
             if b > merged[-1][1]:
                 merged[-1] = (merged[-1][0], b, owner)
@@ -216,13 +272,14 @@ def time_route(xy: np.ndarray, t0: float, vmax: float, limits: Limits, dwell: di
 
 def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: float, dwell: dict[int, float],
                    vmax: float = 5.5, limits: Limits | None = None, park_s: float = 30.0,
-                   min_hold_index: int = 0, attempts: int = 3, ignore: tuple[str, ...] = ()) -> Schedule:
+                   min_hold_index: int = 0, attempts: int = 3, ignore: tuple[str, ...] = (),
+                   extra_radius: dict[int, float] | None = None) -> Schedule:
     """Fit a route into the table: the earliest timing, with holds at waypoints, such that no waypoint is passed
     (or stood at) while another cart is within the separation. ``dwell`` maps stop waypoints to dwell seconds;
     the cart then stands at the last waypoint for ``park_s`` more seconds (after that the dispatcher moves an idle
     cart out of the way of anyone who needs the spot; ``inf`` reserves it for good). Holds are placed at or after
     ``min_hold_index``. Carts in ``ignore`` are not kept clear of (a rescue cart must drive up to the cart it
-    rescues).
+    rescues). ``extra_radius`` widens the check at some waypoints (where the cart turns round, off its line).
 
     Safe-interval planning along the route: for each waypoint the table's unsafe windows leave safe intervals;
     a forward pass keeps, per safe interval of each waypoint, the earliest arrival, waiting only at waypoints
@@ -232,7 +289,11 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     """
     limits = limits or Limits()
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    windows = table.unsafe_windows(xy, exclude={owner, *ignore})
+    radius = np.full(len(xy), table.separation + 1.0)
+    for i, extra in (extra_radius or {}).items():
+        if 0 <= i < len(xy):
+            radius[i] += extra
+    windows = table.unsafe_windows(xy, exclude={owner, *ignore}, radius=radius, t_from=t0)
     nominal_in, nominal_out = time_route(xy, t0, vmax, limits, dwell, {})
     nominal = float(nominal_in[-1])
     travel = nominal_in[1:] - nominal_out[:-1]  # driving time of each segment without holds

@@ -342,5 +342,8 @@ def test_publish_order_payloads_are_valid_orders():
     assert orders
     for c in orders:
         back = schemas.decode(schemas.encode(c.order), expect=schemas.Order)
-        assert back.stops[0].action == "pickup" and back.stops[-1].action == "dropoff"
+        actions = [s.action for s in back.stops if s.action != "wait"]
+        assert actions[:2] == ["pickup", "dropoff"]
+        # With traffic on, the cart then pulls off the path beside the drop-off (a park stop at the end).
+        assert actions[2:] in ([], ["park"])
         assert back.stops[-1].index == len(back.waypoints) - 1
