@@ -39,8 +39,10 @@ def sample_messages() -> dict[str, schemas.Message]:
     return {"Pose": pose, "CartState": state, "Order (1,000 waypoints, 2 stops)": order}
 
 
-def rate(fn, arg, seconds: float, rounds: int) -> tuple[float, list[float]]:
-    """Median calls per second over ``rounds`` rounds of about ``seconds`` each (batch size calibrated first)."""
+def rate(fn, arg, seconds: float, rounds: int) -> tuple[float, float, list[float]]:
+    """Calls per CPU second (this thread's CPU time) and per wall second, medians over ``rounds`` rounds of about
+    ``seconds`` each (batch size calibrated first), and the per-round CPU rates. CPU time is what "one core"
+    means, and unlike wall time it does not count the moments another process had the core."""
     n = 1
     while True:
         t0 = time.perf_counter()
@@ -51,14 +53,16 @@ def rate(fn, arg, seconds: float, rounds: int) -> tuple[float, list[float]]:
             break
         n *= 4
     n = max(1, int(n * seconds / dt))
-    rates = []
+    cpu_rates, wall_rates = [], []
     gc.collect()
     for _ in range(rounds):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         for _ in range(n):
             fn(arg)
-        rates.append(n / (time.perf_counter() - t0))
-    return median(rates), rates
+        c1, t1 = time.thread_time(), time.perf_counter()
+        cpu_rates.append(n / max(c1 - c0, 1e-9))
+        wall_rates.append(n / (t1 - t0))
+    return median(cpu_rates), median(wall_rates), cpu_rates
 
 
 def run(quick: bool) -> list[Section]:
@@ -81,30 +85,37 @@ def run(quick: bool) -> list[Section]:
         data = encode(msg)
         assert decode(data) == msg, f"{name} does not round-trip"
         wire = msg.to_wire()
-        r = {}
+        r, wall = {}, {}
         for what, fn, arg in (("decode", decode, data), ("unpackb", raw_unpack, data),
                               ("encode", encode, msg), ("packb", raw_pack, wire)):
-            r[what], spread = rate(fn, arg, seconds, rounds)
-            print(f"  schemas: {name} {what}: {r[what]:,.0f}/s (rounds {min(spread):,.0f}-{max(spread):,.0f})",
-                  flush=True)
+            r[what], wall[what], spread = rate(fn, arg, seconds, rounds)
+            if what == "decode":
+                spread_decode = spread
+            print(f"  schemas: {name} {what}: {r[what]:,.0f}/CPU s, {wall[what]:,.0f}/wall s (rounds "
+                  f"{min(spread):,.0f}-{max(spread):,.0f})", flush=True)
         results[name] = r
-        rows.append([name, len(data), r["decode"], 1e6 / r["decode"], r["unpackb"] / r["decode"],
+        r["best_decode"] = max(spread_decode)
+        rows.append([name, len(data), r["decode"], 1e6 / r["decode"], r["unpackb"] / r["decode"], wall["decode"],
                      r["encode"], 1e6 / r["encode"], r["packb"] / r["encode"]])
     load1 = os.getloadavg()[0]
     pose_rate = results["Pose"]["decode"]
     order = results["Order (1,000 waypoints, 2 stops)"]
     s = Section("Wire codec: decode + validate, encode (one core)")
-    s.add(f"One thread; median of {rounds} rounds of about {seconds:g} s each. `decode` = `schemas.decode(bytes)` "
+    s.add(f"One thread; median of {rounds} rounds of about {seconds:g} s each, counted per second of the thread's "
+          "CPU time (what one core does; on this shared machine wall time also counts the moments another process "
+          "held the core: the `wall` column, for comparison). `decode` = `schemas.decode(bytes)` "
           "(msgpack unpack, envelope and version check, every field validated, frozen dataclass built); `encode` = "
           "`schemas.encode(msg)`. The `x msgpack` columns are the time relative to the bare `msgpack.unpackb` / `packb` "
           "of the same bytes measured in the same run: the price of validation and of building dataclasses. "
           f"Load average (1 min) {load0:.2f} before, {load1:.2f} after.")
     s.add()
-    s.table(["message", "bytes", "decode msg/s", "decode µs", "x msgpack", "encode msg/s", "encode µs", "x msgpack"],
-            rows)
+    s.table(["message", "bytes", "decode msg/s", "decode µs", "x msgpack", "decode msg/wall s", "encode msg/s",
+             "encode µs", "x msgpack"], rows)
     wp_rate = order["decode"] * 1000
     s.add(f"- Goal: decode + validate at least {GOAL_POSES_PER_S:,} poses/s on one core: **{pose_rate:,.0f}/s, "
-          f"{'met' if pose_rate >= GOAL_POSES_PER_S else 'NOT met'}** ({pose_rate / GOAL_POSES_PER_S:.1f}x the goal). "
+          f"{'met' if pose_rate >= GOAL_POSES_PER_S else 'NOT met'} in this run** ({pose_rate / GOAL_POSES_PER_S:.2f}x the goal; "
+          f"fastest round {results['Pose']['best_decode']:,.0f}/s; the figure drops when other processes load the "
+          "machine, see the load average above). "
           f"A dispatcher with 100 carts at 10 Hz decodes 1,000 poses/s: {100_000 / pose_rate:.1f}% of a core.")
     s.add(f"- A 1,000-waypoint order decodes in {1e3 / order['decode']:.2f} ms ({wp_rate:,.0f} waypoints/s) and encodes "
           f"in {1e3 / order['encode']:.2f} ms; a cart receives one per ride, so this is never on a hot path.")

@@ -1,0 +1,497 @@
+#!/usr/bin/env python3
+"""Render the Zenoh configs of one fairway site from its site file (Python 3.11+ standard library only).
+
+    python3 deploy/render.py SITE.toml --out DIR [--credentials FILE] [--new-password ID]...
+
+Writes into DIR:
+    router.json5          the site router: TLS listener, mutual TLS, user/password, access control (default deny)
+    dispatcher.json5      the dispatcher's client config
+    cart-<id>.json5       one client config per cart
+    kiosk.json5           a rider terminal (fleet-ride): may query api/* and follow ride events, nothing else
+    credentials.txt       the router's user:password file
+    fairway.env           the EnvironmentFile of the systemd units
+    systemd/*.service     the units of deploy/systemd with this site's install paths and user
+
+Passwords: kept from ``--credentials FILE`` (default: DIR/credentials.txt when it exists), so rendering again
+does not change them; new identities get a random one; ``--new-password ID`` replaces one (rotation or
+revocation). Identities removed from the site file are dropped from credentials.txt, so they can no longer log in.
+Files holding secrets are written with mode 600.
+
+Key expressions are those of ``schemas/keys.py`` (``fairway/{site}/...``); ``tests/integration/test_deploy.py``
+checks that the two agree and that the rendered access control lets exactly the protocol's traffic through.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import secrets
+import sys
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = "fairway"
+# Protocol ids (schemas/fields.py) that are also DNS labels: each id is a certificate CN and DNS name.
+ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9.-]{0,63}\Z")
+RESERVED = {"router", "ca"}
+RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}  # as schemas/transport.py
+HERE = Path(__file__).resolve().parent
+# The defaults written in deploy/systemd/*.service; replaced by the site's [install] values.
+UNIT_DEFAULTS = {"venv": "/opt/fairway/venv", "config_dir": "/etc/fairway", "user": "fairway"}
+
+
+class SiteError(ValueError):
+    """The site file cannot be used; the message says what to change."""
+
+
+class Keys:
+    """The key expressions of ``schemas.keys.Keys`` (kept in step by tests/integration/test_deploy.py)."""
+
+    def __init__(self, site: str):
+        p = f"{ROOT}/{site}"
+        self.prefix = p
+        self.ride_request = f"{p}/api/ride/request"
+        self.ride_cancel = f"{p}/api/ride/cancel"
+        self.ride_status = f"{p}/api/ride/status"
+        self.fleet_status = f"{p}/api/fleet/status"
+        self.api = [self.ride_request, self.ride_cancel, self.ride_status, self.fleet_status]
+        self.all_ride_events = f"{p}/ride/*/event"
+        self.all_orders = f"{p}/cart/*/order"
+        self.all_poses = f"{p}/cart/*/pose"
+        self.all_states = f"{p}/cart/*/state"
+        self.all_carts_alive = f"{p}/cart/*/alive"
+        self.dispatcher_alive = f"{p}/dispatcher/alive"
+
+    def order(self, cart_id: str) -> str:
+        return f"{self.prefix}/cart/{cart_id}/order"
+
+    def pose(self, cart_id: str) -> str:
+        return f"{self.prefix}/cart/{cart_id}/pose"
+
+    def state(self, cart_id: str) -> str:
+        return f"{self.prefix}/cart/{cart_id}/state"
+
+    def cart_alive(self, cart_id: str) -> str:
+        return f"{self.prefix}/cart/{cart_id}/alive"
+
+
+@dataclass
+class Site:
+    name: str
+    course: str
+    listen: str
+    address: str
+    port: int
+    dispatcher: str
+    carts: list[str]
+    kiosk: str
+    ca: str
+    cert_dir: str
+    credentials: str
+    venv: str = UNIT_DEFAULTS["venv"]
+    config_dir: str = UNIT_DEFAULTS["config_dir"]
+    user: str = UNIT_DEFAULTS["user"]
+    log: str = "warn"
+    dispatcher_args: list[str] = field(default_factory=list)
+    cart_args: list[str] = field(default_factory=list)
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.name)
+
+    @property
+    def identities(self) -> list[str]:
+        return [self.dispatcher, *self.carts, self.kiosk]
+
+    @property
+    def listen_endpoint(self) -> str:
+        return endpoint(self.listen, self.port)
+
+    @property
+    def connect_endpoint(self) -> str:
+        return endpoint(self.address, self.port)
+
+    def cert(self, ident: str) -> str:
+        return str(Path(self.cert_dir) / f"{ident}.pem")
+
+    def key(self, ident: str) -> str:
+        return str(Path(self.cert_dir) / f"{ident}.key")
+
+
+def endpoint(host: str, port: int) -> str:
+    return f"tls/[{host}]:{port}" if ":" in host else f"tls/{host}:{port}"
+
+
+# --- reading the site file -------------------------------------------------------------------------------------
+TABLES = {
+    "site": {"name", "course"},
+    "router": {"listen", "address", "port"},
+    "dispatcher": {"id", "args"},
+    "carts": {"ids", "args"},
+    "kiosk": {"id"},
+    "tls": {"ca", "dir"},
+    "auth": {"credentials"},
+    "install": {"venv", "config_dir", "user", "log"},
+}
+REQUIRED = {"site": {"name"}, "router": {"listen", "address"}, "carts": {"ids"}, "tls": {"ca", "dir"},
+            "auth": {"credentials"}}
+
+
+def check_id(value, what: str) -> str:
+    if not isinstance(value, str) or not ID_RE.match(value):
+        raise SiteError(f"{what} {value!r} is not a usable id: 1-64 characters of A-Z a-z 0-9 . - , starting with "
+                        f"a letter or digit")
+    return value
+
+
+def _str(table: dict, name: str, where: str, default: str | None = None) -> str:
+    value = table.get(name, default)
+    if not isinstance(value, str) or not value.strip():
+        raise SiteError(f"[{where}] {name} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _strlist(table: dict, name: str, where: str) -> list[str]:
+    value = table.get(name, [])
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise SiteError(f"[{where}] {name} must be a list of strings, got {value!r}")
+    return list(value)
+
+
+def _path(value: str, base: Path) -> str:
+    """Absolute paths as given; relative ones relative to the site file (the services start in /)."""
+    p = Path(value)
+    return str(p if p.is_absolute() else (base / p).resolve())
+
+
+def load_site(path: str | Path) -> Site:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise SiteError(f"{path}: cannot read the site file: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SiteError(f"{path}: not valid TOML: {exc}") from None
+    unknown = set(data) - set(TABLES)
+    if unknown:
+        raise SiteError(f"{path}: unknown tables {', '.join(sorted(unknown))}; known: {', '.join(TABLES)}")
+    for name, known in TABLES.items():
+        table = data.setdefault(name, {})
+        if not isinstance(table, dict):
+            raise SiteError(f"{path}: {name} must be a table [{name}]")
+        if set(table) - known:
+            raise SiteError(f"{path}: unknown settings in [{name}]: {', '.join(sorted(set(table) - known))}; "
+                            f"known: {', '.join(sorted(known))}")
+        missing = REQUIRED.get(name, set()) - set(table)
+        if missing:
+            raise SiteError(f"{path}: [{name}] needs {', '.join(sorted(missing))} (see deploy/site.example.toml)")
+    base = path.resolve().parent
+    port = data["router"].get("port", 7447)
+    if type(port) is not int or not 1 <= port <= 65535:
+        raise SiteError(f"[router] port must be a number 1..65535, got {port!r}")
+    carts = data["carts"]["ids"]
+    if not isinstance(carts, list) or not carts:
+        raise SiteError("[carts] ids must list at least one cart id, e.g. ids = [\"cart-01\"]")
+    inst = data["install"]
+    site = Site(
+        name=check_id(data["site"]["name"], "[site] name"),
+        course=_str(data["site"], "course", "site", "default"),
+        listen=_str(data["router"], "listen", "router"),
+        address=_str(data["router"], "address", "router"),
+        port=port,
+        dispatcher=check_id(data["dispatcher"].get("id", "dispatcher"), "[dispatcher] id"),
+        carts=[check_id(c, "cart id") for c in carts],
+        kiosk=check_id(data["kiosk"].get("id", "kiosk"), "[kiosk] id"),
+        ca=_path(_str(data["tls"], "ca", "tls"), base),
+        cert_dir=_path(_str(data["tls"], "dir", "tls"), base),
+        credentials=_path(_str(data["auth"], "credentials", "auth"), base),
+        venv=_path(_str(inst, "venv", "install", UNIT_DEFAULTS["venv"]), base),
+        config_dir=_path(_str(inst, "config_dir", "install", UNIT_DEFAULTS["config_dir"]), base),
+        user=check_id(inst.get("user", UNIT_DEFAULTS["user"]), "[install] user"),
+        log=_str(inst, "log", "install", "warn"),
+        dispatcher_args=_strlist(data["dispatcher"], "args", "dispatcher"),
+        cart_args=_strlist(data["carts"], "args", "carts"),
+    )
+    seen: set[str] = set()
+    for ident in site.identities:
+        if ident in RESERVED:
+            raise SiteError(f"the id {ident!r} is reserved (the router's and the CA's file names); pick another")
+        if ident in seen:
+            raise SiteError(f"the id {ident!r} is used twice: the dispatcher, every cart and the kiosk each need "
+                            f"their own id (it is their user name and certificate name)")
+        seen.add(ident)
+    for host, what in ((site.listen, "listen"), (site.address, "address")):
+        if not re.fullmatch(r"[A-Za-z0-9.:-]+", host):
+            raise SiteError(f"[router] {what} {host!r} must be a host name or an IP address")
+    if site.address in ("0.0.0.0", "::"):
+        raise SiteError("[router] address is what clients dial: use the router's LAN name or address")
+    return site
+
+
+# --- the configs ------------------------------------------------------------------------------------------------
+def rule(rid: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict:
+    return {"id": rid, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": key_exprs}
+
+
+def access_control(site: Site) -> dict:
+    """Default deny; one subject per identity (user name AND certificate CN); per-identity allow rules.
+
+    Flows are seen from the router: ingress = what the client sends in, egress = what the router sends to it.
+    Receiving a publication needs ``declare_subscriber`` ingress and ``put`` egress; a token needs
+    ``liveliness_token`` ingress at its owner and egress at its watchers; a query needs ``declare_queryable``
+    ingress, ``query`` egress and ``reply`` ingress at the queryable and ``query`` ingress and ``reply`` egress at
+    the querier. A declaration on a wider key than a rule's is refused, so the keys below are the exact ones the
+    programs use. fairway publishes with ``session.put`` (no declared publishers), so no ``declare_subscriber``
+    egress rules are needed.
+    """
+    k = site.keys
+    d, kiosk = site.dispatcher, site.kiosk
+    dispatcher = [
+        rule(f"{d}-publish", "ingress", ["put"], [k.all_orders, k.all_ride_events]),
+        rule(f"{d}-alive", "ingress", ["liveliness_token"], [k.dispatcher_alive]),
+        rule(f"{d}-api-declare", "ingress", ["declare_queryable"], k.api),
+        rule(f"{d}-api-queries", "egress", ["query"], k.api),
+        rule(f"{d}-api-replies", "ingress", ["reply"], k.api),
+        rule(f"{d}-telemetry-subscribe", "ingress", ["declare_subscriber"], [k.all_poses, k.all_states]),
+        rule(f"{d}-telemetry-receive", "egress", ["put"], [k.all_poses, k.all_states]),
+        rule(f"{d}-carts-alive-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+             [k.all_carts_alive]),
+        rule(f"{d}-carts-alive-receive", "egress", ["liveliness_token"], [k.all_carts_alive]),
+    ]
+    every_cart = [
+        rule("carts-dispatcher-alive-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+             [k.dispatcher_alive]),
+        rule("carts-dispatcher-alive-receive", "egress", ["liveliness_token"], [k.dispatcher_alive]),
+    ]
+    rider = [
+        rule(f"{kiosk}-api-query", "ingress", ["query"], k.api),
+        rule(f"{kiosk}-api-replies", "egress", ["reply"], k.api),
+        rule(f"{kiosk}-events-subscribe", "ingress", ["declare_subscriber"], [k.all_ride_events]),
+        rule(f"{kiosk}-events-receive", "egress", ["put"], [k.all_ride_events]),
+    ]
+    rules = dispatcher + every_cart + rider
+    policies = [
+        {"id": f"policy-{d}", "subjects": [d], "rules": [r["id"] for r in dispatcher]},
+        {"id": "policy-every-cart", "subjects": list(site.carts), "rules": [r["id"] for r in every_cart]},
+        {"id": f"policy-{kiosk}", "subjects": [kiosk], "rules": [r["id"] for r in rider]},
+    ]
+    for c in site.carts:
+        own = [
+            rule(f"{c}-publish", "ingress", ["put"], [k.pose(c), k.state(c)]),
+            rule(f"{c}-alive", "ingress", ["liveliness_token"], [k.cart_alive(c)]),
+            rule(f"{c}-orders-subscribe", "ingress", ["declare_subscriber"], [k.order(c)]),
+            rule(f"{c}-orders-receive", "egress", ["put"], [k.order(c)]),
+        ]
+        rules += own
+        policies.append({"id": f"policy-{c}", "subjects": [c], "rules": [r["id"] for r in own]})
+    ids = [r["id"] for r in rules]
+    pids = [p["id"] for p in policies]
+    if len(ids) != len(set(ids)) or len(pids) != len(set(pids)):  # zenoh would refuse to start
+        raise SiteError("two access-control rules or policies got the same id (an id like 'every-cart' or "
+                        "'dispatcher-publish'); rename the dispatcher, the kiosk or that cart")
+    subjects = [{"id": i, "usernames": [i], "cert_common_names": [i]} for i in site.identities]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+
+
+def router_config(site: Site) -> dict:
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [site.listen_endpoint]},
+        "scouting": {"delay": 0, **NO_SCOUTING},
+        "transport": {
+            "link": {
+                "protocols": ["tls"],  # refuse any link that is not TLS
+                "tls": {
+                    "root_ca_certificate": site.ca,  # checks the clients' certificates
+                    "listen_certificate": site.cert("router"),
+                    "listen_private_key": site.key("router"),
+                    "enable_mtls": True,
+                    "close_link_on_expiration": True,
+                },
+            },
+            "auth": {"usrpwd": {"dictionary_file": site.credentials}},
+            "shared_memory": {"enabled": False},  # every byte goes through TLS, even between local processes
+        },
+        "access_control": access_control(site),
+    }
+
+
+def client_config(site: Site, ident: str, password: str, wait: bool) -> dict:
+    connect: dict = {"endpoints": [site.connect_endpoint], "exit_on_failure": False, "retry": dict(RETRY)}
+    if wait:
+        connect["timeout_ms"] = -1  # zenoh.open() waits for the router instead of failing
+    return {
+        "mode": "client",
+        "connect": connect,
+        "scouting": NO_SCOUTING,
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": site.ca,  # checks the router's certificate
+                    "enable_mtls": True,  # without it no client certificate is sent
+                    "connect_certificate": site.cert(ident),
+                    "connect_private_key": site.key(ident),
+                    "verify_name_on_connect": True,
+                },
+            },
+            "auth": {"usrpwd": {"user": ident, "password": password}},
+            "shared_memory": {"enabled": False},
+        },
+    }
+
+
+def pretty(value, indent: str = "") -> str:
+    """JSON (valid JSON5) with anything short on one line, so a rule reads as one line."""
+    flat = json.dumps(value)
+    if not isinstance(value, (dict, list)) or len(indent) + len(flat) <= 110:
+        return flat
+    inner = indent + "  "
+    if isinstance(value, dict):
+        items = [f"{inner}{json.dumps(k)}: {pretty(v, inner)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + f"\n{indent}}}"
+    return "[\n" + ",\n".join(inner + pretty(v, inner) for v in value) + f"\n{indent}]"
+
+
+def json5(obj: dict, what: str, site_file: str) -> str:
+    return (f"// {what}\n// Written by deploy/render.py from {site_file}; edit the site file and render again "
+            f"instead of editing this file.\n{pretty(obj)}\n")
+
+
+def env_quote(value: str) -> str:
+    return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def environment(site: Site, site_file: str) -> str:
+    for arg in site.dispatcher_args + site.cart_args:
+        if not arg or any(ch.isspace() or ch in "\"'\\$%" for ch in arg):
+            raise SiteError(f"extra argument {arg!r}: no spaces, quotes, backslashes, $ or % (systemd splits on "
+                            f"spaces)")
+    lines = [
+        f"# Read by the fleet-* systemd units. Written by deploy/render.py from {site_file}.",
+        f"FLEET_SITE={site.name}",
+        f"FLEET_ROUTER={site.connect_endpoint}",
+        f"FLEET_COURSE={env_quote(site.course)}",
+        f"FLEET_DISPATCHER_ID={site.dispatcher}",
+        f"FLEET_DISPATCHER_ARGS={env_quote(' '.join(site.dispatcher_args))}",
+        f"FLEET_CART_ARGS={env_quote(' '.join(site.cart_args))}",
+        "# Zenoh's own log (to the journal). For every access-control decision use",
+        "# RUST_LOG=warn,zenoh::net::routing::interceptor::access_control=trace (router only; very verbose).",
+        f"RUST_LOG={site.log}",
+        "RERUN_ANALYTICS=false",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def unit(template: str, site: Site) -> str:
+    text = template
+    text = text.replace(UNIT_DEFAULTS["venv"] + "/", site.venv.rstrip("/") + "/")
+    text = text.replace(UNIT_DEFAULTS["config_dir"] + "/", site.config_dir.rstrip("/") + "/")
+    text = re.sub(r"^(User|Group)=fairway$", lambda m: f"{m.group(1)}={site.user}", text, flags=re.M)
+    return text
+
+
+# --- passwords --------------------------------------------------------------------------------------------------
+def read_credentials(path: Path) -> dict[str, str]:
+    out = {}
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise SiteError(f"{path}:{n}: expected user:password")
+        out[user] = password
+    return out
+
+
+def passwords_for(site: Site, known: dict[str, str], renew: set[str]) -> dict[str, str]:
+    unknown = renew - set(site.identities)
+    if unknown:
+        raise SiteError(f"--new-password {', '.join(sorted(unknown))}: not an id of this site "
+                        f"({', '.join(site.identities)})")
+    return {i: known[i] if i in known and i not in renew else secrets.token_urlsafe(24) for i in site.identities}
+
+
+# --- writing ----------------------------------------------------------------------------------------------------
+def write(path: Path, text: str, secret: bool) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if secret else 0o644)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.chmod(tmp, 0o600 if secret else 0o644)
+    os.replace(tmp, path)
+
+
+def render(site: Site, out: Path, passwords: dict[str, str], site_file: str = "the site file") -> list[Path]:
+    """Write every file into ``out``; return their paths."""
+    files: dict[str, tuple[str, bool]] = {
+        "router.json5": (json5(router_config(site), f"fairway site {site.name}: the router (fleet-router)", site_file),
+                         False),
+        "dispatcher.json5": (json5(client_config(site, site.dispatcher, passwords[site.dispatcher], wait=True),
+                                   f"fairway site {site.name}: the dispatcher {site.dispatcher}", site_file), True),
+        "kiosk.json5": (json5(client_config(site, site.kiosk, passwords[site.kiosk], wait=False),
+                              f"fairway site {site.name}: the kiosk {site.kiosk} (fleet-ride)", site_file), True),
+        "credentials.txt": ("".join(f"{i}:{passwords[i]}\n" for i in site.identities), True),
+        "fairway.env": (environment(site, site_file), False),
+    }
+    for c in site.carts:
+        files[f"cart-{c}.json5"] = (json5(client_config(site, c, passwords[c], wait=True),
+                                          f"fairway site {site.name}: cart {c} (fleet-cart)", site_file), True)
+    for template in sorted((HERE / "systemd").glob("*.service")):
+        files[f"systemd/{template.name}"] = (unit(template.read_text(encoding="utf-8"), site), False)
+    written = []
+    for name, (text, secret) in files.items():
+        write(out / name, text, secret)
+        written.append(out / name)
+    for stale in sorted(out.glob("cart-*.json5")):  # carts removed from the site file
+        if stale.name not in files:
+            stale.unlink()
+            print(f"removed {stale} (not a cart of this site any more)")
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="render.py", description="Render a fairway site's Zenoh configs.")
+    p.add_argument("site", help="the site file (see deploy/site.example.toml)")
+    p.add_argument("--out", required=True, help="directory for the rendered files (created)")
+    p.add_argument("--credentials", help="an existing user:password file whose passwords are kept "
+                   "(default: OUT/credentials.txt if it exists)")
+    p.add_argument("--new-password", action="append", default=[], metavar="ID",
+                   help="give this id a new random password (repeatable)")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    try:
+        site = load_site(args.site)
+        cred = Path(args.credentials) if args.credentials else out / "credentials.txt"
+        if args.credentials and not cred.is_file():
+            raise SiteError(f"--credentials {cred}: no such file")
+        known = read_credentials(cred) if cred.is_file() else {}
+        passwords = passwords_for(site, known, set(args.new_password))
+        written = render(site, out, passwords, site_file=str(args.site))
+    except (SiteError, OSError) as exc:
+        print(f"render.py: {exc}", file=sys.stderr)
+        return 2
+    fresh = sorted(i for i in site.identities if i not in known or i in args.new_password)
+    dropped = sorted(set(known) - set(site.identities))
+    print(f"site {site.name}: router on {site.listen_endpoint}, clients connect to {site.connect_endpoint}")
+    print(f"wrote {len(written)} files to {out}/")
+    if fresh:
+        print(f"new passwords for: {', '.join(fresh)}")
+    if dropped:
+        print(f"removed from credentials.txt (can no longer log in): {', '.join(dropped)}")
+    if site.listen in ("0.0.0.0", "::"):
+        print("warning: the router listens on every interface; prefer the LAN address", file=sys.stderr)
+    print("install: router.json5 credentials.txt dispatcher.json5 fairway.env -> the router/dispatcher host; "
+          "cart-<id>.json5 fairway.env -> each cart; kiosk.json5 -> the kiosk (see deploy/README.md)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

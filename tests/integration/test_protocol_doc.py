@@ -1,0 +1,805 @@
+"""docs/protocol.md is enough to talk to a site: a rider client and a minimal cart written only from it.
+
+Nothing of fairway's own code is imported here (no schemas, dispatcher, cart_agent or planner): the client and
+the cart use ``zenoh``, ``msgpack`` and the standard library, and follow the document's sections (cited as §N).
+The real ``fleet-dispatcher`` runs as a subprocess; the cart "drives" by moving its reported position along the
+waypoints in steps of a few metres.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import queue
+import re
+import secrets
+import threading
+import time
+import uuid
+
+import msgpack
+import zenoh
+
+from .harness import wait_until
+
+SITE = "demo"
+PREFIX = f"fairway/{SITE}"  # §2: every key is under fairway/{site}/
+ENCODING = "application/msgpack"  # §1
+SPEEDUP = 20.0
+MAX_PAYLOAD = 1 << 20  # §3
+ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._:~+=,-]{0,63}\Z")  # §4
+TERMINAL = ("completed", "cancelled", "failed")
+TRANSITIONS = {  # §7.1
+    "requested": ("queued", "cancelled", "failed"),
+    "queued": ("assigned", "cancelled", "failed"),
+    "assigned": ("to_pickup", "queued", "cancelled", "failed"),
+    "to_pickup": ("boarding", "queued", "cancelled", "failed"),
+    "boarding": ("to_dropoff", "stranded", "failed"),
+    "to_dropoff": ("completed", "stranded", "failed"),
+    "stranded": ("assigned", "to_dropoff", "completed", "failed"),
+    "completed": (), "cancelled": (), "failed": (),
+}
+CLUBHOUSE = (500.5, 77.5)  # where the raw cart starts: the clubhouse of the default course (§11), course metres
+
+
+# --- transport and payloads (§1, §3) ------------------------------------------------------------------------
+def open_session(port: int, lease_ms: int | None = None) -> zenoh.Session:
+    settings = [("mode", "client"), ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
+                ("connect/endpoints", [f"tcp/127.0.0.1:{port}"]), ("connect/exit_on_failure", False),
+                ("connect/retry", {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}),
+                ("connect/timeout_ms", -1)]
+    if lease_ms is not None:
+        settings.append(("transport/link/tx/lease", lease_ms))
+    cfg = zenoh.Config()
+    for path, value in settings:
+        cfg.insert_json5(path, json.dumps(value))
+    return zenoh.open(cfg)
+
+
+class Sender:
+    """Fills the envelope (§3): v, type, ts (unix s), seq (per-sender counter from 0), sender (an id)."""
+
+    def __init__(self, sender: str):
+        assert ID_RE.match(sender)
+        self.sender = sender
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def pack(self, type_name: str, **fields) -> bytes:
+        with self._lock:
+            seq, self._seq = self._seq, self._seq + 1
+        msg = {"v": "1.0", "type": type_name, "ts": time.time(), "seq": seq, "sender": self.sender, **fields}
+        data = msgpack.packb(msg, use_bin_type=True)
+        assert len(data) <= MAX_PAYLOAD
+        return data
+
+
+def _no_ext(code, data):
+    raise ValueError(f"msgpack extension type {code} is not allowed")
+
+
+def unpack(data: bytes, expect: str | None = None) -> dict:
+    """Decoding rules 1-3 of §3 (fields are checked where they are used; unknown keys are ignored)."""
+    if len(data) > MAX_PAYLOAD:
+        raise ValueError(f"payload of {len(data)} bytes is over 1 MiB")
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_no_ext)
+    except Exception as exc:
+        raise ValueError(f"not msgpack: {exc}") from None
+    if type(msg) is not dict:
+        raise ValueError("not a msgpack map")
+    v = msg.get("v")
+    if type(v) is not str or not re.fullmatch(r"\d+\.\d+", v) or len(v) > 16:
+        raise ValueError(f"bad version {v!r}")
+    if v.split(".")[0] != "1":
+        raise ValueError(f"major version {v} is not supported")
+    if expect is not None and msg.get("type") != expect:
+        raise ValueError(f"expected {expect}, got {msg.get('type')!r}")
+    return msg
+
+
+def lifecycle_problems(states: list[str]) -> list[str]:
+    problems = [] if states[:1] == ["requested"] else [f"does not start with requested: {states[:2]}"]
+    problems += [f"{a} -> {b}" for a, b in itertools.pairwise(states) if b not in TRANSITIONS[a]]
+    return problems
+
+
+# --- the rider client (§6, §7.2, §12) -----------------------------------------------------------------------
+class NoDispatcher(Exception):
+    pass
+
+
+class Rider:
+    def __init__(self, session: zenoh.Session, name: str = "kiosk-1"):
+        self.session = session
+        self.out = Sender(name)
+        self.lock = threading.Lock()
+        self.events: dict[str, dict[int, dict]] = {}
+        self.bad_events: list[str] = []  # a callback cannot fail the test (Zenoh swallows its exceptions)
+        # §7.2: subscribe to every ride's events before sending a request (the ride id is not known yet).
+        self.sub = session.declare_subscriber(f"{PREFIX}/ride/*/event", self._on_event)
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            ev = unpack(sample.payload.to_bytes(), "ride_event")
+            if key != f"{PREFIX}/ride/{ev['ride_id']}/event" or type(ev["event_index"]) is not int:
+                raise ValueError(f"{key}: ride_id {ev['ride_id']!r}, event_index {ev['event_index']!r}")
+        except (ValueError, KeyError) as exc:
+            with self.lock:
+                self.bad_events.append(str(exc))
+            return
+        with self.lock:
+            self.events.setdefault(ev["ride_id"], {}).setdefault(ev["event_index"], ev)  # de-duplicated
+
+    def ride_events(self, ride_id: str) -> list[dict]:
+        with self.lock:
+            got = dict(self.events.get(ride_id, {}))
+        return [got[i] for i in sorted(got)]
+
+    def ended(self, ride_id: str) -> bool:
+        evs = self.ride_events(ride_id)
+        return bool(evs) and evs[-1]["state"] in TERMINAL
+
+    def query(self, api: str, payload: bytes | None, expect: str, timeout: float = 5.0) -> tuple[bool, dict]:
+        """(True, answer) for an ok reply, (False, RideRejected) for a refusal; NoDispatcher otherwise (§6)."""
+        key = f"{PREFIX}/api/{api}"
+        if payload is None:  # §6: only the fleet status may be asked with no payload (and then no encoding)
+            replies = self.session.get(key, timeout=timeout)
+        else:
+            replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                return True, unpack(reply.ok.payload.to_bytes(), expect)
+            try:
+                return False, unpack(reply.err.payload.to_bytes(), "ride_rejected")
+            except ValueError:
+                raise NoDispatcher(f"error reply {reply.err.payload.to_bytes()[:80]!r}") from None
+        raise NoDispatcher("no reply")
+
+    def request(self, pickup, dropoff, request_id: str | None = None, **extra) -> tuple[bool, dict]:
+        payload = self.out.pack("ride_request", request_id=request_id or f"r-{uuid.uuid4().hex[:12]}",
+                                pickup=pickup, dropoff=dropoff, **extra)
+        return self.query("ride/request", payload, "ride_accepted")
+
+    def cancel(self, ride_id: str, reason: str | None = None) -> tuple[bool, dict]:
+        return self.query("ride/cancel", self.out.pack("ride_cancel", ride_id=ride_id, reason=reason), "ride_status")
+
+    def status(self, ride_id: str) -> tuple[bool, dict]:
+        return self.query("ride/status", self.out.pack("ride_status_query", ride_id=ride_id), "ride_status")
+
+    def fleet(self) -> dict:
+        ok, msg = self.query("fleet/status", self.out.pack("fleet_status_query", include_finished=False),
+                             "fleet_status")
+        assert ok, msg
+        return msg
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+# --- a minimal cart (§5.3, §8, §9) --------------------------------------------------------------------------
+STOP_ACTIONS = ("pickup", "dropoff", "park", "charge", "wait")
+STEP_M = 6.0  # the cart "teleports" at most this far per tick (and at most max_speed_mps)
+TICK_S = 0.05  # wall seconds
+ERROR_TTL_SIM_S = 60.0
+
+
+def _number(value, lo, hi, what):
+    if type(value) not in (int, float) or not math.isfinite(value) or not lo <= value <= hi:
+        raise ValueError(f"{what}: {value!r} is not a number in [{lo}, {hi}]")
+    return float(value)
+
+
+def _integer(value, lo, hi, what):
+    if type(value) is not int or not lo <= value <= hi:
+        raise ValueError(f"{what}: {value!r} is not an integer in [{lo}, {hi}]")
+    return value
+
+
+def _id(value, what, optional=False):
+    if value is None and optional:
+        return None
+    if type(value) is not str or not ID_RE.match(value):
+        raise ValueError(f"{what}: {value!r} is not an id")
+    return value
+
+
+def parse_order(data: bytes) -> dict:
+    """An Order validated per §3 and §5.3 (fields, limits and cross-field rules), with defaults filled in."""
+    msg = unpack(data, "order")
+    for name in ("order_id", "order_update_id", "cart_id"):
+        if name not in msg:
+            raise ValueError(f"{name} is required")
+    order = {"order_id": _id(msg["order_id"], "order_id"),
+             "order_update_id": _integer(msg["order_update_id"], 0, 2**31 - 1, "order_update_id"),
+             "cart_id": _id(msg["cart_id"], "cart_id"), "ride_id": _id(msg.get("ride_id"), "ride_id", True)}
+    wps = msg.get("waypoints", [])
+    if type(wps) is not list or len(wps) > 10_000:
+        raise ValueError("waypoints must be an array of at most 10,000 points")
+    order["waypoints"] = []
+    for p in wps:
+        if type(p) is not list or len(p) != 2:
+            raise ValueError(f"waypoint {p!r} is not [x, y]")
+        order["waypoints"].append((_number(p[0], -1e7, 1e7, "x"), _number(p[1], -1e7, 1e7, "y")))
+    stops = msg.get("stops", [])
+    if type(stops) is not list or len(stops) > 100:
+        raise ValueError("stops must be an array of at most 100 stops")
+    order["stops"] = []
+    for s in stops:
+        if type(s) is not dict or "index" not in s or s.get("action") not in STOP_ACTIONS:
+            raise ValueError(f"bad stop {s!r}")
+        order["stops"].append({"index": _integer(s["index"], 0, 9_999, "stop index"), "action": s["action"],
+                               "dwell_s": _number(s.get("dwell_s", 0.0), 0.0, 1e7, "dwell_s")})
+    order["max_speed_mps"] = _number(msg.get("max_speed_mps", 5.5), 0.1, 15.0, "max_speed_mps")
+    order["cancel"] = msg.get("cancel", False)
+    if type(order["cancel"]) is not bool:
+        raise ValueError("cancel must be true or false")
+    t0 = msg.get("schedule_t0")
+    order["schedule_t0"] = None if t0 is None else _number(t0, 0.0, 1e11, "schedule_t0")
+    sched = msg.get("schedule", [])
+    if type(sched) is not list or len(sched) > 10_000:
+        raise ValueError("schedule must be an array of at most 10,000 numbers")
+    order["schedule"] = [_number(t, 0.0, 1e7, "schedule") for t in sched]
+    n = len(order["waypoints"])
+    if n == 0 and not order["cancel"]:
+        raise ValueError("an order that does not cancel needs a waypoint")
+    last = -1
+    for s in order["stops"]:
+        if s["index"] >= n or s["index"] < last:
+            raise ValueError("stop indices must be below the number of waypoints and not decreasing")
+        last = s["index"]
+    if order["schedule"] and (len(order["schedule"]) != n or order["schedule_t0"] is None):
+        raise ValueError("schedule needs one entry per waypoint and schedule_t0")
+    return order
+
+
+class RawCart:
+    """Declares its token, publishes CartState (on change, and 10 times a wall second) and Pose (10 Hz), and
+    drives its orders by moving its position along the waypoints, following the order rules of §8.3."""
+
+    def __init__(self, session: zenoh.Session, cart_id: str, x: float, y: float, speedup: float = SPEEDUP):
+        self.session = session
+        self.cart_id = cart_id
+        self.speedup = speedup
+        self.out = Sender(cart_id)
+        self.boot_id = secrets.token_hex(6)  # §5.3: fresh at every start
+        self.x, self.y, self.heading, self.speed = x, y, math.pi / 2, 0.0
+        self.battery = 1.0
+        self.odometer = 0.0
+        self.rejected = 0
+        self.order: dict | None = None
+        self.update_id: int | None = None
+        self.status = "none"
+        self.wi = 0  # waypoint_index: the next waypoint not yet reached
+        self.stops: list[dict] = []  # the stops of the current update still to do, in order
+        self.stops_done = 0
+        self.last_action: str | None = None
+        self.at_stop: dict | None = None
+        self.stop_until = 0.0  # wall time when the current stop ends
+        self.late = 0.0  # late_s: measured when a waypoint is passed (§9)
+        self.pending: dict | None = None  # an update that arrived during a stop
+        self.ended: dict[str, int] = {}  # order id -> last update id, for orders that ended
+        self.errors: dict[str, tuple[str, str, float]] = {}  # code -> (level, text, wall expiry)
+        self.dispatchers: set[str] = set()
+        self.dispatcher_lost = False
+        self.inbox: queue.Queue = queue.Queue()
+        self.received: list[dict] = []  # every valid order, for the test
+        self.published: list[dict] = []  # every CartState sent, for the test
+        self.lock = threading.Lock()
+        self.stop_event = threading.Event()
+        self.keys = {k: f"{PREFIX}/cart/{cart_id}/{k}" for k in ("order", "state", "pose", "alive")}
+
+    # --- presence (§8.1) ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        self.started = time.monotonic()
+        self.watcher = self.session.liveliness().declare_subscriber(f"{PREFIX}/dispatcher/alive",
+                                                                    self._on_dispatcher, history=True)
+        self.token = self.session.liveliness().declare_token(self.keys["alive"])
+        self.sub = self.session.declare_subscriber(self.keys["order"],
+                                                   lambda s: self.inbox.put(s.payload.to_bytes()))
+        self.thread = threading.Thread(target=self._run, name=f"raw-{self.cart_id}", daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.thread.join(10)
+        self.speed = 0.0
+        self._put_state()  # a last CartState, then the token goes (§8.1)
+        self.token.undeclare()
+        self.sub.undeclare()
+        self.watcher.undeclare()
+
+    def _on_dispatcher(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.dispatchers.discard(str(sample.key_expr))
+            else:
+                self.dispatchers.add(str(sample.key_expr))
+
+    # --- publishing (§8.2) -------------------------------------------------------------------------------
+    def mode(self) -> str:
+        if self.status != "active":
+            return "idle"
+        if self.at_stop is not None:
+            return {"charge": "charging", "wait": "waiting"}.get(self.at_stop["action"], "dwelling")
+        return "driving"
+
+    def _passed(self, i: int, now: float) -> None:
+        """Waypoint i was just passed (driven through, or its stop left): note how late (§9)."""
+        if self.order["schedule"]:
+            self.late = (now - self._deadline(i)) * self.speedup
+
+    def state(self, now: float) -> dict:
+        order = self.order
+        return {"cart_id": self.cart_id, "boot_id": self.boot_id, "mode": self.mode(), "battery": self.battery,
+                "x": self.x, "y": self.y, "heading": self.heading, "speed": self.speed,
+                "charging": self.mode() == "charging", "order_id": order["order_id"] if order else None,
+                "order_update_id": self.update_id, "order_status": self.status,
+                "ride_id": order["ride_id"] if order else None, "waypoint_index": self.wi,
+                "stops_done": self.stops_done, "last_action": self.last_action, "late_s": self.late,
+                "errors": [{"code": c, "level": lv, "text": t} for c, (lv, t, _) in self.errors.items()],
+                "rejected_messages": self.rejected, "odometer_m": self.odometer}
+
+    def _put_state(self) -> dict:
+        st = self.state(time.time())
+        self.session.put(self.keys["state"], self.out.pack("cart_state", **st), encoding=ENCODING,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+        with self.lock:
+            self.published.append(st)
+        return st
+
+    def _put_pose(self) -> None:
+        self.session.put(self.keys["pose"], self.out.pack("pose", cart_id=self.cart_id, x=self.x, y=self.y,
+                                                          heading=self.heading, speed=self.speed),
+                         encoding=ENCODING, congestion_control=zenoh.CongestionControl.DROP)
+
+    def _signature(self) -> tuple:
+        order_id = self.order["order_id"] if self.order else None
+        return (self.mode(), order_id, self.update_id, self.status, self.stops_done, self.last_action,
+                tuple(sorted(self.errors)))
+
+    def _run(self) -> None:
+        last_state = last_pose = 0.0
+        sent = None
+        while not self.stop_event.is_set():
+            now = time.time()
+            while True:
+                try:
+                    self.receive(self.inbox.get_nowait(), now)
+                except queue.Empty:
+                    break
+            self._watch_dispatcher(now)
+            self.step(now)
+            for code in [c for c, (_, _, until) in self.errors.items() if until < now]:
+                del self.errors[code]
+            mono = time.monotonic()
+            if mono - last_pose >= 0.1:
+                last_pose = mono
+                self._put_pose()
+            if self._signature() != sent or mono - last_state >= 0.1:
+                sent, last_state = self._signature(), mono
+                self._put_state()
+            self.stop_event.wait(TICK_S)
+
+    def _error(self, code: str, text: str, now: float, level: str = "warning") -> None:
+        self.errors[code] = (level, text[:500], now + ERROR_TTL_SIM_S / self.speedup)
+
+    def _watch_dispatcher(self, now: float) -> None:  # §8.6
+        with self.lock:
+            online = bool(self.dispatchers)
+        if not online and not self.dispatcher_lost and time.monotonic() - self.started > 2.0:
+            self.dispatcher_lost = True
+            self._error("dispatcher_lost", "no dispatcher online; finishing the order, then waiting", now)
+        elif online:
+            self.dispatcher_lost = False
+
+    # --- order rules (§8.3) ------------------------------------------------------------------------------
+    def receive(self, data: bytes, now: float) -> str:
+        try:
+            order = parse_order(data)
+        except ValueError as exc:
+            self.rejected += 1
+            self._error("malformed_order", f"rejected a malformed order: {exc}", now)
+            return "malformed"
+        if order["cart_id"] != self.cart_id:
+            self._error("wrong_cart", f"order {order['order_id']} is for {order['cart_id']}", now)
+            return "wrong_cart"
+        with self.lock:
+            self.received.append(order)
+        oid, up = order["order_id"], order["order_update_id"]
+        current = self.order is not None and self.order["order_id"] == oid
+        last = self.update_id if current else self.ended.get(oid)
+        if last is not None and up < last:
+            self._error("stale_order_update", f"order {oid} update {up} is older than {last}", now)
+            return "stale"
+        if last is not None and up == last:
+            self._error("repeated_order_update", f"order {oid} update {up} already received", now)
+            return "repeat"
+        if order["cancel"]:
+            if not current:
+                self._error("unknown_order_cancel", f"cancel for order {oid}, which this cart is not running", now)
+                self.ended[oid] = up
+                return "unknown_cancel"
+            self.update_id = up
+            self.ended[oid] = up
+            if self.status == "active":  # brake (at once: teleporting cart) and end the order
+                self.status, self.at_stop, self.pending, self.speed = "cancelled", None, None, 0.0
+            return "cancelled"
+        is_update = current or oid in self.ended
+        self.ended.pop(oid, None)
+        if not is_update:
+            self.errors.pop("stale_order_update", None)
+            self.errors.pop("repeated_order_update", None)
+        if is_update and self.status == "active" and self.at_stop is not None:
+            self.pending, self.update_id = order, up  # takes effect when the stop ends
+            return "update"
+        self._apply(order, is_update)
+        return "update" if is_update else "new"
+
+    def _apply(self, order: dict, is_update: bool) -> None:
+        wps = order["waypoints"]
+        start = 0
+        if is_update:  # from the waypoint of the new route nearest to the cart
+            start = min(range(len(wps)), key=lambda i: math.hypot(wps[i][0] - self.x, wps[i][1] - self.y))
+        else:
+            self.last_action = None
+        self.order, self.update_id, self.status = order, order["order_update_id"], "active"
+        self.wi, self.stops_done, self.pending, self.at_stop, self.late = start, 0, None, None, 0.0
+        self.stops = [s for s in order["stops"] if s["index"] >= start]
+
+    # --- driving (§8.3 stops, §9 schedule) ---------------------------------------------------------------
+    def _deadline(self, i: int) -> float:
+        """T_i: wall time before which the cart must not pass waypoint i (0 without a schedule)."""
+        order = self.order
+        return order["schedule_t0"] + order["schedule"][i] / self.speedup if order["schedule"] else 0.0
+
+    def _begin_stop(self, now: float) -> None:
+        stop = self.stops[0]
+        self.at_stop = stop
+        if stop["action"] != "wait":  # a timed hold leaves last_action as it was
+            self.last_action = stop["action"]
+        # Every stop lasts dwell_s, and until the schedule lets the cart pass its waypoint.
+        self.stop_until = max(now + stop["dwell_s"] / self.speedup, self._deadline(stop["index"]))
+
+    def step(self, now: float) -> None:
+        if self.status != "active":
+            self.speed = 0.0
+            return
+        if self.at_stop is not None:
+            if now < self.stop_until or (self.at_stop["action"] == "charge" and self.battery < 0.95):
+                return
+            self.at_stop = None
+            self._passed(self.stops.pop(0)["index"], now)
+            self.stops_done += 1
+            if self.pending is not None:
+                self._apply(self.pending, True)
+                return
+            if self.stops and self.stops[0]["index"] == self.wi - 1:
+                self._begin_stop(now)  # another stop on the same waypoint
+                return
+        wps = self.order["waypoints"]
+        budget = min(STEP_M, self.order["max_speed_mps"] * self.speedup * TICK_S)
+        moved = 0.0
+        while self.wi < len(wps) and budget > 1e-9:
+            tx, ty = wps[self.wi]
+            d = math.hypot(tx - self.x, ty - self.y)
+            if d > 1e-9:
+                self.heading = math.atan2(ty - self.y, tx - self.x)
+            stop_here = bool(self.stops) and self.stops[0]["index"] == self.wi
+            due = self._deadline(self.wi)
+            early = not stop_here and now < due
+            # Between stops the cart must not reach a waypoint before its time (§9): it covers only part of the
+            # rest of the way, spread until then. A stop's waypoint may be reached early (the stop waits).
+            step = min(budget, d * TICK_S / (due - now + TICK_S)) if early else min(d, budget)
+            if d > 1e-9:
+                self.x += (tx - self.x) * step / d
+                self.y += (ty - self.y) * step / d
+            moved += step
+            budget -= step
+            if early or step < d:
+                break
+            self.x, self.y = tx, ty
+            self.wi += 1
+            if stop_here:
+                self._begin_stop(now)
+                break
+            self._passed(self.wi - 1, now)
+        self.odometer += moved
+        self.speed = min(self.order["max_speed_mps"], moved / (TICK_S * self.speedup))
+        if self.at_stop is not None:
+            self.speed = 0.0
+        elif self.wi >= len(wps) and not self.stops:
+            self.status, self.speed = "completed", 0.0
+
+    def last_published(self) -> dict | None:
+        with self.lock:
+            return self.published[-1] if self.published else None
+
+
+# --- the tests --------------------------------------------------------------------------------------------------
+def start_dispatcher(procs, port: int, tmp_path):
+    proc = procs.start("dispatcher", "fleet-dispatcher", "--site", SITE, "--listen", f"tcp/127.0.0.1:{port}",
+                       "--db", str(tmp_path / "rides.sqlite"), "--no-warmup", "--settle-s", "1",
+                       "--speedup", str(SPEEDUP), "--boarding-s", "5", "--alighting-s", "5")
+    proc.wait_log("READY", 60)
+    return proc
+
+
+def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_path):
+    start_dispatcher(procs, port, tmp_path)
+    session = open_session(port)
+    rider = Rider(session)
+    try:
+        # §6: a malformed query payload gets an error reply carrying a RideRejected with code bad_request.
+        for payload in (b"\xc1", msgpack.packb([1, 2]),
+                        rider.out.pack("ride_request", request_id="bad-1", pickup="clubhouse"),  # no dropoff
+                        rider.out.pack("ride_request", request_id="bad/2", pickup="clubhouse", dropoff="tee-1"),
+                        rider.out.pack("ride_request", request_id="bad-3", pickup="clubhouse", dropoff="tee-1",
+                                       passengers=2.0),  # an integer field as a float
+                        rider.out.pack("ride_status_query", ride_id="ride-000001")):  # wrong type for the key
+            ok, reply = rider.query("ride/request", payload, "ride_accepted")
+            assert not ok and reply["type"] == "ride_rejected" and reply["code"] == "bad_request", reply
+            assert reply["message"]
+        other_major = msgpack.packb({"v": "2.0", "type": "ride_request", "ts": time.time(), "seq": 0,
+                                     "sender": "kiosk-1", "request_id": "v2", "pickup": "clubhouse",
+                                     "dropoff": "tee-1"})
+        ok, reply = rider.query("ride/request", other_major, "ride_accepted")
+        assert not ok and reply["code"] == "bad_request", reply
+
+        # §6: an unknown place gets invalid_location, with suggestions in the message.
+        ok, reply = rider.request("clubhous", "tee-1", request_id="typo-1")
+        assert not ok and reply["code"] == "invalid_location", reply
+        assert reply["request_id"] == "typo-1"
+        hint = re.search(r"did you mean ([^?]+)\?", reply["message"])
+        assert hint and "clubhouse" in [s.strip() for s in hint.group(1).split(",")], reply["message"]
+        ok, reply = rider.request({"x": 5000.0, "y": 5.0}, "tee-1")
+        assert not ok and reply["code"] == "invalid_location", reply
+        ok, reply = rider.request("tee-1", "tee-1")
+        assert not ok and reply["code"] == "invalid_location", reply
+
+        # §6: unknown rides.
+        for api, kind in (("ride/status", "ride_status_query"), ("ride/cancel", "ride_cancel")):
+            ok, reply = rider.query(api, rider.out.pack(kind, ride_id="ride-999999"), "ride_status")
+            assert not ok and reply["code"] == "unknown_ride" and reply["ride_id"] == "ride-999999", reply
+
+        # §3: a higher minor version with unknown fields is accepted; §6: requests are idempotent by request_id.
+        newer = msgpack.packb({"v": "1.9", "type": "ride_request", "ts": time.time(), "seq": 99,
+                               "sender": "kiosk-1", "request_id": "newer-1", "pickup": "green-3",
+                               "dropoff": {"x": 443.5, "y": 131.5}, "passengers": 3,
+                               "luggage": {"bags": 2}, "priority": "high"})
+        ok, acc = rider.query("ride/request", newer, "ride_accepted")
+        assert ok and acc["request_id"] == "newer-1" and acc["state"] == "queued", acc  # no cart at all
+        assert acc["cart_id"] is None and acc["queue_position"] == 0
+        ride = acc["ride_id"]
+        ok, again = rider.query("ride/request", newer, "ride_accepted")
+        assert ok and again["ride_id"] == ride
+        ok, dup = rider.request("green-3", "tee-2", request_id="newer-1")
+        assert not ok and dup["code"] == "duplicate_request" and dup["ride_id"] == ride, dup
+
+        # §7.3: a queued ride can be cancelled; cancelling again answers the same.
+        ok, st = rider.cancel(ride, reason="changed my mind")
+        assert ok and st["type"] == "ride_status" and st["state"] == "cancelled", st
+        ok, st = rider.cancel(ride)
+        assert ok and st["state"] == "cancelled"
+        wait_until(lambda: rider.ended(ride), 10, "the cancelled event")
+        events = rider.ride_events(ride)
+        assert [e["event_index"] for e in events] == [0, 1, 2]
+        assert [e["state"] for e in events] == ["requested", "queued", "cancelled"]
+        assert events[-1]["reason"] == "changed my mind"
+        ok, st = rider.status(ride)
+        assert ok and [h["state"] for h in st["history"]] == ["requested", "queued", "cancelled"]
+        assert st["pickup"] == "green-3" and st["dropoff"] == {"x": 443.5, "y": 131.5} and st["passengers"] == 3
+
+        # §6: the fleet status query also accepts an empty payload.
+        ok, fleet = rider.query("fleet/status", None, "fleet_status")
+        assert ok and fleet["carts"] == [] and fleet["counters"]["rejected_bad_request"] >= 7
+        assert not rider.bad_events, rider.bad_events
+    finally:
+        rider.close()
+        session.close()
+
+
+def test_a_ride_from_request_to_completion_with_a_raw_cart_and_a_cancel(procs, port, tmp_path):
+    start_dispatcher(procs, port, tmp_path)
+    cart_session = open_session(port, lease_ms=2000)
+    rider_session = open_session(port)
+    cart = RawCart(cart_session, "cart-01", *CLUBHOUSE)
+    rider = Rider(rider_session)
+    cart.start()
+    try:
+        def cart_summary():
+            return next((c for c in rider.fleet()["carts"] if c["cart_id"] == "cart-01"), None)
+
+        wait_until(lambda: (c := cart_summary()) and c["online"] and c["available"], 20, "the cart to be available")
+
+        # Ride 1: requested, followed on ride/*/event until completed.
+        ok, acc = rider.request("parking", "tee-1", passengers=2, rider="Ada")
+        assert ok, acc
+        ride = acc["ride_id"]
+        assert acc["state"] in ("queued", "assigned"), acc  # queued while the dispatcher still settles
+        wait_until(lambda: rider.ended(ride), 40, "ride 1 to end")
+        events = rider.ride_events(ride)
+        states = [e["state"] for e in events]
+        assert [e["event_index"] for e in events] == list(range(len(events)))
+        assert not lifecycle_problems(states), (states, lifecycle_problems(states))
+        assert states == ["requested", "queued", "assigned", "to_pickup", "boarding", "to_dropoff", "completed"]
+        assert all(e["cart_id"] == "cart-01" for e in events[2:])
+        ok, st = rider.status(ride)
+        assert ok and st["state"] == "completed" and st["cart_id"] == "cart-01" and st["passengers"] == 2
+        assert [h["state"] for h in st["history"]] == states
+        assert st["pickup"] == "parking" and st["dropoff"] == "tee-1"
+
+        # The cart got one ride order with a pickup then a drop-off stop, and reported its progress.
+        with cart.lock:
+            orders = list(cart.received)
+            published = list(cart.published)
+        first = orders[0]
+        assert first["ride_id"] == ride and first["order_update_id"] == 0 and not first["cancel"]
+        assert [s["action"] for s in first["stops"] if s["action"] != "wait"] == ["pickup", "dropoff"]
+        assert first["stops"][-1]["index"] == len(first["waypoints"]) - 1
+        # §9: the order carries a schedule (one entry per waypoint); the cart kept to it.
+        assert len(first["schedule"]) == len(first["waypoints"]) and first["schedule_t0"] is not None
+        mine = [s for s in published if s["order_id"] == first["order_id"]]
+        assert min(s["late_s"] for s in mine) >= 0.0  # never passed a waypoint before its time
+        assert any(s["mode"] == "dwelling" and s["last_action"] == "pickup" and s["stops_done"] == 0 for s in mine)
+        assert any(s["mode"] == "dwelling" and s["last_action"] == "dropoff" and s["stops_done"] == 1 for s in mine)
+        done = wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "completed" and s, 5,
+                          "the completed state")
+        assert done["stops_done"] == 2 and done["mode"] == "idle"
+        assert done["waypoint_index"] == len(first["waypoints"])
+        assert math.hypot(done["x"] - first["waypoints"][-1][0], done["y"] - first["waypoints"][-1][1]) < 1e-6
+
+        # The dispatcher follows the cart's poses (§10): its summary shows the cart where the cart says it is.
+        wait_until(lambda: (c := cart_summary()) and math.hypot(c["x"] - done["x"], c["y"] - done["y"]) < 0.01, 5,
+                   "the fleet status to show the cart at the drop-off")
+
+        # Cancelling a finished ride is refused.
+        ok, reply = rider.cancel(ride)
+        assert not ok and reply["code"] == "not_cancellable", reply
+
+        # Ride 2: cancelled before the pickup; the cart is told to stop and becomes free again.
+        wait_until(lambda: (c := cart_summary()) and c["available"], 10, "the cart to be free again")
+        ok, acc2 = rider.request("green-1", "tee-2")
+        assert ok and acc2["state"] == "assigned" and acc2["cart_id"] == "cart-01", acc2
+        ride2 = acc2["ride_id"]
+        ok, st2 = rider.cancel(ride2, reason="found a buggy")
+        assert ok and st2["state"] == "cancelled" and st2["ride_id"] == ride2, st2
+        wait_until(lambda: rider.ended(ride2), 10, "ride 2 to end")
+        events2 = rider.ride_events(ride2)
+        states2 = [e["state"] for e in events2]
+        assert [e["event_index"] for e in events2] == list(range(len(events2)))
+        assert not lifecycle_problems(states2), states2
+        assert states2[:3] == ["requested", "queued", "assigned"] and states2[-1] == "cancelled"
+        assert "boarding" not in states2
+
+        def received(cancel: bool):
+            with cart.lock:
+                return next((o for o in cart.received if o["cancel"] == cancel and o is not first
+                             and (cancel or o["ride_id"] == ride2)), None)
+
+        order2 = wait_until(lambda: received(False), 10, "ride 2's order at the cart")
+        cancel = wait_until(lambda: received(True), 10, "the cancel order at the cart")
+        assert cancel["order_id"] == order2["order_id"] and cancel["cart_id"] == "cart-01", cancel
+        assert cancel["order_update_id"] > order2["order_update_id"]
+        wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
+                   "the cart to end the cancelled order")
+        last = cart.last_published()
+        # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
+        # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
+        with cart.lock:
+            cancel_ids = {o["order_update_id"] for o in cart.received if o["cancel"]}
+        assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
+        wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None, 10,
+                   "the cart to be free after the cancel")
+        ok, st2 = rider.status(ride2)
+        assert ok and st2["state"] == "cancelled" and st2["reason"] == "found a buggy"
+        assert not rider.bad_events, rider.bad_events
+    finally:
+        cart.stop()
+        rider.close()
+        rider_session.close()
+        cart_session.close()
+
+
+def test_the_raw_cart_applies_the_documented_order_rules():
+    """§8.3, §8.4 and §9 on the raw cart alone (no network, a fake clock): payloads in, reported state out."""
+    cart = RawCart(None, "cart-01", 0.0, 0.0)
+    disp = Sender("dispatcher")
+    clock = [1000.0]
+
+    def order(update: int, order_id: str = "o-1", **fields) -> bytes:
+        return disp.pack("order", order_id=order_id, order_update_id=update, cart_id=fields.pop("cart_id", "cart-01"),
+                         **fields)
+
+    def run(until, ticks: int = 4000) -> bool:
+        for _ in range(ticks):
+            clock[0] += TICK_S
+            cart.step(clock[0])
+            if until():
+                return True
+        return False
+
+    def state() -> dict:
+        return cart.state(clock[0])
+
+    def codes() -> set[str]:
+        return {e["code"] for e in state()["errors"]}
+
+    line = [[float(x), 0.0] for x in range(0, 41, 2)]  # 21 waypoints, 2 m apart, due east
+    now = clock[0]
+    assert cart.receive(b"\xc1", now) == "malformed" and state()["rejected_messages"] == 1
+    assert cart.receive(order(0, waypoints=[]), now) == "malformed"  # no waypoint and not cancelling
+    assert cart.receive(order(0, waypoints=line, stops=[{"index": 5, "action": "pickup"},
+                                                        {"index": 3, "action": "dropoff"}]), now) == "malformed"
+    assert cart.receive(order(0, waypoints=line, schedule=[0.0] * 21), now) == "malformed"  # no schedule_t0
+    assert cart.receive(order(0, waypoints=line, cart_id="cart-02"), now) == "wrong_cart"
+    assert {"malformed_order", "wrong_cart"} <= codes() and state()["order_status"] == "none"
+
+    stops = [{"index": 5, "action": "pickup", "dwell_s": 10.0}, {"index": 20, "action": "dropoff", "dwell_s": 4.0}]
+    assert cart.receive(order(0, waypoints=line, stops=stops, ride_id="ride-1", future_field=[1]), now) == "new"
+    st = state()
+    assert (st["order_status"], st["mode"], st["stops_done"], st["ride_id"]) == ("active", "driving", 0, "ride-1")
+    assert cart.receive(order(0, waypoints=line, stops=stops), now) == "repeat"
+    assert "repeated_order_update" in codes()
+    assert run(lambda: cart.mode() == "dwelling")
+    st = state()
+    assert (st["waypoint_index"], st["last_action"], st["stops_done"], st["x"]) == (6, "pickup", 0, 10.0)
+
+    # An update while at a stop: reported at once, applied when the stop ends; an older one is stale.
+    north = [[10.0, 0.0]] + [[10.0, 2.0 * k] for k in range(1, 6)]
+    assert cart.receive(order(2, waypoints=north, stops=[{"index": 5, "action": "dropoff", "dwell_s": 2.0}]),
+                        clock[0]) == "update"
+    assert state()["order_update_id"] == 2 and cart.mode() == "dwelling"
+    assert cart.receive(order(1, waypoints=line), clock[0]) == "stale" and "stale_order_update" in codes()
+    assert run(lambda: cart.mode() != "dwelling")
+    st = state()
+    assert (st["stops_done"], st["last_action"], st["mode"]) == (0, "pickup", "driving")
+    assert run(lambda: cart.mode() == "dwelling") and state()["last_action"] == "dropoff"
+    assert (cart.x, cart.y) == (10.0, 10.0)
+
+    # Cancel: the order ends as cancelled; a cancel for an order not running is reported.
+    assert cart.receive(order(3, cancel=True), clock[0]) == "cancelled"
+    st = state()
+    assert (st["order_status"], st["order_update_id"], st["mode"]) == ("cancelled", 3, "idle")
+    assert cart.receive(order(0, order_id="o-9", cancel=True), clock[0]) == "unknown_cancel"
+    assert "unknown_order_cancel" in codes()
+
+    # A new order clears the stale/repeat errors; a schedule holds the cart at a wait stop; charge stops.
+    t0 = clock[0]
+    pts = [[10.0, 10.0 + 2.0 * k] for k in range(6)]
+    schedule = [0.0, 0.0, 40.0, 40.0, 40.0, 40.0]  # may not drive on beyond waypoint 2 before 40 simulated s
+    stops = [{"index": 2, "action": "wait"}, {"index": 5, "action": "charge", "dwell_s": 2.0}]
+    assert cart.receive(order(0, order_id="o-2", waypoints=pts, stops=stops, schedule_t0=t0, schedule=schedule),
+                        clock[0]) == "new"
+    assert not codes() & {"stale_order_update", "repeated_order_update"}
+    assert run(lambda: cart.mode() == "waiting")
+    st = state()
+    assert (st["waypoint_index"], st["last_action"], st["y"]) == (3, None, 14.0)  # a hold leaves last_action
+    assert run(lambda: cart.mode() != "waiting")
+    assert clock[0] >= t0 + 40.0 / SPEEDUP - 1e-9, "drove on before the schedule allowed"
+    assert 0.0 <= state()["late_s"] <= TICK_S * SPEEDUP + 1e-6  # passed on time, to within one tick
+    assert run(lambda: cart.mode() == "charging") and state()["charging"] and state()["stops_done"] == 1
+    assert state()["last_action"] == "charge"
+    assert run(lambda: cart.status == "completed")
+    st = state()
+    assert (st["stops_done"], st["waypoint_index"], st["mode"]) == (2, 6, "idle")
+
+    # Between stops the cart slows down rather than pass a waypoint before its time.
+    t0 = clock[0]
+    pts = [[10.0, 20.0 + 2.0 * k] for k in range(11)]
+    schedule = [0.0] + [4.0 * k for k in range(1, 11)]  # 2 m every 4 simulated seconds: 0.5 m/s
+    assert cart.receive(order(0, order_id="o-3", waypoints=pts, stops=[{"index": 10, "action": "park"}],
+                              schedule_t0=t0, schedule=schedule), clock[0]) == "new"
+    seen: list[tuple[float, int]] = []
+
+    def watch():
+        seen.append((clock[0], cart.wi))
+        return cart.status == "completed"
+
+    assert run(watch)
+    for i in range(1, 10):  # waypoint i is passed when waypoint_index goes beyond i
+        passed_at = min(t for t, wi in seen if wi > i)
+        assert passed_at >= t0 + schedule[i] / SPEEDUP - 1e-9, (i, passed_at - t0)
+    assert abs(state()["late_s"]) <= TICK_S * SPEEDUP + 1e-6 and state()["last_action"] == "park"
