@@ -36,7 +36,7 @@ log = logging.getLogger("cart_agent")
 
 DEFAULTS = {
     "site": "demo",
-    "connect": ["tcp/127.0.0.1:7447"],
+    "connect": None,  # default tcp/127.0.0.1:7447, unless --zenoh-config names the routers
     "course": "default",
     "start": "clubhouse",
     "speedup": 1.0,
@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         ids = [settings["id"]] if count == 0 else [f"{settings['id']}-{i:03d}" for i in range(1, count + 1)]
         for cid in ids:
             schemas.check_id(cid, "cart id")
+        if not settings["connect"]:
+            settings["connect"] = [] if settings["zenoh_config"] else ["tcp/127.0.0.1:7447"]
         zsettings = session_settings("client", connect=list(settings["connect"]), lease_ms=int(settings["lease_ms"]),
                                      wait=bool(settings["wait"]), from_file=bool(settings["zenoh_config"]))
     except (CourseError, ConfigError, TransportConfigError, schemas.SchemaError) as exc:
@@ -149,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = threading.Event()
     if settings["wait"]:
-        log.info("waiting for the router at %s", ", ".join(settings["connect"]))
+        log.info("waiting for the router at %s", ", ".join(settings["connect"]) or f"the endpoints of "
+                 f"{settings['zenoh_config']}")
     try:
         session = open_session(zsettings, settings["zenoh_config"], what="the site router")
     except SessionError as exc:

@@ -55,7 +55,7 @@ class CartCore:
         self.dispatcher_online: bool | None = None
         self._mono0 = mono
         self._last_mono = mono
-        self._last_pose_sim = -1e9
+        self._next_pose_sim = 0.0
         self._last_pose_mono = -1e9
         self._last_state_sim = -1e9
         self._last_state_mono = -1e9
@@ -124,8 +124,10 @@ class CartCore:
         now = self.sim_time(mono)
         self.executor.step(now)
         out: list[Outgoing] = []
-        if now - self._last_pose_sim >= POSE_PERIOD_SIM_S - 1e-9 and mono - self._last_pose_mono >= POSE_MIN_WALL_S:
-            self._last_pose_sim, self._last_pose_mono = now, mono
+        if now >= self._next_pose_sim and mono - self._last_pose_mono >= POSE_MIN_WALL_S - 1e-3:
+            # Due times stay on a fixed grid, so scheduling jitter of the tick does not lower the rate.
+            self._next_pose_sim = max(self._next_pose_sim + POSE_PERIOD_SIM_S, now - 0.5 * POSE_PERIOD_SIM_S)
+            self._last_pose_mono = mono
             out.append(Outgoing(self.pose_key, schemas.encode(self.pose_message(wall)), False))
         mode = self.executor.mode
         changed = self.executor.take_dirty() or mode != self._last_mode

@@ -82,7 +82,7 @@ class OrderExecutor:
             return "wrong_cart"
         current = self.order
         if current is not None and order.order_id == current.order_id:
-            last = self.update_id
+            last = self.pending.order_update_id if self.pending is not None else self.update_id
         else:
             last = self._finished.get(order.order_id)
         if last is not None:
@@ -119,9 +119,9 @@ class OrderExecutor:
             self._errors.pop("repeated_order_update", None)
         if is_update and self.status == "active" and self.dwell_until is not None:
             # Finish the stop in progress (riders are boarding); the update takes effect when the dwell ends.
+            # Until then the cart keeps reporting the update it is executing (and its stops_done).
             self.pending = order
             self.pending_origin = sched_origin
-            self.update_id = order.order_update_id
             self._dirty = True
             log.info("order %s update %d: applied after the current stop", order.order_id, order.order_update_id)
             return "update"
@@ -131,6 +131,9 @@ class OrderExecutor:
     def _apply(self, order: Order, is_update: bool, sched_origin: float | None = None) -> None:
         """Start driving ``order``: from its first waypoint if new, from the point nearest the cart if an update.
         ``stops_done`` counts the stops of this order update, so it restarts at 0."""
+        old = self.order
+        if old is not None and old.order_id != order.order_id and self.update_id is not None:
+            self._remember(old.order_id, self.update_id)  # replaced: a late copy of it must not start again
         self.order = order
         self.update_id = order.order_update_id
         self.status = "active"

@@ -1,7 +1,7 @@
 """Opening a Zenoh session for a fairway process (shared by the cart agent and the dispatcher edges).
 
-See ``../shared/NOTES-zenoh-rerun.md`` and :mod:`schemas.transport`: sessions must always be closed (a process
-with undeclared callback threads otherwise hangs at exit), so callers use ``with open_session(...) as s:``.
+See :mod:`schemas.transport` and docs/architecture.md: sessions must always be closed (a process with callback
+threads still declared otherwise hangs at exit), so callers close them in ``finally`` or use ``with``.
 """
 
 from __future__ import annotations
@@ -56,7 +56,8 @@ def open_session(settings: list[tuple[str, Any]], config_file: str | Path | None
         text = str(exc)
         if "connect" in text.lower():
             raise SessionError(f"cannot reach {what} at {where}: is it running? Start it first, or pass --wait to "
-                               f"wait for it ({text})") from None
+                               f"wait for it. With TLS or passwords (--zenoh-config), also check the certificates "
+                               f"and credentials: the router refuses those silently ({text})") from None
         if "bind" in text.lower() or "address" in text.lower():
             raise SessionError(f"cannot listen on {where}: is another process using that port? ({text})") from None
         raise SessionError(f"cannot open a Zenoh session on {where}: {text}") from None

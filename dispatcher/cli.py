@@ -88,6 +88,7 @@ def warm_up(core: Dispatcher, enabled: bool) -> None:
             core.planner.travel_times_to(grid.cell_of(name), [])
             if i % 8 == 0 or i == len(names):
                 log.info("precomputed travel times to %d/%d places", i, len(names))
+    core.planner.planning_ms.clear()  # the warm-up route (and its compile time) is not a planning time
     log.info("planner ready in %.1f s", time.perf_counter() - t0)
 
 
@@ -105,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--speedup must be between 0.01 and 1000, got {args.speedup}")
         if args.rerun_grpc and not args.rerun_grpc.rpartition(":")[2].isdigit():
             raise ConfigError(f"--rerun-grpc {args.rerun_grpc!r}: use HOST:PORT, e.g. 127.0.0.1:9876")
+        if args.zenoh_config and not args.connect and not args.listen:
+            raise ConfigError("with --zenoh-config say how to join the site: --connect tls/ROUTER:PORT (a client of "
+                              "the router, as the deploy/ files are written) or --listen ENDPOINT (be the router)")
         if args.connect:
             zsettings = session_settings("client", connect=args.connect, lease_ms=args.lease_ms, wait=True,
                                          from_file=bool(args.zenoh_config))

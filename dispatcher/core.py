@@ -49,6 +49,7 @@ from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make
 
 log = logging.getLogger(__name__)
 
+MAX_FINISHED = 20_000  # ended rides kept in memory (all stay in the journal)
 TURN_S_PER_RAD = 9.4 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s
 
 
@@ -135,6 +136,8 @@ class Dispatcher:
         self.grid = planner.grid
         self.stamp = schemas.Stamper(config.dispatcher_id)
         self.rides: dict[str, Ride] = {}
+        self.open_rides: dict[str, Ride] = {}  # the rides not yet ended (what most decisions look at)
+        self._finished: deque[str] = deque()  # ended rides, oldest first (kept in memory up to MAX_FINISHED)
         self.by_request: dict[str, str] = {}
         self.orders: dict[str, OrderRecord] = {}
         self.incidents: dict[str, Incident] = {}
@@ -160,7 +163,8 @@ class Dispatcher:
         self.near_misses: deque[tuple[float, str, str, float, float, float]] = deque(maxlen=200)
         self._close_pairs: set[tuple[str, str]] = set()
         self._make_way_sent: dict[str, float] = {}
-        self._moving: set[str] = set()  # carts whose route is being fitted (never asked to make way meanwhile)
+        self._moving: set[str] = set()
+        self._last_eta: float | None = None  # carts whose route is being fitted (never asked to make way meanwhile)
         self._fit_backoff: dict[tuple[str, str], float] = {}  # (ride, cart) -> when a failed fit may be retried
         self._charger_use: dict[str, str] = {}
         if recovered:
@@ -202,10 +206,10 @@ class Dispatcher:
         if token is not None:
             self._out.append(Reply(token, self.stamp(msg), ok))
 
-    def _reject(self, token, code: str, text: str, request_id=None, ride_id=None) -> None:
+    def _reject(self, token, code: str, text: str, request_id=None, ride_id=None, suggestions=()) -> None:
         self._count(f"rejected_{code}")
-        self._reply(token, RideRejected(code=code, message=text[:1000], request_id=request_id, ride_id=ride_id),
-                    ok=False)
+        self._reply(token, RideRejected(code=code, message=text[:1000], request_id=request_id, ride_id=ride_id,
+                                        suggestions=tuple(suggestions)[:20]), ok=False)
 
     def _cart(self, cart_id: str) -> Cart:
         cart = self.carts.get(cart_id)
@@ -229,6 +233,10 @@ class Dispatcher:
         if state in TERMINAL:
             ride.eta_s = None
             self._count(f"rides_{state}")
+            self.open_rides.pop(ride.ride_id, None)
+            self._finished.append(ride.ride_id)
+            while len(self._finished) > MAX_FINISHED:  # they stay in the journal; memory stays bounded
+                self.rides.pop(self._finished.popleft(), None)
         self._persist_ride(ride)
         self._out.append(PublishEvent(self.stamp(RideEvent(ride_id=ride.ride_id, state=state, event_index=index,
                                                            cart_id=ride.cart_id, eta_s=ride.eta_s, reason=reason))))
@@ -251,7 +259,7 @@ class Dispatcher:
         """A RideRequest arrived (already decoded and schema-valid)."""
         self._count("ride_requests")
         existing = self.by_request.get(msg.request_id)
-        if existing is not None:
+        if existing is not None and existing in self.rides:
             ride = self.rides[existing]
             if (ride.pickup, ride.dropoff, ride.passengers) != (msg.pickup, msg.dropoff, msg.passengers):
                 self._reject(token, "duplicate_request", f"request_id {msg.request_id!r} was already used for ride "
@@ -260,7 +268,7 @@ class Dispatcher:
             else:
                 self._reply(token, self._accepted(ride))
             return self._take()
-        if sum(1 for r in self.rides.values() if r.open) >= self.cfg.max_open_rides:
+        if len(self.open_rides) >= self.cfg.max_open_rides:
             self._reject(token, "no_capacity", f"the site already has {self.cfg.max_open_rides} open rides; "
                          "try again in a few minutes", request_id=msg.request_id)
             return self._take()
@@ -268,7 +276,7 @@ class Dispatcher:
             px, py, _ = resolve_location(self.course, self.grid, msg.pickup)
             dx, dy, _ = resolve_location(self.course, self.grid, msg.dropoff)
         except LocationError as exc:
-            self._reject(token, exc.code, str(exc), request_id=msg.request_id)
+            self._reject(token, exc.code, str(exc), request_id=msg.request_id, suggestions=exc.suggestions)
             return self._take()
         pc = self.planner.cell_of_xy(px, py)
         dc = self.planner.cell_of_xy(dx, dy)
@@ -285,6 +293,7 @@ class Dispatcher:
                     pickup_xy=(px, py), dropoff_xy=(dx, dy), passengers=msg.passengers, rider=msg.rider,
                     created_ts=now, updated_ts=now, history=[("requested", now)], event_index=1)
         self.rides[ride_id] = ride
+        self.open_rides[ride_id] = ride
         self.by_request[msg.request_id] = ride_id
         self._persist_ride(ride)
         self._out.append(PublishEvent(self.stamp(RideEvent(ride_id=ride_id, state="requested", event_index=0))))
@@ -296,7 +305,7 @@ class Dispatcher:
     def _accepted(self, ride: Ride) -> RideAccepted:
         position = None
         if ride.state == "queued":
-            waiting = sorted((r for r in self.rides.values() if r.state == "queued"), key=lambda r: r.queued_ts)
+            waiting = sorted((r for r in self.open_rides.values() if r.state == "queued"), key=lambda r: r.queued_ts)
             position = next(i for i, r in enumerate(waiting) if r.ride_id == ride.ride_id)
         return RideAccepted(request_id=ride.request_id, ride_id=ride.ride_id, state=ride.state, cart_id=ride.cart_id,
                             eta_s=ride.eta_s, queue_position=position)
@@ -351,7 +360,7 @@ class Dispatcher:
                 heading=(c.pose.heading if c.pose else st.heading if st else None),
                 ride_id=c.ride_id, order_id=c.order_id, last_seen_ts=c.last_seen_ts or None,
                 odometer_m=st.odometer_m if st else None))
-        rides = [r for r in self.rides.values() if r.open or include_finished]
+        rides = list(self.rides.values()) if include_finished else list(self.open_rides.values())
         rides.sort(key=lambda r: r.created_ts)
         if include_finished:
             rides = rides[-2000:]
@@ -361,7 +370,7 @@ class Dispatcher:
                                       ts=i.ts, text=i.text, resolved=i.resolved) for i in self.incidents.values())
         counters = dict(self.counters)
         counters["carts_online"] = sum(1 for c in self.carts.values() if c.online)
-        counters["rides_waiting"] = sum(1 for r in self.rides.values() if r.state in ("queued", "stranded")
+        counters["rides_waiting"] = sum(1 for r in self.open_rides.values() if r.state in ("queued", "stranded")
                                         and r.cart_id is None)
         metrics = dict(self.metrics)
         ms = self.planner.planning_ms
@@ -417,6 +426,12 @@ class Dispatcher:
             return self._take()
         cart.state = st
         cart.last_seen_ts = now
+        if (st.mode == "fault" or st.order_status == "failed") and cart.task is not None:
+            # The cart cannot go on (flat battery, a failure it reports): its job is handled as if it were lost.
+            self._notice(now, "error", f"{cart.cart_id} reports {st.mode}/{st.order_status}: taking its job back")
+            self._count("carts_failed")
+            self._handle_lost(cart, now)
+            return self._take()
         self._track(cart, st, now)
         if self.traffic is not None and cart.task is None:
             self._reserve_idle(cart, now)
@@ -483,7 +498,9 @@ class Dispatcher:
             target = "to_pickup"
         else:
             return
-        if target == "to_pickup" and rec.pickup_index is not None:
+        if target == "to_pickup" and rec.pickup_at_ts is not None:
+            ride.eta_s = max(0.0, (rec.pickup_at_ts - now) * self.cfg.speedup + max(st.late_s, 0.0))
+        elif target == "to_pickup" and rec.pickup_index is not None:
             ride.eta_s = self.planner.remaining_m(rec.waypoints, st.waypoint_index, rec.pickup_index) \
                 / self.planner.cruise_mps
         elif target == "to_dropoff":
@@ -592,7 +609,8 @@ class Dispatcher:
         return not (st.order_status == "active" and (st.order_id not in self.orders) and cart.task is None)
 
     def _waiting(self) -> list[Ride]:
-        rides = [r for r in self.rides.values() if (r.state == "queued" or (r.state == "stranded" and r.cart_id is None))]
+        rides = [r for r in self.open_rides.values()
+                 if (r.state == "queued" or (r.state == "stranded" and r.cart_id is None))]
         rides.sort(key=lambda r: (not r.rescue, r.queued_ts))
         return rides
 
@@ -734,6 +752,9 @@ class Dispatcher:
             self._count("traffic_holds", plan.holds)
         built["stops"], built["schedule"], built["t0"] = plan.stops, plan.schedule, plan.t0_wall
         built["delay_s"] = plan.delay_s
+        if built.get("pickup_index") is not None:
+            built["eta_s"] = plan.arrival[built["pickup_index"]] + (plan.t0_wall - now) * self.cfg.speedup
+            built["pickup_at_ts"] = plan.t0_wall + plan.arrival[built["pickup_index"]] / self.cfg.speedup
         return built
 
     def _with_turn(self, cart: Cart, wp: np.ndarray, stops: list[dict]) -> list[dict]:
@@ -784,6 +805,7 @@ class Dispatcher:
     def _send_order(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None,
                     charger: str | None = None) -> OrderRecord:
         built = self._fit(cart, kind, start, now, ride, target)
+        self._last_eta = built.get("eta_s")
         old = self.orders.get(cart.order_id) if cart.order_id else None
         if old is not None and old.status == "active":
             old.status = "revoked"  # replaced by the new order id (no cancel needed)
@@ -811,6 +833,7 @@ class Dispatcher:
         rec.length_m = built["length_m"]
         rec.schedule = [float(v) for v in built["schedule"]]
         rec.schedule_t0 = built["t0"]
+        rec.pickup_at_ts = built.get("pickup_at_ts")
         rec.sent_ts = now
         rec.acked = False
         rec.boot_id = cart.state.boot_id if cart.state else None
@@ -818,8 +841,7 @@ class Dispatcher:
     def _assign(self, ride: Ride, cart: Cart, start: tuple[int, int], now: float) -> None:
         rec = self._send_order(cart, "ride", start, now, ride=ride)
         ride.cart_id, ride.order_id = cart.cart_id, rec.order_id
-        ride.eta_s = (rec.schedule[rec.pickup_index] if rec.schedule and rec.pickup_index is not None
-                      else self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index or 0) / self.planner.cruise_mps)
+        ride.eta_s = self._last_eta
         self._count("assignments")
         self._transition(ride, "assigned", now, reason=f"{cart.cart_id}, {self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index or 0):.0f} m away"
                          + (" (rescue)" if ride.rescue else ""))
@@ -952,7 +974,7 @@ class Dispatcher:
                     self._resend(cart, rec, now)
                 if not cart.online and cart.task is not None and cart.cart_id not in self._pending_lost:
                     self._handle_lost(cart, now)  # e.g. a cart of a journaled ride that never came back
-            for ride in list(self.rides.values()):
+            for ride in list(self.open_rides.values()):
                 if ride.state == "queued" and self.sim(now - ride.queued_ts) > self.cfg.max_queue_s:
                     self._transition(ride, "failed", now, reason="no cart became available in time")
         if self.traffic is not None:
@@ -1009,9 +1031,15 @@ class Dispatcher:
     # --- recovery -------------------------------------------------------------------------------------------
     def _recover(self, rec: Recovered, now: float) -> None:
         self.meta.update(rec.meta)
-        for ride in rec.rides:
+        for ride in sorted(rec.rides, key=lambda r: r.created_ts):
             self.rides[ride.ride_id] = ride
             self.by_request[ride.request_id] = ride.ride_id
+            if ride.open:
+                self.open_rides[ride.ride_id] = ride
+            else:
+                self._finished.append(ride.ride_id)
+        while len(self._finished) > MAX_FINISHED:
+            self.rides.pop(self._finished.popleft(), None)
         for order in rec.orders:
             self.orders[order.order_id] = order
         for inc in rec.incidents:
@@ -1030,8 +1058,8 @@ class Dispatcher:
             order.sent_ts = now  # give the cart time to report before resending
             if order.charger:
                 self._charger_use[order.charger] = order.cart_id
-        for ride in self.rides.values():
+        for ride in list(self.open_rides.values()):
             if ride.state == "requested":
                 self._transition(ride, "queued", now, reason="recovered after a dispatcher restart")
-        open_rides = sum(1 for r in self.rides.values() if r.open)
+        open_rides = len(self.open_rides)
         self._notice(now, "info", f"recovered {open_rides} open rides and {len(self.carts)} busy carts from the journal")

@@ -47,7 +47,7 @@ class DispatcherNode:
         self.tick_s = tick_s
         self.on_tick = on_tick
         self.events: queue.Queue = queue.Queue(MAX_QUEUE)
-        self.stamp = schemas.Stamper(core.cfg.dispatcher_id)
+        self.stamp = core.stamp  # one sender, one sequence
         self.rejected = 0
         self.fatal: str | None = None
         self.loop_busy_s = 0.0
@@ -113,12 +113,12 @@ class DispatcherNode:
                     next_tick += self.tick_s
                     if time.monotonic() - next_tick > 1.0:
                         next_tick = time.monotonic()  # fell far behind: do not try to catch up
-                    commands += self.core.tick(now)
+                    commands += self._guarded("tick", self.core.tick, now)
                     if self.journal.writes:
                         self.core.metrics["journal_commit_ms_mean"] = self.journal.commit_ms / max(self.journal.batches, 1)
                     self.core.metrics["loop_busy_s"] = self.loop_busy_s
                     if self.viz is not None:
-                        self.viz.log_tick(self.core, now)
+                        self._guarded("rerun logging", self.viz.log_tick, self.core, now)
                     if self.on_tick is not None:
                         self.on_tick(now)
                 self._execute(commands)
@@ -128,6 +128,17 @@ class DispatcherNode:
                 with contextlib.suppress(zenoh.ZError):
                     e.undeclare()
             self._drain_unanswered()
+
+    def _guarded(self, what: str, fn, *args):
+        """Run a periodic step; a bug in it is logged and counted, and the site keeps running."""
+        try:
+            return fn(*args) or []
+        except JournalError:
+            raise
+        except Exception:
+            log.exception("internal error in %s", what)
+            self.core.count("internal_errors")
+            return []
 
     def _drain_poses(self, channel, now: float) -> None:
         for _ in range(POSE_RING):
@@ -143,9 +154,10 @@ class DispatcherNode:
                 continue
             self.core.cart_pose(pose, now)
 
-    def _count_bad(self, what: str, exc) -> None:
+    def _count_bad(self, what: str, exc, count: bool = True) -> None:
         self.rejected += 1
-        self.core.count("bad_messages")
+        if count:
+            self.core.count("bad_messages")
         if self.rejected <= 20 or self.rejected % 1000 == 0:
             log.warning("rejected a malformed %s (%d so far): %s", what, self.rejected, exc)
 
@@ -187,18 +199,21 @@ class DispatcherNode:
     def _handle_query(self, kind: str, query: zenoh.Query, now: float) -> list:
         payload = query.payload
         expected = QUERY_KINDS[kind]
+        if payload is not None and len(payload) == 0:
+            payload = None  # an empty payload (some clients send one with an encoding) is no payload
         if payload is None:
             if kind == "fleet":
                 return self.core.fleet_status(FleetStatusQuery(), query, now)
+            self._count_bad("query", "empty payload", count=False)  # core.bad_request counts it
             return self.core.bad_request(query, f"empty query: send a msgpack {expected.TYPE} message", now)
         size = len(payload)
         if size > schemas.MAX_PAYLOAD:
-            self._count_bad("query", f"{size} bytes")
+            self._count_bad("query", f"{size} bytes", count=False)
             return self.core.bad_request(query, f"payload of {size} bytes is over the {schemas.MAX_PAYLOAD} limit", now)
         try:
             msg = schemas.decode(payload.to_bytes(), expect=expected)
         except schemas.SchemaError as exc:
-            self._count_bad("query", exc)
+            self._count_bad("query", exc, count=False)
             return self.core.bad_request(query, f"not a valid {expected.TYPE} message: {exc}", now)
         handler = {"request": self.core.request, "cancel": self.core.cancel, "status": self.core.ride_status,
                    "fleet": self.core.fleet_status}[kind]

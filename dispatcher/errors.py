@@ -19,8 +19,9 @@ class LocationError(DispatcherError):
     """A pickup or drop-off that is not on the course or not reachable; the message says what is valid.
     ``code`` is the rejection code to answer with (invalid_location or unreachable)."""
 
-    def __init__(self, message: str, code: str = "invalid_location"):
+    def __init__(self, message: str, code: str = "invalid_location", suggestions: tuple[str, ...] = ()):
         self.code = code
+        self.suggestions = tuple(suggestions)
         super().__init__(message)
 
 

@@ -124,6 +124,7 @@ class OrderRecord:
     boot_id: str | None = None  # the cart agent's boot id when the order was sent
     schedule_t0: float | None = None  # wall unix seconds of schedule time 0
     schedule: list[float] = field(default_factory=list)  # earliest pass time per waypoint (simulated s after t0)
+    pickup_at_ts: float | None = None  # planned arrival at the pickup, wall unix seconds (for the rider's ETA)
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

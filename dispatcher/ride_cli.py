@@ -169,8 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         schemas.check_id(args.site, "site")
-        settings = session_settings("client", connect=args.connect or ["tcp/127.0.0.1:7447"], lease_ms=None,
-                                    from_file=bool(args.zenoh_config))
+        connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+        settings = session_settings("client", connect=connect, lease_ms=None, from_file=bool(args.zenoh_config))
         if args.cmd == "request":
             pickup, dropoff = parse_location(args.pickup), parse_location(args.dropoff)
     except (ValueError, TransportConfigError, schemas.SchemaError) as exc:

@@ -133,7 +133,7 @@ def resolve_location(course, grid, loc, max_snap_m: float = 30.0) -> tuple[float
             suggestions = course.suggest_places(loc.place)
             hint = f"; did you mean {', '.join(suggestions)}?" if suggestions else ""
             raise LocationError(f"no place {loc.place!r} on course {course.name}{hint} "
-                                f"(places: {', '.join(sorted(course.places)[:40])})")
+                                f"(places: {', '.join(sorted(course.places)[:40])})", suggestions=tuple(suggestions))
         cell = grid.cell_of(loc.place)
         x, y = course.cell_to_xy(*cell)
         return x, y, loc.place

@@ -44,6 +44,7 @@ class Plan:
     delay_s: float = 0.0
     holds: int = 0
     blocker: str | None = None  # the cart whose reservation could not be avoided
+    arrival: tuple[float, ...] = ()  # planned arrival at each waypoint, simulated seconds after t0_wall
 
 
 class TrafficManager:
@@ -56,6 +57,7 @@ class TrafficManager:
         self.epoch = epoch_wall
         self.table = ReservationTable(separation if separation is not None else separation_m(), time_buffer_s)
         self.late_margin_s = late_margin_s
+        self.start_lead_s = 0.25  # wall seconds between planning and the cart starting
         # A route checks its own end against earlier plans for this long; after that an idle cart makes way for
         # anyone planned earlier who needs the spot. Later plans see the end as taken until the cart moves.
         self.park_s = park_s
@@ -85,6 +87,9 @@ class TrafficManager:
         """Fit a route for ``cart_id`` starting now; on success its reservation replaces the cart's old one.
         Carts in ``ignore`` are not kept clear of (the stranded cart a rescue drives up to)."""
         wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        # The order reaches the cart a moment after planning (journal, network): start the schedule a little
+        # later so the cart is not behind it from the outset (being early it simply keeps to it).
+        wall = wall + self.start_lead_s
         t0 = self.fleet_time(wall)
         dwell: dict[int, float] = {}
         for s in stops:  # several entries at one waypoint add up (a stop and the turn after it)
@@ -115,14 +120,15 @@ class TrafficManager:
                 out_stops.append({"index": int(i), "action": "wait", "dwell_s": 0.0})
         out_stops.sort(key=lambda s: (s["index"], s["action"] == "wait"))
         leave = sched.t_out.copy()
-        leave[-1] = sched.t_in[-1]
+        leave[-1] = sched.t_in[-1] + dwell.get(len(wp) - 1, 0.0)  # the end is held for good in the table
         for s in stops:  # the cart may start turning round as soon as the stop itself is over
             if s["action"] == "turn":
                 leave[int(s["index"])] -= float(s["dwell_s"])
         schedule = tuple(float(max(0.0, v - t0)) for v in leave)
         self.delays.append(sched.delay_s)
         del self.delays[:-500]
-        return Plan(wp, out_stops, schedule, wall, True, sched.delay_s, len(sched.holds))
+        arrival = tuple(float(max(0.0, v - t0)) for v in sched.t_in)
+        return Plan(wp, out_stops, schedule, wall, True, sched.delay_s, len(sched.holds), arrival=arrival)
 
     def needed_elsewhere(self, cart_id: str, xy: tuple[float, float], wall: float) -> bool:
         """True when another cart's reserved future passes within the separation of where this one stands."""

@@ -335,12 +335,14 @@ class RideAccepted(Message):
 @message("ride_rejected")
 class RideRejected(Message):
     """A request, cancel or query that was refused. ``code`` is machine-readable (see REJECT_CODES),
-    ``message`` says what to do next. ``request_id``/``ride_id`` echo the request when they could be read."""
+    ``message`` says what to do next. ``request_id``/``ride_id`` echo the request when they could be read.
+    ``suggestions``: for an unknown place, the valid place names closest to it (a kiosk can offer them)."""
 
     code: str = spec(choice(*REJECT_CODES))
     message: str = spec(text(1000))
     request_id: str | None = spec(opt(check_id), None)
     ride_id: str | None = spec(opt(check_id), None)
+    suggestions: tuple[str, ...] = spec(array(text(64), 20), ())
 
 
 @message("ride_cancel")

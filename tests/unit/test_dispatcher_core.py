@@ -143,6 +143,8 @@ def test_bad_locations_are_rejected_with_a_helpful_message(pickup, dropoff, code
     reply = f.request(pickup, dropoff, "r1")
     assert isinstance(reply, schemas.RideRejected) and reply.code == code and text in reply.message
     assert not f.core.rides
+    if pickup == "clubhous":
+        assert reply.suggestions[0] == "clubhouse"
 
 
 def test_unreachable_dropoff_is_rejected():
@@ -257,7 +259,7 @@ def test_low_battery_cart_is_not_assigned_and_goes_to_charge():
     assert acc.cart_id == "cart-ok"  # cart-low is nearer but below its reserve
     assert f.run_until(lambda: f.carts["cart-low"].executor.mode == "charging", max_s=120)
     assert f.run_until(lambda: f.core.carts["cart-low"].task is None, max_s=3000, dt=1.0)
-    assert f.carts["cart-low"].vehicle.battery >= 0.95
+    assert f.carts["cart-low"].vehicle.battery >= 0.94  # charged to 95% (then a little idle drain)
 
 
 def test_reports_from_a_cart_without_a_token_are_not_trusted():

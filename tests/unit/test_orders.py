@@ -97,8 +97,11 @@ def test_update_during_a_stop_takes_effect_when_the_stop_ends():
     rest = ((20.0, 0.0), (20.0, 30.0))
     assert s.ex.receive(order("o1", 1, waypoints=rest, stops=(Stop(index=1, action="dropoff", dwell_s=1.0),)),
                         s.now) == "update"
-    assert s.ex.mode == "dwelling" and s.ex.update_id == 1
+    # Until the stop ends the cart reports the update it executes (and that update's stops_done).
+    assert s.ex.mode == "dwelling" and s.ex.update_id == 0 and s.ex.stops_done == 0
+    assert s.ex.receive(order("o1", 1, waypoints=rest), s.now) == "repeat"  # the pending update counts
     assert s.run(100, until=lambda s: s.ex.mode == "driving")
+    assert s.ex.update_id == 1
     assert s.now - t0 == pytest.approx(20.0, abs=0.25)  # the boarding was not cut short
     assert s.ex.stops_done == 0 and s.ex.order.order_update_id == 1  # counting restarts with the update
     assert s.run(200, until=lambda s: s.ex.status == "completed")
