@@ -45,6 +45,18 @@ class CostGrid:
         self._labels: np.ndarray | None = None
         self._coarse: dict[int, CostGrid] = {}
         self.landmarks = None  # a planner.landmarks.Landmarks once prepare_landmarks() ran
+        self._block_graphs: dict[int, object] = {}
+        self.auto_block_graph = False  # build the guide graph on first use (set for long-lived course grids)
+
+    def block_graph(self, factor: int, build: bool | None = None):
+        """The block graph that guides segmented search at this block size (see planner.blockgraph), built on
+        first use when ``build`` (default: ``auto_block_graph``), else None if not built yet."""
+        graph = self._block_graphs.get(factor)
+        if graph is None and (self.auto_block_graph if build is None else build):
+            from .blockgraph import BlockGraph
+
+            graph = self._block_graphs[factor] = BlockGraph(self, factor)
+        return graph
 
     def prepare_landmarks(self, count: int = 8):
         """Precompute the landmark heuristic (one forward and one reverse Dijkstra per landmark); exact A* on

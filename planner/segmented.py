@@ -50,12 +50,29 @@ def default_coarse_factor(grid: CostGrid) -> int:
 
 def guided_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int,
                         factor: int | None = None) -> tuple[list[Cell], int]:
-    """N - 1 split points along an exact plan on a grid coarsened by ``factor``; returns (points, expanded).
+    """N - 1 split points along a coarse plan of the route; returns (points, coarse nodes expanded).
 
-    The coarse route is cut at equal fractions of its cost; each cut's block is mapped to its cheapest fine
-    cell nearest the block centre that is reachable from ``start``.
+    With the grid's block graph (exact local costs between block representatives, see planner.blockgraph) the
+    split points are representatives on the coarse route, cut at equal fractions of its cost. Without it the
+    grid coarsened by block minimum is planned with A* and each cut's block is mapped to its cheapest cell
+    nearest the block centre that is reachable from ``start``.
     """
     f = factor or default_coarse_factor(grid)
+    graph = grid.block_graph(f)
+    if graph is not None:
+        found = graph.route(start, goal)
+        if found is not None:
+            cells, cum = found
+            if len(cells) <= 2:
+                return [], len(cells)
+            total = cum[-1]
+            points: list[Cell] = []
+            for k in range(1, segments):
+                i = int(np.searchsorted(cum, total * k / segments))
+                i = min(max(i, 1), len(cells) - 2)
+                if cells[i] not in points and cells[i] != start and cells[i] != goal:
+                    points.append(cells[i])
+            return points, len(cells)
     coarse = grid.coarse(f)
     cs = (start[0] // f, start[1] // f)
     cg = (goal[0] // f, goal[1] // f)
@@ -64,7 +81,7 @@ def guided_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int,
     route = astar(coarse, cs, cg)
     cum = np.cumsum(step_costs(coarse, route.cells))
     total = cum[-1]
-    points: list[Cell] = []
+    points = []
     labels = grid.components
     want = labels[start[0], start[1]]
     for k in range(1, segments):

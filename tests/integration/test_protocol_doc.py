@@ -637,7 +637,8 @@ def test_a_ride_from_request_to_completion_with_a_raw_cart_and_a_cancel(procs, p
             published = list(cart.published)
         first = orders[0]
         assert first["ride_id"] == ride and first["order_update_id"] == 0 and not first["cancel"]
-        assert [s["action"] for s in first["stops"] if s["action"] != "wait"] == ["pickup", "dropoff"]
+        actions = [s["action"] for s in first["stops"] if s["action"] != "wait"]
+        assert actions[:2] == ["pickup", "dropoff"] and actions[2:] in ([], ["park"])  # §9: pull-off after drop-off
         assert first["stops"][-1]["index"] == len(first["waypoints"]) - 1
         # §9: the order carries a schedule (one entry per waypoint); the cart kept to it.
         assert len(first["schedule"]) == len(first["waypoints"]) and first["schedule_t0"] is not None
@@ -647,7 +648,7 @@ def test_a_ride_from_request_to_completion_with_a_raw_cart_and_a_cancel(procs, p
         assert any(s["mode"] == "dwelling" and s["last_action"] == "dropoff" and s["stops_done"] == 1 for s in mine)
         done = wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "completed" and s, 5,
                           "the completed state")
-        assert done["stops_done"] == 2 and done["mode"] == "idle"
+        assert done["stops_done"] == len(first["stops"]) and done["mode"] == "idle"
         assert done["waypoint_index"] == len(first["waypoints"])
         assert math.hypot(done["x"] - first["waypoints"][-1][0], done["y"] - first["waypoints"][-1][1]) < 1e-6
 

@@ -134,3 +134,43 @@ def test_waypoints_are_in_course_metres_with_headings():
     dense = to_waypoints(course, verts, spacing_m=2.0)
     steps = np.hypot(*np.diff(dense[:, :2], axis=0).T)
     assert steps.max() <= 2.0 + 1e-9 and len(dense) == 11
+
+
+def test_block_graph_edges_are_exact_local_costs():
+    from planner.blockgraph import BlockGraph
+
+    from .planner_reference import reference_cost
+
+    rng = np.random.default_rng(4)
+    cost = rng.choice([1.0, 3.0, np.inf], size=(24, 30), p=[0.6, 0.3, 0.1])
+    grid = CostGrid(cost)
+    graph = BlockGraph(grid, 6)
+    checked = 0
+    for u in range(len(graph.cells)):
+        for e in range(graph.indptr[u], graph.indptr[u + 1]):
+            v = graph.indices[e]
+            (ra, ca), (rb, cb) = graph.cells[u], graph.cells[v]
+            # The local search may use the rectangle of blocks spanned by the pair (2 blocks, or 2 x 2 for a
+            # diagonal pair) and nothing outside it.
+            r_lo, c_lo = min(ra // 6, rb // 6) * 6, min(ca // 6, cb // 6) * 6
+            r_hi, c_hi = (max(ra // 6, rb // 6) + 1) * 6, (max(ca // 6, cb // 6) + 1) * 6
+            window = cost[r_lo:r_hi, c_lo:c_hi]
+            ref = reference_cost(window, (ra - r_lo, ca - c_lo), (rb - r_lo, cb - c_lo))
+            assert graph.weights[e] == pytest.approx(ref, rel=1e-9)
+            checked += 1
+    assert checked > 20
+
+
+def test_guided_with_the_block_graph_stays_within_two_percent():
+    grid = load_course("default").planning_grid()
+    rng = np.random.default_rng(8)
+    cells = np.argwhere(grid.grid.components == grid.main_component)
+    worst = 0.0
+    for _ in range(12):
+        a, b = (tuple(int(v) for v in cells[i]) for i in rng.integers(len(cells), size=2))
+        best = astar(grid, a, b)
+        path = segmented_astar(grid, a, b, segments=6, split="guided")
+        assert_valid_path(grid.cost, path.cells, a, b)
+        worst = max(worst, path.cost / best.cost - 1)
+    assert worst <= 0.02
+    assert grid.grid.block_graph(6) is not None  # built on first use for a course grid, then cached
