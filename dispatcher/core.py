@@ -147,6 +147,7 @@ class Dispatcher:
         self.metrics: dict[str, float] = {}  # set by the edge (e.g. journal commit time)
         self.started = now
         self.settle_until = now + config.settle_s
+        self._settled = config.settle_s <= 0
         self.grace_until = 0.0
         self._losses: deque[tuple[float, str]] = deque()
         self._pending_lost: dict[str, float] = {}
@@ -426,6 +427,10 @@ class Dispatcher:
             return self._take()
         cart.state = st
         cart.last_seen_ts = now
+        if now < self.settle_until:
+            # Just started: learn where every cart is, act once the settle time is over (riders' clients that
+            # lost their router with the old dispatcher are back by then and see the events).
+            return self._take()
         if (st.mode == "fault" or st.order_status == "failed") and cart.task is not None:
             # The cart cannot go on (flat battery, a failure it reports): its job is handled as if it were lost.
             self._notice(now, "error", f"{cart.cart_id} reports {st.mode}/{st.order_status}: taking its job back")
@@ -959,6 +964,11 @@ class Dispatcher:
     # --- clock ----------------------------------------------------------------------------------------------
     def tick(self, now: float) -> list:
         """Time passes: handle losses whose grace is over, resend unacknowledged orders, fail stale rides, assign."""
+        if not self._settled and now >= self.settle_until:
+            self._settled = True
+            for cart in self.carts.values():  # catch up with what the carts reported while settling
+                if cart.online and cart.state is not None:
+                    self._out += self.cart_state(cart.state, now)
         if now >= self.grace_until:
             for cid, since in list(self._pending_lost.items()):
                 if now - since < self.cfg.loss_window_s:

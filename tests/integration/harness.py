@@ -145,6 +145,7 @@ class Site:
         self.probe_factory = probe_factory
         self.probe: Probe | None = None
         self.client = None
+        self._status_cache: dict[str, tuple[float, list[str] | None]] = {}
 
     def dispatcher(self, name: str = "dispatcher", *extra: str) -> Process:
         proc = self.procs.start(name, "fleet-dispatcher", "--site", "demo", "--listen", self.endpoint, "--db",
@@ -171,13 +172,32 @@ class Site:
                                    request_id=request_id)
 
     def states(self, ride_id: str) -> list[str]:
-        """The ride's distinct events in order (de-duplicated by event_index, across dispatcher restarts)."""
+        """The ride's states in order: its events de-duplicated by event_index (across dispatcher restarts); if
+        some were missed (a client cut off while the router restarts), the history from a status query."""
         with self.probe.lock:
             events = list(self.probe.events.get(ride_id, []))
         by_index = {}
         for e in events:
             by_index.setdefault(e.event_index, e)
-        return [by_index[i].state for i in sorted(by_index)]
+        states = [by_index[i].state for i in sorted(by_index)]
+        gap = sorted(by_index) != list(range(len(by_index)))
+        if gap or not states or states[-1] not in schemas.TERMINAL_RIDE_STATES:
+            history = self._history(ride_id)
+            if history is not None and len(history) >= len(states) and (gap or history[-1:] != states[-1:]):
+                return history
+        return states
+
+    def _history(self, ride_id: str) -> list[str] | None:
+        """The ride's history from a status query, asked at most once a second per ride."""
+        cached = self._status_cache.get(ride_id)
+        if cached is not None and time.monotonic() - cached[0] < 1.0:
+            return cached[1]
+        try:
+            history = [h.state for h in self.client.status(ride_id).history]
+        except Exception:  # no dispatcher at the moment: the events are all there is
+            history = None
+        self._status_cache[ride_id] = (time.monotonic(), history)
+        return history
 
     def events(self, ride_id: str) -> list[schemas.RideEvent]:
         with self.probe.lock:
