@@ -658,52 +658,55 @@ class Dispatcher:
             self._route_cache[key] = leg
         return leg
 
-    def _build(self, kind: str, start: tuple[int, int], ride: Ride | None = None, target: tuple[int, int] | None = None,
-               grid=None) -> dict:
-        """Waypoints and stops of an order from ``start``: for a ride, to the pickup then the drop-off (or straight
-        to the drop-off once the rider is aboard); for charge/park, to ``target``."""
-        if kind == "ride":
-            dropoff = self.planner.cell_of_xy(*ride.dropoff_xy)
-            if ride.state in ("boarding", "to_dropoff"):
-                leg = self.planner.plan(start, dropoff, grid=grid)
-                built = {"wp": leg.waypoints, "stops": [{"index": len(leg.waypoints) - 1, "action": "dropoff",
-                                                          "dwell_s": self.cfg.alighting_s}],
-                         "pickup_index": None, "done_before": 1, "length_m": leg.length_m, "eta_s": leg.travel_s()}
-                return self._pull_off(built, dropoff, grid)
+    def _leg_plan(self, kind: str, start: tuple[int, int], ride: Ride | None, target) -> list[tuple]:
+        """The legs of an order as (from cell, to cell, stop action, dwell s): a ride goes to the pickup then the
+        drop-off (or straight to the drop-off with the rider aboard) and, with traffic on, pulls off the path
+        beside the drop-off; a charge or park order goes to ``target``."""
+        if kind != "ride":
+            action, dwell = ("charge", 60.0) if kind == "charge" else ("park", 0.0)
+            return [(start, target, action, dwell)]
+        dropoff = self.planner.cell_of_xy(*ride.dropoff_xy)
+        if ride.state in ("boarding", "to_dropoff"):
+            legs = [(start, dropoff, "dropoff", self.cfg.alighting_s)]
+        else:
             pickup = self.planner.cell_of_xy(*ride.pickup_xy)
-            leg1 = self.planner.plan(start, pickup, grid=grid)
-            leg2 = self._leg(pickup, dropoff, grid)
-            wp = np.vstack([leg1.waypoints, leg2.waypoints[1:]]) if len(leg2.waypoints) > 1 else leg1.waypoints
-            pickup_index = len(leg1.waypoints) - 1
-            built = {"wp": wp, "stops": [{"index": pickup_index, "action": "pickup", "dwell_s": self.cfg.boarding_s},
-                                         {"index": len(wp) - 1, "action": "dropoff", "dwell_s": self.cfg.alighting_s}],
-                     "pickup_index": pickup_index, "done_before": 0, "length_m": leg1.length_m + leg2.length_m,
-                     "eta_s": leg1.travel_s(self.planner.cruise_mps)}
-            return self._pull_off(built, dropoff, grid)
-        leg = self.planner.plan(start, target, grid=grid)
-        action, dwell = ("charge", 60.0) if kind == "charge" else ("park", 0.0)
-        return {"wp": leg.waypoints, "stops": [{"index": len(leg.waypoints) - 1, "action": action, "dwell_s": dwell}],
-                "pickup_index": None, "done_before": 0, "length_m": leg.length_m, "eta_s": leg.travel_s()}
+            legs = [(start, pickup, "pickup", self.cfg.boarding_s), (pickup, dropoff, "dropoff", self.cfg.alighting_s)]
+        if self._pull_offs is not None:
+            spot = self._pull_offs.near(dropoff)
+            if spot is not None and spot != dropoff:
+                legs.append((dropoff, spot, "park", 0.0))
+        return legs
 
-    def _pull_off(self, built: dict, dropoff: tuple[int, int], grid=None) -> dict:
-        """With traffic on, a ride ends with the cart pulling off the path beside the drop-off (a park stop), so
-        that it does not stand in the way of the carts coming by while it waits for its next job."""
-        if self.traffic is None or self._pull_offs is None:
-            return built
-        spot = self._pull_offs.near(dropoff)
-        if spot is None or spot == dropoff:
-            return built
-        try:
-            leg = self._leg(dropoff, spot, grid)
-        except RouteError:
-            return built
-        if len(leg.waypoints) < 2:
-            return built
-        wp = np.vstack([built["wp"], leg.waypoints[1:]])
-        built["stops"] = [*built["stops"], {"index": len(wp) - 1, "action": "park", "dwell_s": 0.0}]
-        built["wp"] = wp
-        built["length_m"] += leg.length_m
-        return built
+    def _build(self, kind: str, start: tuple[int, int], ride: Ride | None = None, target: tuple[int, int] | None = None,
+               grid=None, redo: int | None = None, previous: dict | None = None) -> dict:
+        """Waypoints and stops of an order from ``start`` (see :meth:`_leg_plan`). With ``previous`` and ``redo``
+        only that leg is planned again (on ``grid``), the others are reused."""
+        legs = self._leg_plan(kind, start, ride, target)
+        routes = []
+        for i, (a, b, action, _dwell) in enumerate(legs):
+            if previous is not None and redo is not None and i != redo and i < len(previous["routes"]):
+                routes.append(previous["routes"][i])
+                continue
+            try:
+                routes.append(self.planner.plan(a, b, grid=grid) if (i == 0 or grid is not None) else self._leg(a, b))
+            except RouteError:
+                if action != "park":
+                    raise
+                legs = legs[:i]  # no way to pull off: the ride simply ends at the drop-off
+                break
+        wp = routes[0].waypoints
+        stops = [{"index": len(wp) - 1, "action": legs[0][2], "dwell_s": legs[0][3]}]
+        ends = [len(wp) - 1]
+        for (_a, _b, action, dwell), route in zip(legs[1:], routes[1:], strict=True):
+            if len(route.waypoints) > 1:
+                wp = np.vstack([wp, route.waypoints[1:]])
+            stops.append({"index": len(wp) - 1, "action": action, "dwell_s": dwell})
+            ends.append(len(wp) - 1)
+        pickup_index = next((st["index"] for st in stops if st["action"] == "pickup"), None)
+        done_before = 1 if kind == "ride" and pickup_index is None else 0
+        return {"wp": wp, "stops": stops, "pickup_index": pickup_index, "done_before": done_before,
+                "length_m": float(sum(r.length_m for r in routes)), "eta_s": routes[0].travel_s(self.planner.cruise_mps),
+                "routes": routes, "ends": ends}
 
     def _fit(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None) -> dict:
         """Build the order's route and fit it into the traffic (holds, or a detour, or idle carts made to move).
@@ -727,28 +730,25 @@ class Dispatcher:
             if movers:
                 plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
         if not plan.ok:
-            # Detour: around carts standing for good, and off the routes of the carts in the way where there is room.
+            # Detour the leg where the conflict is: around carts standing for good, and off the route of the cart
+            # in the way where there is room (alongside a path, on the rough).
             ends = [start] + ([target] if target else []) + (
                 [self.planner.cell_of_xy(*ride.pickup_xy), self.planner.cell_of_xy(*ride.dropoff_xy)] if ride else [])
-            corridors = []
-            for _attempt in range(2):
-                blocker = self.traffic.table.get(plan.blocker) if plan.blocker else None
-                if blocker is not None and len(blocker.xy) > 1:
-                    corridors.append(blocker.xy)
-                standing = self.traffic.standing_points(exclude={cart.cart_id, *ignore})
-                try:
-                    grid = blocked_grid(self.planner, standing, self.traffic.separation + 2.0, ends, corridors)
-                    built = self._build(kind, start, ride, target, grid=grid)
-                except RouteError:
-                    break
+            blocker = self.traffic.table.get(plan.blocker) if plan.blocker else None
+            corridors = [blocker.xy] if blocker is not None and len(blocker.xy) > 1 else []
+            standing = self.traffic.standing_points(exclude={cart.cart_id, *ignore})
+            j = plan.conflict_index if plan.conflict_index is not None else 0
+            leg = next((i for i, e in enumerate(built["ends"]) if j <= e), len(built["ends"]) - 1)
+            try:
+                grid = blocked_grid(self.planner, standing, self.traffic.separation + 2.0, ends, corridors)
+                built = self._build(kind, start, ride, target, grid=grid, redo=leg, previous=built)
                 built["schedule"], built["t0"] = (), None
                 built["stops"] = self._with_turn(cart, built["wp"], built["stops"])
                 plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
                 if plan.ok:
                     self._count("traffic_detours")
-                    break
-                if blocker is None or plan.blocker is None:
-                    break
+            except RouteError:
+                pass
         if not plan.ok:
             self._count("traffic_unresolved")
             raise RouteError(f"no route for {cart.cart_id} clear of the other carts right now"

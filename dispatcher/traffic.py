@@ -44,6 +44,7 @@ class Plan:
     delay_s: float = 0.0
     holds: int = 0
     blocker: str | None = None  # the cart whose reservation could not be avoided
+    conflict_index: int | None = None  # the waypoint where it could not be avoided
     arrival: tuple[float, ...] = ()  # planned arrival at each waypoint, simulated seconds after t0_wall
 
 
@@ -102,7 +103,9 @@ class TrafficManager:
         if not sched.ok:
             self.failures += 1
             blocker = sched.conflict[1] if sched.conflict else None
-            return Plan(wp, [s for s in stops if s["action"] != "turn"], (), wall, False, blocker=blocker)
+            index = sched.conflict[0] if sched.conflict else None
+            return Plan(wp, [s for s in stops if s["action"] != "turn"], (), wall, False, blocker=blocker,
+                        conflict_index=index)
         traj = sched.trajectory(cart_id, wp)
         # For everyone planned after us we stand at the end until we are moved: an end that someone planned
         # earlier needs is cleared by an explicit make-way order (see the dispatcher's traffic tick).

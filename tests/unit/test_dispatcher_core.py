@@ -234,8 +234,9 @@ def test_mass_loss_waits_for_the_grace_period_before_reassigning():
     cfg = Config(site="test", speedup=10.0, settle_s=0.0, grace_s=5.0, boarding_s=10.0, alighting_s=5.0)
     f = Fleet({"cart-01": "clubhouse", "cart-02": "c", "cart-03": "d", "cart-04": "e"}, cfg=cfg)
     rides = [f.request(p, q, f"r{i}").ride_id for i, (p, q) in enumerate([("a", "b"), ("f", "c"), ("b", "e")])]
-    assigned = {r: f.ride(r).cart_id for r in rides}
+    assert f.run_until(lambda: all(f.ride(r).cart_id for r in rides), max_s=30)
     f.step(1.0)
+    assigned = {r: f.ride(r).cart_id for r in rides}
     for cid in ("cart-01", "cart-02", "cart-03"):
         f.take_offline(cid)  # the router went away
     f.step(3.0)
