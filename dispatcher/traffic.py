@@ -107,9 +107,10 @@ class TrafficManager:
             return Plan(wp, [s for s in stops if s["action"] != "turn"], (), wall, False, blocker=blocker,
                         conflict_index=index)
         traj = sched.trajectory(cart_id, wp)
-        # For everyone planned after us we stand at the end until we are moved: an end that someone planned
-        # earlier needs is cleared by an explicit make-way order (see the dispatcher's traffic tick).
-        traj.t_out[-1] = INF
+        # The end is held for park_s after arrival (and the last dwell). After that the spot counts as free: a cart
+        # still standing there when someone's route needs it is sent to make way (the dispatcher's traffic tick),
+        # and if it cannot go, the routes that need the spot are planned around it.
+        traj.t_out[-1] = sched.t_in[-1] + dwell.get(len(wp) - 1, 0.0) + self.park_s
         if turns:  # a cart turning round sweeps a circle around the point: reserve it while it turns
             parts = [halo(wp[i], TURN_RADIUS_M, sched.t_in[i], sched.t_out[i]) for i in turns]
             traj.halo_xy = np.vstack([p[0] for p in parts])
@@ -242,12 +243,13 @@ def make_way_spot(planner, xy: tuple[float, float], route: np.ndarray, avoid: li
 
 
 def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float, keep: list[tuple[int, int]],
-                 corridors: list[np.ndarray] = (), corridor_factor: float = 25.0):
+                 corridors: list[np.ndarray] = (), corridor_factor: float = 4.0):
     """The planning grid changed for a detour: the surroundings of carts standing at ``obstacles`` (course metres)
     impassable, and the cells within ``radius_m`` of other carts' routes (``corridors``, (K, 2) arrays) made
-    ``corridor_factor`` times dearer so the detour keeps off them where there is room (alongside a path on the
-    rough) but may still share them where there is none. Cells near ``keep`` (the route's own start and goals)
-    are left as they are. Raises RouteError if a kept cell is cut off."""
+    ``corridor_factor`` times dearer (4: dearer than the rough beside a path, yet not so dear that a long loop
+    wins) so the detour keeps off them where there is room (alongside a path, on the rough) but may still share
+    them where there is none. Cells near ``keep`` (the route's own start and goals) are left as they are. Raises
+    RouteError if a kept cell is cut off."""
     from planner import CostGrid
 
     course = planner.course
