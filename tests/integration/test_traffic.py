@@ -8,9 +8,12 @@ from planner.traffic import CART_RADIUS_M, SAFETY_MARGIN_M, min_separation, viol
 
 from .harness import Site, wait_until
 
+from ..unit.test_traffic import CROSSING
+
 SPEEDUP = 5.0  # poses every 0.1 simulated second = 0.55 m apart at full speed: fine enough to measure
-PAIRS = [("c01", "green-2", "tee-3"), ("c02", "tee-3", "green-2"),  # head-on in the one-lane woods corridor
-         ("c03", "clubhouse", "halfway-hut"), ("c04", "halfway-hut", "clubhouse")]  # and on the service road
+# The ten carts of the unit test, each a real fleet-cart process: head-on pairs in both one-lane woods corridors,
+# on the service road, and at the clubhouse, the halfway hut and the parking.
+PAIRS = [(cid, pickup, dropoff) for cid, _start, pickup, dropoff in CROSSING]
 
 
 def test_head_on_carts_in_real_processes_never_come_too_close(procs, port, tmp_path, probe_factory):
@@ -20,7 +23,7 @@ def test_head_on_carts_in_real_processes_never_come_too_close(procs, port, tmp_p
         site.cart(cid, start)
     site.wait_online(len(PAIRS))
     rides = [site.request(start, goal, f"t-{cid}").ride_id for cid, start, goal in PAIRS]
-    wait_until(lambda: site.ended(*rides), 240, "every ride to end")
+    wait_until(lambda: site.ended(*rides), 300, "every ride to end")
     assert all(site.states(r)[-1] == "completed" for r in rides), {r: site.states(r) for r in rides}
     with site.probe.lock:
         tracks = {cid: (np.array([p.ts for p in poses]) * SPEEDUP,
