@@ -50,6 +50,7 @@ from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make
 log = logging.getLogger(__name__)
 
 MAX_FINISHED = 20_000  # ended rides kept in memory (all stay in the journal)
+STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
 TURN_S_PER_RAD = 9.4 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s
 
 
@@ -165,7 +166,9 @@ class Dispatcher:
         self._close_pairs: set[tuple[str, str]] = set()
         self._make_way_sent: dict[str, float] = {}
         self._moving: set[str] = set()
-        self._last_eta: float | None = None  # carts whose route is being fitted (never asked to make way meanwhile)
+        self._last_eta: float | None = None
+        self._stall_since: dict[str, float] = {}  # ride -> when fitting it into traffic first failed
+        self._stall_told: set[str] = set()  # carts whose route is being fitted (never asked to make way meanwhile)
         self._fit_backoff: dict[tuple[str, str], float] = {}  # (ride, cart) -> when a failed fit may be retried
         self._charger_use: dict[str, str] = {}
         if recovered:
@@ -642,7 +645,17 @@ class Dispatcher:
                     if len(self._fit_backoff) > 4096:
                         self._fit_backoff = {k: v for k, v in self._fit_backoff.items() if v > now}
                     log.info("could not route %s to %s yet: %s", free[ci].cart_id, window[ri].ride_id, exc)
+                    self._stalled(window[ri], str(exc), now)
         self._send_to_charge(now)
+
+    def _stalled(self, ride: Ride, why: str, now: float) -> None:
+        """A ride that no cart can be routed to clear of the traffic: tell the operator once it has lasted."""
+        since = self._stall_since.setdefault(ride.ride_id, now)
+        if self.sim(now - since) >= STALL_NOTICE_S and ride.ride_id not in self._stall_told:
+            self._stall_told.add(ride.ride_id)
+            self._count("traffic_stalls")
+            self._notice(now, "warning", f"{ride.ride_id} has waited {self.sim(now - since):.0f} s for a route clear of "
+                         f"the other carts ({why}); it keeps being retried until {self.cfg.max_queue_s:.0f} s")
 
     # --- routes and orders ---------------------------------------------------------------------------------
     def _leg(self, a, b, grid=None):
@@ -845,6 +858,8 @@ class Dispatcher:
 
     def _assign(self, ride: Ride, cart: Cart, start: tuple[int, int], now: float) -> None:
         rec = self._send_order(cart, "ride", start, now, ride=ride)
+        self._stall_since.pop(ride.ride_id, None)
+        self._stall_told.discard(ride.ride_id)
         ride.cart_id, ride.order_id = cart.cart_id, rec.order_id
         ride.eta_s = self._last_eta
         self._count("assignments")
