@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 
 MAX_FINISHED = 20_000  # ended rides kept in memory (all stay in the journal)
 STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
-TURN_S_PER_RAD = 9.4 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s
+TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4 s), plus slowing and pulling away
 
 
 def _turn_angle(heading: float, here, there) -> float | None:
@@ -382,9 +382,8 @@ class Dispatcher:
             metrics["planning_ms_p50"] = float(np.percentile(ms, 50))
             metrics["planning_ms_p95"] = float(np.percentile(ms, 95))
             metrics["planning_ms_max"] = float(np.max(ms))
-        return self.stamp(FleetStatus(carts=tuple(carts), rides=summaries, incidents=incidents,
-                                      counters=tuple(sorted(counters.items())),
-                                      metrics=tuple(sorted(metrics.items()))))
+        return FleetStatus(carts=tuple(carts), rides=summaries, incidents=incidents,
+                           counters=tuple(sorted(counters.items())), metrics=tuple(sorted(metrics.items())))
 
     def bad_request(self, token, text: str, now: float) -> list:
         """A query whose payload is not a valid message of the right type."""
@@ -438,7 +437,7 @@ class Dispatcher:
             # The cart cannot go on (flat battery, a failure it reports): its job is handled as if it were lost.
             self._notice(now, "error", f"{cart.cart_id} reports {st.mode}/{st.order_status}: taking its job back")
             self._count("carts_failed")
-            self._handle_lost(cart, now)
+            self._handle_lost(cart, now, why=f"reported {st.mode if st.mode == 'fault' else 'a failed order'}")
             return self._take()
         self._track(cart, st, now)
         if self.traffic is not None and cart.task is None:
@@ -477,7 +476,7 @@ class Dispatcher:
             return
         rec.acked = True
         if (self.traffic is not None and st.order_status == "active" and self.traffic.late(st.late_s)
-                and now - rec.sent_ts > 2 * self.cfg.retry_s and cart.xy is not None):
+                and st.mode == "driving" and now - rec.sent_ts > 2 * self.cfg.retry_s and cart.xy is not None):
             self._count("late_replans")
             self._replan(cart, rec, now, f"running {st.late_s:.0f} s behind its schedule")
             return
@@ -512,8 +511,8 @@ class Dispatcher:
             ride.eta_s = self.planner.remaining_m(rec.waypoints, st.waypoint_index, rec.pickup_index) \
                 / self.planner.cruise_mps
         elif target == "to_dropoff":
-            ride.eta_s = self.planner.remaining_m(rec.waypoints, st.waypoint_index, len(rec.waypoints) - 1) \
-                / self.planner.cruise_mps
+            drop = next((s["index"] for s in rec.stops if s["action"] == "dropoff"), len(rec.waypoints) - 1)
+            ride.eta_s = self.planner.remaining_m(rec.waypoints, st.waypoint_index, drop) / self.planner.cruise_mps
         if target == "completed":
             ride.eta_s = None
         was = ride.state
@@ -552,11 +551,13 @@ class Dispatcher:
     def _resume_stranded(self, cart: Cart, other: OrderRecord, st: CartState, now: float) -> bool:
         """A cart that was lost with a rider aboard is back: if it still carries the rider, it finishes the ride."""
         ride = self.rides.get(other.ride_id) if other.ride_id else None
-        if ride is None or ride.state != "stranded" or ride.stranded_cart != cart.cart_id or cart.task is not None:
+        if (ride is None or ride.state != "stranded" or ride.stranded_cart != cart.cart_id or cart.task is not None
+                or st.mode == "fault" or st.order_update_id != other.update_id):
             return False
-        if st.order_status == "completed" or st.stops_done >= 2:
+        done = other.done_before + sum(1 for s in other.stops[: st.stops_done] if s["action"] in ("pickup", "dropoff"))
+        if done >= 2:
             outcome = "completed"
-        elif st.order_status == "active" and st.stops_done >= 1:
+        elif st.order_status == "active" and done >= 1:
             outcome = "to_dropoff"
         else:
             return False
@@ -923,7 +924,7 @@ class Dispatcher:
             self._notice(now, "info", f"{cart.cart_id} battery {st.battery:.0%}: sent to {free[best]}")
 
     # --- losses ---------------------------------------------------------------------------------------------
-    def _handle_lost(self, cart: Cart, now: float) -> None:
+    def _handle_lost(self, cart: Cart, now: float, why: str = "went offline") -> None:
         if self.traffic is not None and cart.xy is not None:
             # A vanished cart is an obstacle where it was last seen; routes passing it are planned around it.
             self.traffic.stand(cart.cart_id, cart.xy, now)
@@ -944,12 +945,12 @@ class Dispatcher:
             ride.cart_id = None
             ride.eta_s = None
             self._count("rides_requeued")
-            self._transition(ride, "queued", now, reason=f"{cart.cart_id} went offline before the pickup")
+            self._transition(ride, "queued", now, reason=f"{cart.cart_id} {why} before the pickup")
         elif ride.state in ABOARD:
             xy = cart.xy or ride.pickup_xy
             iid = self._next_id("next_incident", "inc-", width=4)
             inc = Incident(incident_id=iid, kind="stranded_rider", ts=now, cart_id=cart.cart_id, ride_id=ride.ride_id,
-                           text=f"{cart.cart_id} went offline with the rider of {ride.ride_id} aboard at "
+                           text=f"{cart.cart_id} {why} with the rider of {ride.ride_id} aboard at "
                                 f"({xy[0]:.0f}, {xy[1]:.0f}) m; the nearest free cart is sent there")
             self.incidents[iid] = inc
             self._out.append(Persist("incident", iid, inc.to_json()))
@@ -963,7 +964,7 @@ class Dispatcher:
             ride.pickup_xy = (float(xy[0]), float(xy[1]))
             ride.pickup = Location(x=float(xy[0]), y=float(xy[1]))
             ride.queued_ts = now
-            self._transition(ride, "stranded", now, reason=f"{cart.cart_id} went offline with the rider aboard")
+            self._transition(ride, "stranded", now, reason=f"{cart.cart_id} {why} with the rider aboard")
         else:
             self._release_cart(cart.cart_id, now, cancel=False)
 
@@ -983,7 +984,8 @@ class Dispatcher:
             self._settled = True
             for cart in self.carts.values():  # catch up with what the carts reported while settling
                 if cart.online and cart.state is not None:
-                    self._out += self.cart_state(cart.state, now)
+                    produced = self.cart_state(cart.state, now)  # takes (and returns) what was pending too
+                    self._out.extend(produced)
         if now >= self.grace_until:
             for cid, since in list(self._pending_lost.items()):
                 if now - since < self.cfg.loss_window_s:

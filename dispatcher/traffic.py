@@ -120,7 +120,7 @@ class TrafficManager:
         out_stops = [dict(s) for s in stops if s["action"] != "turn"]  # turning is timed, not a stop
         have = {int(s["index"]) for s in out_stops}
         for i in sorted(sched.holds):
-            if i not in have and 0 < i < len(wp) - 1:
+            if i not in have and 0 <= i < len(wp) - 1:  # a hold at 0: the cart waits where it stands
                 out_stops.append({"index": int(i), "action": "wait", "dwell_s": 0.0})
         out_stops.sort(key=lambda s: (s["index"], s["action"] == "wait"))
         leave = sched.t_out.copy()

@@ -3,7 +3,8 @@
 Nothing of fairway's own code is imported here (no schemas, dispatcher, cart_agent or planner): the client and
 the cart use ``zenoh``, ``msgpack`` and the standard library, and follow the document's sections (cited as §N).
 The real ``fleet-dispatcher`` runs as a subprocess; the cart "drives" by moving its reported position along the
-waypoints in steps of a few metres.
+waypoints in steps of a few metres. Test hooks let the cart report a fault or stand still for a while (so that it
+really runs behind its schedule), to check what the document says the dispatcher then does.
 """
 
 from __future__ import annotations
@@ -145,7 +146,7 @@ class Rider:
     def query(self, api: str, payload: bytes | None, expect: str, timeout: float = 5.0) -> tuple[bool, dict]:
         """(True, answer) for an ok reply, (False, RideRejected) for a refusal; NoDispatcher otherwise (§6)."""
         key = f"{PREFIX}/api/{api}"
-        if payload is None:  # §6: only the fleet status may be asked with no payload (and then no encoding)
+        if payload is None:  # §6: no payload at all (only the fleet status answers such a query)
             replies = self.session.get(key, timeout=timeout)
         else:
             replies = self.session.get(key, payload=payload, encoding=ENCODING, timeout=timeout)
@@ -279,14 +280,17 @@ class RawCart:
         self.at_stop: dict | None = None
         self.stop_until = 0.0  # wall time when the current stop ends
         self.late = 0.0  # late_s: measured when a waypoint is passed (§9)
-        self.pending: dict | None = None  # an update that arrived during a stop
-        self.ended: dict[str, int] = {}  # order id -> last update id, for orders that ended
+        self.pending: dict | None = None  # an update that arrived during a stop (applied when the stop ends)
+        self.ended: dict[str, int] = {}  # order id -> last update id, for orders that ended or were replaced
         self.errors: dict[str, tuple[str, str, float]] = {}  # code -> (level, text, wall expiry)
         self.dispatchers: set[str] = set()
         self.dispatcher_lost = False
         self.inbox: queue.Queue = queue.Queue()
         self.received: list[dict] = []  # every valid order, for the test
         self.published: list[dict] = []  # every CartState sent, for the test
+        self.fault = False  # test hook: the cart cannot drive and reports mode "fault" (§5.3, §7.4)
+        self.halt = threading.Event()  # test hook: while set the cart stands still between waypoints (it runs late)
+        self.halt_after: set[str] = set()  # test hook: set halt when a stop with one of these actions ends
         self.lock = threading.Lock()
         self.stop_event = threading.Event()
         self.keys = {k: f"{PREFIX}/cart/{cart_id}/{k}" for k in ("order", "state", "pose", "alive")}
@@ -320,6 +324,8 @@ class RawCart:
 
     # --- publishing (§8.2) -------------------------------------------------------------------------------
     def mode(self) -> str:
+        if self.fault:
+            return "fault"
         if self.status != "active":
             return "idle"
         if self.at_stop is not None:
@@ -410,7 +416,10 @@ class RawCart:
             self.received.append(order)
         oid, up = order["order_id"], order["order_update_id"]
         current = self.order is not None and self.order["order_id"] == oid
-        last = self.update_id if current else self.ended.get(oid)
+        if current:  # the last update received: the pending one if an update waits for the end of a stop
+            last = self.pending["order_update_id"] if self.pending is not None else self.update_id
+        else:  # an order that ended or was replaced is remembered with its last update id
+            last = self.ended.get(oid)
         if last is not None and up < last:
             self._error("stale_order_update", f"order {oid} update {up} is older than {last}", now)
             return "stale"
@@ -433,12 +442,15 @@ class RawCart:
             self.errors.pop("stale_order_update", None)
             self.errors.pop("repeated_order_update", None)
         if is_update and self.status == "active" and self.at_stop is not None:
-            self.pending, self.update_id = order, up  # takes effect when the stop ends
+            self.pending = order  # takes effect when the stop ends; until then the executed update is reported
             return "update"
         self._apply(order, is_update)
         return "update" if is_update else "new"
 
     def _apply(self, order: dict, is_update: bool) -> None:
+        old = self.order
+        if old is not None and old["order_id"] != order["order_id"] and self.update_id is not None:
+            self.ended[old["order_id"]] = self.update_id  # replaced: a late copy of it must not start again
         wps = order["waypoints"]
         start = 0
         if is_update:  # from the waypoint of the new route nearest to the cart
@@ -464,21 +476,28 @@ class RawCart:
         self.stop_until = max(now + stop["dwell_s"] / self.speedup, self._deadline(stop["index"]))
 
     def step(self, now: float) -> None:
-        if self.status != "active":
+        if self.status != "active" or self.fault:
             self.speed = 0.0
             return
         if self.at_stop is not None:
             if now < self.stop_until or (self.at_stop["action"] == "charge" and self.battery < 0.95):
                 return
             self.at_stop = None
-            self._passed(self.stops.pop(0)["index"], now)
+            done = self.stops.pop(0)
+            self._passed(done["index"], now)
             self.stops_done += 1
+            if done["action"] in self.halt_after:
+                self.halt_after.discard(done["action"])
+                self.halt.set()
             if self.pending is not None:
                 self._apply(self.pending, True)
                 return
             if self.stops and self.stops[0]["index"] == self.wi - 1:
                 self._begin_stop(now)  # another stop on the same waypoint
                 return
+        if self.halt.is_set():
+            self.speed = 0.0
+            return
         wps = self.order["waypoints"]
         budget = min(STEP_M, self.order["max_speed_mps"] * self.speedup * TICK_S)
         moved = 0.0
@@ -541,23 +560,29 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
                         rider.out.pack("ride_status_query", ride_id="ride-000001")):  # wrong type for the key
             ok, reply = rider.query("ride/request", payload, "ride_accepted")
             assert not ok and reply["type"] == "ride_rejected" and reply["code"] == "bad_request", reply
-            assert reply["message"]
+            assert reply["message"] and reply.get("suggestions", []) == [], reply
         other_major = msgpack.packb({"v": "2.0", "type": "ride_request", "ts": time.time(), "seq": 0,
                                      "sender": "kiosk-1", "request_id": "v2", "pickup": "clubhouse",
                                      "dropoff": "tee-1"})
         ok, reply = rider.query("ride/request", other_major, "ride_accepted")
         assert not ok and reply["code"] == "bad_request", reply
 
-        # §6: an unknown place gets invalid_location, with suggestions in the message.
+        # §5.2, §6: an unknown place gets invalid_location, with the nearest valid names in suggestions (and in
+        # the message); every other refusal has no suggestions.
         ok, reply = rider.request("clubhous", "tee-1", request_id="typo-1")
         assert not ok and reply["code"] == "invalid_location", reply
         assert reply["request_id"] == "typo-1"
+        suggestions = reply["suggestions"]
+        assert type(suggestions) is list and 1 <= len(suggestions) <= 3, reply
+        assert suggestions[0] == "clubhouse" and all(type(n) is str and len(n) <= 64 for n in suggestions)
         hint = re.search(r"did you mean ([^?]+)\?", reply["message"])
-        assert hint and "clubhouse" in [s.strip() for s in hint.group(1).split(",")], reply["message"]
+        assert hint and [n.strip() for n in hint.group(1).split(",")] == suggestions, reply["message"]
+        ok, reply = rider.request("tee-1", "grene-3")  # the drop-off is checked too
+        assert not ok and reply["code"] == "invalid_location" and "green-3" in reply["suggestions"], reply
         ok, reply = rider.request({"x": 5000.0, "y": 5.0}, "tee-1")
-        assert not ok and reply["code"] == "invalid_location", reply
+        assert not ok and reply["code"] == "invalid_location" and reply.get("suggestions", []) == [], reply
         ok, reply = rider.request("tee-1", "tee-1")
-        assert not ok and reply["code"] == "invalid_location", reply
+        assert not ok and reply["code"] == "invalid_location" and reply.get("suggestions", []) == [], reply
 
         # §6: unknown rides.
         for api, kind in (("ride/status", "ride_status_query"), ("ride/cancel", "ride_cancel")):
@@ -592,16 +617,29 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
         assert ok and [h["state"] for h in st["history"]] == ["requested", "queued", "cancelled"]
         assert st["pickup"] == "green-3" and st["dropoff"] == {"x": 443.5, "y": 131.5} and st["passengers"] == 3
 
-        # §6: the fleet status query also accepts an empty payload.
-        ok, fleet = rider.query("fleet/status", None, "fleet_status")
-        assert ok and fleet["carts"] == [] and fleet["counters"]["rejected_bad_request"] >= 7
+        # §6: a query with no payload, or a zero-length one, has no payload: the fleet status answers it with the
+        # defaults, the other queries refuse it.
+        for payload in (None, b""):
+            ok, fleet = rider.query("fleet/status", payload, "fleet_status")
+            assert ok and fleet["carts"] == [] and fleet["rides"] == [], fleet
+            ok, reply = rider.query("ride/status", payload, "ride_status")
+            assert not ok and reply["code"] == "bad_request" and "empty" in reply["message"], reply
+        # §5.2: counters (rejections counted by code, bad queries in bad_messages) and metrics.
+        fleet = rider.fleet()
+        counters, metrics = fleet["counters"], fleet["metrics"]
+        assert counters["rejected_bad_request"] >= 9 and counters["bad_messages"] >= 9, counters
+        assert counters["rejected_invalid_location"] >= 4 and counters["rejected_unknown_ride"] >= 2, counters
+        assert counters["carts_online"] == 0 and counters["rides_waiting"] == 0, counters
+        assert all(type(v) is int and v >= 0 for v in counters.values()), counters
+        assert type(metrics) is dict and all(type(v) in (int, float) for v in metrics.values()), metrics
+        assert metrics["loop_busy_s"] >= 0.0, metrics
         assert not rider.bad_events, rider.bad_events
     finally:
         rider.close()
         session.close()
 
 
-def test_a_ride_from_request_to_completion_with_a_raw_cart_and_a_cancel(procs, port, tmp_path):
+def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port, tmp_path):
     start_dispatcher(procs, port, tmp_path)
     cart_session = open_session(port, lease_ms=2000)
     rider_session = open_session(port)
@@ -612,53 +650,105 @@ def test_a_ride_from_request_to_completion_with_a_raw_cart_and_a_cancel(procs, p
         def cart_summary():
             return next((c for c in rider.fleet()["carts"] if c["cart_id"] == "cart-01"), None)
 
+        def orders_for(ride_id: str) -> dict[str, dict[int, dict]]:
+            """The orders the cart received for a ride: order id -> update id -> order (copies de-duplicated)."""
+            got: dict[str, dict[int, dict]] = {}
+            with cart.lock:
+                for o in cart.received:
+                    if o["ride_id"] == ride_id and not o["cancel"]:
+                        got.setdefault(o["order_id"], {}).setdefault(o["order_update_id"], o)
+            return got
+
+        def states_of(ride_id: str) -> list[str]:
+            return [e["state"] for e in rider.ride_events(ride_id)]
+
+        def check_events(ride_id: str) -> list[str]:
+            events = rider.ride_events(ride_id)
+            states = [e["state"] for e in events]
+            assert [e["event_index"] for e in events] == list(range(len(events))), events
+            assert not lifecycle_problems(states), (states, lifecycle_problems(states))
+            ok, st = rider.status(ride_id)
+            assert ok and [h["state"] for h in st["history"]] == states, (st, states)
+            return states
+
         wait_until(lambda: (c := cart_summary()) and c["online"] and c["available"], 20, "the cart to be available")
 
         # Ride 1: requested, followed on ride/*/event until completed.
+        cart.halt_after.add("dropoff")  # test hook: the cart will wait beside the drop-off once that stop is done
         ok, acc = rider.request("parking", "tee-1", passengers=2, rider="Ada")
         assert ok, acc
         ride = acc["ride_id"]
-        assert acc["state"] in ("queued", "assigned"), acc  # queued while the dispatcher still settles
+        assert acc["state"] in ("queued", "assigned"), acc  # queued while the dispatcher still settles (§10)
+        first = wait_until(lambda: next(iter(orders_for(ride).values()), {}).get(0), 20, "ride 1's order")
+        got_first = time.monotonic()
+
+        # §5.3: three legs: pickup, drop-off, then (traffic on, the default) the pull-off beside the drop-off with a
+        # park stop (dwell 0) at the last waypoint; a schedule with one entry per waypoint (§9).
+        assert first["ride_id"] == ride and first["order_id"] == f"{ride}.1" and not first["cancel"], first
+        stops = [s for s in first["stops"] if s["action"] != "wait"]
+        assert [s["action"] for s in stops] == ["pickup", "dropoff", "park"], first["stops"]
+        pickup, dropoff, park = stops
+        assert park["index"] == len(first["waypoints"]) - 1 and park["dwell_s"] == 0.0
+        assert pickup["index"] < dropoff["index"] < park["index"]
+        pull_off = math.dist(first["waypoints"][dropoff["index"]], first["waypoints"][park["index"]])
+        assert 8.0 <= pull_off <= 60.0, pull_off  # off the path, beside the drop-off
+        assert len(first["schedule"]) == len(first["waypoints"]) and first["schedule_t0"] is not None
+
+        # §9: a cart more than 2 s behind its schedule is replanned. The raw cart stands still on its way to the
+        # drop-off until it is well behind (and the order is over 4 s old), then drives on: an order update comes.
+        wait_until(lambda: "to_dropoff" in states_of(ride), 20, "ride 1 to be on its way to the drop-off")
+        cart.halt.set()
+        time.sleep(max(0.5, 4.5 - (time.monotonic() - got_first)))
+        cart.halt.clear()
+        update = wait_until(lambda: orders_for(ride)[first["order_id"]].get(1), 10, "the late replan (update 1)")
+        assert update["schedule_t0"] > first["schedule_t0"] and len(update["schedule"]) == len(update["waypoints"])
+        # §10: re-planned with the rider aboard: no pickup stop; the drop-off, then the pull-off.
+        assert [s["action"] for s in update["stops"] if s["action"] != "wait"] == ["dropoff", "park"], update
+        assert update["stops"][-1]["index"] == len(update["waypoints"]) - 1
+
+        # §7.5: the ride is completed when the drop-off stop is done, while the order still goes on to the pull-off
+        # (the cart waits beside the drop-off until the test has seen the completed event).
         wait_until(lambda: rider.ended(ride), 40, "ride 1 to end")
-        events = rider.ride_events(ride)
-        states = [e["state"] for e in events]
-        assert [e["event_index"] for e in events] == list(range(len(events)))
-        assert not lifecycle_problems(states), (states, lifecycle_problems(states))
+        held = cart.last_published()
+        drop_pos = next(i for i, s in enumerate(update["stops"]) if s["action"] == "dropoff")
+        assert (held["order_id"], held["order_update_id"], held["order_status"], held["mode"]) == \
+            (first["order_id"], 1, "active", "driving"), held
+        assert held["stops_done"] == drop_pos + 1 and held["last_action"] == "dropoff", held
+        # §5.2: the dispatcher no longer counts the order as the cart's job: the cart is free for the next ride.
+        wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None and c["order_id"] is None,
+                   10, "the cart to be free while it is still pulling off")
+        cart.halt.clear()
+
+        states = check_events(ride)
         assert states == ["requested", "queued", "assigned", "to_pickup", "boarding", "to_dropoff", "completed"]
+        events = rider.ride_events(ride)
         assert all(e["cart_id"] == "cart-01" for e in events[2:])
+        assert events[-1]["eta_s"] is None and events[2]["eta_s"] is not None
         ok, st = rider.status(ride)
         assert ok and st["state"] == "completed" and st["cart_id"] == "cart-01" and st["passengers"] == 2
-        assert [h["state"] for h in st["history"]] == states
         assert st["pickup"] == "parking" and st["dropoff"] == "tee-1"
 
-        # The cart got one ride order with a pickup then a drop-off stop, and reported its progress.
+        # The cart reported its progress (§8.2, §8.3, §9): it never left a waypoint before its time.
+        done = wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "completed" and s, 10,
+                          "the order to be completed at the pull-off")
+        assert done["order_update_id"] == 1 and done["stops_done"] == len(update["stops"]), done
+        assert done["mode"] == "idle" and done["last_action"] == "park"
+        assert done["waypoint_index"] == len(update["waypoints"])
+        assert math.hypot(done["x"] - update["waypoints"][-1][0], done["y"] - update["waypoints"][-1][1]) < 1e-6
         with cart.lock:
-            orders = list(cart.received)
-            published = list(cart.published)
-        first = orders[0]
-        assert first["ride_id"] == ride and first["order_update_id"] == 0 and not first["cancel"]
-        actions = [s["action"] for s in first["stops"] if s["action"] != "wait"]
-        assert actions[:2] == ["pickup", "dropoff"] and actions[2:] in ([], ["park"])  # §9: pull-off after drop-off
-        assert first["stops"][-1]["index"] == len(first["waypoints"]) - 1
-        # §9: the order carries a schedule (one entry per waypoint); the cart kept to it.
-        assert len(first["schedule"]) == len(first["waypoints"]) and first["schedule_t0"] is not None
-        mine = [s for s in published if s["order_id"] == first["order_id"]]
-        assert min(s["late_s"] for s in mine) >= 0.0  # never passed a waypoint before its time
+            mine = [s for s in cart.published if s["order_id"] == first["order_id"]]
+        assert min(s["late_s"] for s in mine) >= 0.0
         assert any(s["mode"] == "dwelling" and s["last_action"] == "pickup" and s["stops_done"] == 0 for s in mine)
-        assert any(s["mode"] == "dwelling" and s["last_action"] == "dropoff" and s["stops_done"] == 1 for s in mine)
-        done = wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "completed" and s, 5,
-                          "the completed state")
-        assert done["stops_done"] == len(first["stops"]) and done["mode"] == "idle"
-        assert done["waypoint_index"] == len(first["waypoints"])
-        assert math.hypot(done["x"] - first["waypoints"][-1][0], done["y"] - first["waypoints"][-1][1]) < 1e-6
+        assert any(s["mode"] == "dwelling" and s["last_action"] == "dropoff" for s in mine)
+        assert any(s["mode"] == "dwelling" and s["last_action"] == "park" for s in mine)
 
         # The dispatcher follows the cart's poses (§10): its summary shows the cart where the cart says it is.
         wait_until(lambda: (c := cart_summary()) and math.hypot(c["x"] - done["x"], c["y"] - done["y"]) < 0.01, 5,
-                   "the fleet status to show the cart at the drop-off")
+                   "the fleet status to show the cart at its pull-off")
 
         # Cancelling a finished ride is refused.
         ok, reply = rider.cancel(ride)
-        assert not ok and reply["code"] == "not_cancellable", reply
+        assert not ok and reply["code"] == "not_cancellable" and reply["ride_id"] == ride, reply
 
         # Ride 2: cancelled before the pickup; the cart is told to stop and becomes free again.
         wait_until(lambda: (c := cart_summary()) and c["available"], 10, "the cart to be free again")
@@ -668,34 +758,63 @@ def test_a_ride_from_request_to_completion_with_a_raw_cart_and_a_cancel(procs, p
         ok, st2 = rider.cancel(ride2, reason="found a buggy")
         assert ok and st2["state"] == "cancelled" and st2["ride_id"] == ride2, st2
         wait_until(lambda: rider.ended(ride2), 10, "ride 2 to end")
-        events2 = rider.ride_events(ride2)
-        states2 = [e["state"] for e in events2]
-        assert [e["event_index"] for e in events2] == list(range(len(events2)))
-        assert not lifecycle_problems(states2), states2
+        states2 = check_events(ride2)
         assert states2[:3] == ["requested", "queued", "assigned"] and states2[-1] == "cancelled"
         assert "boarding" not in states2
 
-        def received(cancel: bool):
+        def cancels() -> list[dict]:
             with cart.lock:
-                return next((o for o in cart.received if o["cancel"] == cancel and o is not first
-                             and (cancel or o["ride_id"] == ride2)), None)
+                return [o for o in cart.received if o["cancel"]]
 
-        order2 = wait_until(lambda: received(False), 10, "ride 2's order at the cart")
-        cancel = wait_until(lambda: received(True), 10, "the cancel order at the cart")
-        assert cancel["order_id"] == order2["order_id"] and cancel["cart_id"] == "cart-01", cancel
-        assert cancel["order_update_id"] > order2["order_update_id"]
+        order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
+        cancel = wait_until(lambda: next((o for o in cancels() if o["order_id"] == order2["order_id"]), None), 10,
+                            "the cancel order at the cart")
+        assert cancel["cart_id"] == "cart-01" and cancel["order_update_id"] > order2["order_update_id"], cancel
         wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
                    "the cart to end the cancelled order")
         last = cart.last_published()
         # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
         # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
-        with cart.lock:
-            cancel_ids = {o["order_update_id"] for o in cart.received if o["cancel"]}
+        cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
         assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
         wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None, 10,
                    "the cart to be free after the cancel")
         ok, st2 = rider.status(ride2)
         assert ok and st2["state"] == "cancelled" and st2["reason"] == "found a buggy"
+
+        # Ride 3 (§7.4): the cart reports a fault on its way to the pickup: the ride goes back to the queue, the
+        # cart is told to drop the order and gets no ride while it reports fault; once it is fine again, the ride is
+        # assigned anew (a new order for the ride).
+        ok, acc3 = rider.request("green-1", "tee-2")
+        assert ok, acc3
+        ride3 = acc3["ride_id"]
+        wait_until(lambda: "to_pickup" in states_of(ride3), 10, "ride 3 to be under way")
+        cart.fault = True
+        wait_until(lambda: states_of(ride3)[-1:] == ["queued"], 10, "ride 3 to go back to the queue")
+        wait_until(lambda: any(o["order_id"] == f"{ride3}.1" for o in cancels()), 10, "the faulted cart's cancel")
+        c = cart_summary()
+        assert c["mode"] == "fault" and not c["available"] and c["ride_id"] is None, c
+        ok, st3 = rider.status(ride3)
+        assert ok and st3["state"] == "queued" and st3["cart_id"] is None, st3
+        cart.fault = False
+        wait_until(lambda: rider.ended(ride3), 40, "ride 3 to end")
+        states3 = check_events(ride3)
+        assert states3 == ["requested", "queued", "assigned", "to_pickup", "queued", "assigned", "to_pickup",
+                           "boarding", "to_dropoff", "completed"], states3
+        assert sorted(orders_for(ride3)) == [f"{ride3}.1", f"{ride3}.2"], orders_for(ride3)
+
+        # §5.2: what the fleet status counted, measured and shows of the cart.
+        wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "completed" and s["mode"] == "idle",
+                   10, "the cart to finish ride 3's order")
+        fleet = rider.fleet()
+        counters, metrics = fleet["counters"], fleet["metrics"]
+        for name, least in (("assignments", 4), ("rides_completed", 2), ("rides_cancelled", 1), ("late_replans", 1),
+                            ("orders_replanned", 1), ("carts_failed", 1), ("rides_requeued", 1), ("carts_online", 1)):
+            assert counters.get(name, 0) >= least, (name, counters)
+        assert {"planning_ms_p50", "planning_ms_p95", "planning_ms_max"} <= set(metrics), metrics
+        assert 0.0 <= metrics["planning_ms_p50"] <= metrics["planning_ms_p95"] <= metrics["planning_ms_max"]
+        wait_until(lambda: (c := cart_summary()) and abs(c["odometer_m"] - cart.last_published()["odometer_m"]) < 1e-6
+                   and c["odometer_m"] > 100.0, 5, "the cart's odometer in the fleet status")
         assert not rider.bad_events, rider.bad_events
     finally:
         cart.stop()
@@ -748,15 +867,20 @@ def test_the_raw_cart_applies_the_documented_order_rules():
     st = state()
     assert (st["waypoint_index"], st["last_action"], st["stops_done"], st["x"]) == (6, "pickup", 0, 10.0)
 
-    # An update while at a stop: reported at once, applied when the stop ends; an older one is stale.
+    # An update while at a stop is pending until the stop ends: meanwhile the cart reports the update it executes;
+    # a second copy of the pending update is a repeat, an older one is stale (§8.3 rules 3 and 6, §8.4).
     north = [[10.0, 0.0]] + [[10.0, 2.0 * k] for k in range(1, 6)]
-    assert cart.receive(order(2, waypoints=north, stops=[{"index": 5, "action": "dropoff", "dwell_s": 2.0}]),
-                        clock[0]) == "update"
-    assert state()["order_update_id"] == 2 and cart.mode() == "dwelling"
+    update2 = order(2, waypoints=north, stops=[{"index": 5, "action": "dropoff", "dwell_s": 2.0}])
+    assert cart.receive(update2, clock[0]) == "update"
+    st = state()
+    assert (st["order_update_id"], st["stops_done"], st["mode"]) == (0, 0, "dwelling"), st
+    assert cart.receive(update2, clock[0]) == "repeat"
     assert cart.receive(order(1, waypoints=line), clock[0]) == "stale" and "stale_order_update" in codes()
+    assert state()["order_update_id"] == 0
     assert run(lambda: cart.mode() != "dwelling")
     st = state()
-    assert (st["stops_done"], st["last_action"], st["mode"]) == (0, "pickup", "driving")
+    assert (st["order_update_id"], st["stops_done"], st["last_action"], st["mode"]) == (2, 0, "pickup", "driving")
+    assert st["late_s"] == 0.0
     assert run(lambda: cart.mode() == "dwelling") and state()["last_action"] == "dropoff"
     assert (cart.x, cart.y) == (10.0, 10.0)
 
@@ -804,3 +928,14 @@ def test_the_raw_cart_applies_the_documented_order_rules():
         passed_at = min(t for t, wi in seen if wi > i)
         assert passed_at >= t0 + schedule[i] / SPEEDUP - 1e-9, (i, passed_at - t0)
     assert abs(state()["late_s"]) <= TICK_S * SPEEDUP + 1e-6 and state()["last_action"] == "park"
+
+    # A replaced order is remembered (§8.3 rules 3 and 5): a late copy of it is ignored, the new order goes on.
+    far = [[10.0, 50.0 + 2.0 * k] for k in range(30)]
+    assert cart.receive(order(0, order_id="o-4", waypoints=far), clock[0]) == "new"
+    assert run(lambda: cart.wi >= 3, ticks=20) and cart.status == "active"
+    back = [[10.0, 40.0 - 2.0 * k] for k in range(10)]
+    assert cart.receive(order(0, order_id="o-5", waypoints=back), clock[0]) == "new"
+    assert cart.receive(order(0, order_id="o-4", waypoints=far), clock[0]) == "repeat"
+    st = state()
+    assert (st["order_id"], st["order_update_id"], st["order_status"]) == ("o-5", 0, "active"), st
+    assert "repeated_order_update" in codes()

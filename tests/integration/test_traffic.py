@@ -6,9 +6,8 @@ import numpy as np
 
 from planner.traffic import CART_RADIUS_M, SAFETY_MARGIN_M, min_separation, violations
 
-from .harness import Site, wait_until
-
 from ..unit.test_traffic import CROSSING
+from .harness import Site, wait_until
 
 SPEEDUP = 5.0  # poses every 0.1 simulated second = 0.55 m apart at full speed: fine enough to measure
 # The ten carts of the unit test, each a real fleet-cart process: head-on pairs in both one-lane woods corridors,

@@ -350,3 +350,28 @@ def test_publish_order_payloads_are_valid_orders():
         # With traffic on, the cart then pulls off the path beside the drop-off (a park stop at the end).
         assert actions[2:] in ([], ["park"])
         assert back.stops[-1].index == len(back.waypoints) - 1
+
+
+def test_reports_received_while_settling_are_acted_on_once():
+    cfg = Config(site="test", speedup=10.0, settle_s=1.0, boarding_s=10.0, alighting_s=5.0)
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c", "cart-03": "d"}, cfg=cfg)
+    ride = f.request("a", "b", "r1").ride_id
+    assert f.ride(ride).state == "queued"  # nothing is assigned while settling
+    f.step(1.5)
+    orders = [o for _c, o in f.orders_sent if o.ride_id == ride]
+    assert len(orders) == 1, [o.order_id for o in orders]
+    events = f.states(ride)
+    assert events.count("assigned") == 1 and len(events) == len(set(e.event_index for e in f.events[ride]))
+
+
+def test_a_cart_reporting_a_fault_with_the_rider_aboard_is_handled_once():
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"})
+    ride = f.request("clubhouse", "d", "r1").ride_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_dropoff")
+    f.carts["cart-01"].vehicle._battery = 0.0  # flat: the cart reports mode fault, and stays online
+    f.step(3.0)
+    assert f.states(ride).count("stranded") == 1
+    assert len(f.core.incidents) == 1 and f.core.counters.get("carts_failed") == 1
+    assert "reported fault" in f.core.incidents[next(iter(f.core.incidents))].text
+    assert f.run_until(lambda: f.done(ride), max_s=900)
+    assert f.states(ride)[-1] == "completed" and f.ride(ride).cart_id == "cart-02"
