@@ -7,6 +7,24 @@ import pytest
 from .harness import Probe, Processes, free_port
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """Compile (or load) the planner's numba kernels once, in this process, before any child starts: on a clean
+    clone the cache is empty, and a dispatcher compiling on its first ride would miss the clients' deadlines.
+    The children then load the kernels from the same on-disk cache."""
+    from dispatcher.core import Config, Dispatcher
+    from dispatcher.routes import RoutePlanner
+    from planner import load_course
+
+    course = load_course("default")
+    planner = RoutePlanner(course)
+    core = Dispatcher(Config(settle_s=0.0), planner, now=0.0)
+    grid = planner.grid
+    planner.plan(grid.cell_of("clubhouse"), grid.cell_of("tee-7"))
+    planner.travel_times_to(grid.cell_of("tee-1"), [grid.cell_of("parking")])
+    core.traffic.plan("warm", planner.plan(grid.cell_of("tee-1"), grid.cell_of("green-1")).waypoints, [], 0.0)
+
+
 @pytest.hookimpl(hookwrapper=True, tryfirst=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
