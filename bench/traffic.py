@@ -137,11 +137,14 @@ def run(quick: bool) -> list[Section]:
         c = r["counters"]
         rows.append(["reservations" if traffic else "independent", f"{r['completed']}/{r['rides']}", r["trip_mean"],
                      r["trip_p95"], r["closest"], r["violating_pairs"],
-                     f"{c.get('traffic_holds', 0)} / {c.get('traffic_detours', 0)} / {c.get('traffic_make_way', 0)}"])
+                     f"{c.get('traffic_holds', 0)} / {c.get('traffic_detours', 0)} / {c.get('traffic_make_way', 0)}"
+                     f" / {c.get('traffic_hold_short', 0)}", c.get("near_misses", 0)])
     s2.table(["planning", "completed", "trip mean s", "trip p95 s", "closest approach m", "pairs too close",
-              "holds / detours / make-way"], rows)
+              "holds / detours / make-way / stops short", "near misses seen by the dispatcher"], rows)
     on, off = d[True], d[False]
     s2.add(f"Conflict avoidance adds {on['trip_mean'] - off['trip_mean']:+.1f} s ({(on['trip_mean'] / off['trip_mean'] - 1) * 100:+.1f}%) "
-           f"to the mean trip and {on['trip_p95'] - off['trip_p95']:+.1f} s to the p95, and removes every close "
-           f"approach ({off['violating_pairs']} pairs came closer than the margin without it).")
+           f"to the mean trip and {on['trip_p95'] - off['trip_p95']:+.1f} s to the p95; "
+           + ("it removes every close approach" if on["violating_pairs"] == 0 else
+              f"**{on['violating_pairs']} pairs still came closer than the margin** (a bug to fix)")
+           + f" ({off['violating_pairs']} pairs came closer than the margin without it).")
     return [s1, s2]

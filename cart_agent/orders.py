@@ -117,8 +117,9 @@ class OrderExecutor:
         if not is_update:
             self._errors.pop("stale_order_update", None)
             self._errors.pop("repeated_order_update", None)
-        if is_update and self.status == "active" and self.dwell_until is not None:
-            # Finish the stop in progress (riders are boarding); the update takes effect when the dwell ends.
+        if is_update and self.status == "active" and self.dwell_until is not None and not self._at_wait():
+            # Finish the stop in progress (riders are boarding); the update takes effect when the dwell ends
+            # (a wait is no such stop: the update replaces it at once, which is how a held cart is released).
             # Until then the cart keeps reporting the update it is executing (and its stops_done).
             self.pending = order
             self.pending_origin = sched_origin
@@ -127,6 +128,10 @@ class OrderExecutor:
             return "update"
         self._apply(order, is_update, sched_origin)
         return "update" if is_update else "new"
+
+    def _at_wait(self) -> bool:
+        leg = self.legs[self.leg_index] if self.order is not None and self.leg_index < len(self.legs) else None
+        return leg is not None and leg.stop is not None and self.order.stops[leg.stop].action == "wait"
 
     def _apply(self, order: Order, is_update: bool, sched_origin: float | None = None) -> None:
         """Start driving ``order``: from its first waypoint if new, from the point nearest the cart if an update.

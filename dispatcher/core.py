@@ -45,21 +45,36 @@ from .assignment import match
 from .errors import LocationError, RouteError
 from .model import ABOARD, CANCELLABLE, FORWARD, TERMINAL, TRANSITIONS, Cart, Incident, OrderRecord, Ride
 from .routes import RoutePlanner, resolve_location
-from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make_way_spot
+from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make_way_spots
 
 log = logging.getLogger(__name__)
 
 MAX_FINISHED = 20_000  # ended rides kept in memory (all stay in the journal)
+HOLD_S = 1.0e6  # (sim) schedule time of a stop-short wait: it ends only when a replan releases the cart
 STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
 TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4 s), plus slowing and pulling away
 
 
 def _turn_angle(heading: float, here, there) -> float | None:
     """How far (radians, 0..pi) a cart heading ``heading`` at ``here`` must turn to drive toward ``there``."""
+    signed = _signed_turn(heading, here, there)
+    return None if signed is None else abs(signed)
+
+
+def _signed_turn(heading: float, here, there) -> float | None:
+    """The turn (radians, -pi..pi, positive to the left) from ``heading`` toward ``there``; None if too close."""
     dx, dy = there[0] - here[0], there[1] - here[1]
     if math.hypot(dx, dy) < 0.5:
         return None
-    return abs((math.atan2(dy, dx) - heading + math.pi) % (2 * math.pi) - math.pi)
+    return (math.atan2(dy, dx) - heading + math.pi) % (2 * math.pi) - math.pi
+
+
+def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]]:
+    """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
+    turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
+    sides = [1.0, -1.0] if abs(turn) > math.radians(160) else [math.copysign(1.0, turn)]
+    return [(float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2),
+             float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2)) for side in sides]
 
 
 # --- commands ---------------------------------------------------------------------------------------------------
@@ -166,6 +181,8 @@ class Dispatcher:
         self._close_pairs: set[tuple[str, str]] = set()
         self._make_way_sent: dict[str, float] = {}
         self._moving: set[str] = set()
+        self._held: dict[str, float] = {}  # cart -> when it was last told to stop short (or retried)
+        self._held_since: dict[str, float] = {}  # cart -> when it was first stopped short (for the stall notice)
         self._last_eta: float | None = None
         self._stall_since: dict[str, float] = {}  # ride -> when fitting it into traffic first failed
         self._stall_told: set[str] = set()  # carts whose route is being fitted (never asked to make way meanwhile)
@@ -478,7 +495,7 @@ class Dispatcher:
         if (self.traffic is not None and st.order_status == "active" and self.traffic.late(st.late_s)
                 and st.mode == "driving" and now - rec.sent_ts > 2 * self.cfg.retry_s and cart.xy is not None):
             self._count("late_replans")
-            self._replan(cart, rec, now, f"running {st.late_s:.0f} s behind its schedule")
+            self._replan_or_hold(cart, rec, now, f"running {st.late_s:.0f} s behind its schedule")
             return
         if rec.kind == "ride":
             self._ride_progress(cart, rec, st, now)
@@ -604,6 +621,7 @@ class Dispatcher:
                                                                          cart_id=cart_id, cancel=True))))
             self._persist_order(rec)
         cart.order_id = cart.ride_id = cart.task = None
+        self._held.pop(cart_id, None)
         if cancel and self.traffic is not None and cart.xy is not None:
             self.traffic.stand(cart_id, cart.xy, now)  # it brakes to a stop about here
 
@@ -784,17 +802,19 @@ class Dispatcher:
         heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
         pts = np.asarray(wp, dtype=float)
         if heading is not None and len(pts) >= 2:
-            turn = _turn_angle(heading, pts[0], pts[min(3, len(pts) - 1)])
-            if turn is not None and turn > math.radians(45):
-                extra.append({"index": 0, "action": "turn", "dwell_s": TURN_S_PER_RAD * turn})
+            turn = _signed_turn(heading, pts[0], pts[min(3, len(pts) - 1)])
+            if turn is not None and abs(turn) > math.radians(45):
+                extra.append({"index": 0, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
+                              "centres": _turn_centres(heading, pts[0], turn)})
         for s in stops:
             i = int(s["index"])
             if 0 < i < len(pts) - 1:
                 back, ahead = pts[max(i - 3, 0)], pts[min(i + 3, len(pts) - 1)]
                 inbound = math.atan2(pts[i][1] - back[1], pts[i][0] - back[0])
-                turn = _turn_angle(inbound, pts[i], ahead)
-                if turn is not None and turn > math.radians(45):
-                    extra.append({"index": i, "action": "turn", "dwell_s": TURN_S_PER_RAD * turn})
+                turn = _signed_turn(inbound, pts[i], ahead)
+                if turn is not None and abs(turn) > math.radians(45):
+                    extra.append({"index": i, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
+                                  "centres": _turn_centres(inbound, pts[i], turn)})
         return [*extra, *stops] if extra else stops
 
     def _can_make_way(self, cart_id: str) -> bool:
@@ -804,17 +824,21 @@ class Dispatcher:
                     and cart.xy is not None)
 
     def _make_way(self, cart: Cart, route: np.ndarray, now: float) -> bool:
-        """Send an idle cart standing in the way of ``route`` to a nearby spot off it; False if it cannot go."""
+        """Send an idle cart standing in the way of ``route`` to a nearby spot off it; False if it cannot go.
+        Several spots are tried (those it can drive to without turning round first)."""
         avoid = self.traffic.standing_points(exclude=cart.cart_id)
-        spot = make_way_spot(self.planner, cart.xy, route, avoid, self._clear_m)
-        if spot is None:
-            return False
+        heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
+        spots = make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, heading)
         self._moving.add(cart.cart_id)
         try:
-            self._send_order(cart, "park", self.planner.cell_of_xy(*cart.xy), now, target=spot)
-        except RouteError as exc:
-            log.info("%s cannot make way: %s", cart.cart_id, exc)
-            return False
+            for spot in spots:
+                try:
+                    self._send_order(cart, "park", self.planner.cell_of_xy(*cart.xy), now, target=spot)
+                    break
+                except RouteError as exc:
+                    log.info("%s cannot make way to cell %s: %s", cart.cart_id, spot, exc)
+            else:
+                return False
         finally:
             self._moving.discard(cart.cart_id)
         self._count("traffic_make_way")
@@ -837,6 +861,7 @@ class Dispatcher:
         rec = OrderRecord(order_id=order_id, cart_id=cart.cart_id, kind=kind, update_id=0, waypoints=[],
                           stops=[], ride_id=ride.ride_id if ride else None, sent_ts=now, charger=charger)
         self._apply_built(rec, built, cart, now)
+        self._held.pop(cart.cart_id, None)  # a new order replaces a stop short
         self.orders[order_id] = rec
         cart.task, cart.order_id = kind, order_id
         cart.ride_id = ride.ride_id if ride else None
@@ -885,10 +910,72 @@ class Dispatcher:
         self._apply_built(rec, built, cart, now)
         rec.update_id += 1
         self._persist_order(rec)
+        if self._held.pop(cart.cart_id, None) is not None:
+            self._notice(now, "info", f"{cart.cart_id} drives on: its way is clear again")
         self._count("orders_replanned")
         log.info("replanned %s for %s: %s", rec.order_id, cart.cart_id, why)
         self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
         return True
+
+    def _replan_or_hold(self, cart: Cart, rec: OrderRecord, now: float, why: str) -> bool:
+        """Replan a cart whose way is no longer clear; if no clear route exists, stop it short (see :meth:`_hold`).
+        False only if neither could be sent."""
+        return self._replan(cart, rec, now, why) or self._hold(cart, rec, now, why)
+
+    def _hold(self, cart: Cart, rec: OrderRecord, now: float, why: str) -> bool:
+        """The last resort when no route clear of the other carts exists: an order update that keeps the route but
+        stops the cart short, just past its braking distance, with a wait that has no end (the schedule releases
+        it only in ~11 days). The whole way to the stopping point is reserved; the traffic tick tries to replan
+        it every few seconds and the replan releases it. Carts whose routes pass the stopping point are replanned
+        (or held) in turn. A cart never drives on into a cart that could not make way."""
+        if not (cart.online and cart.xy is not None and rec.status == "active"):
+            return False
+        ride = self.rides.get(rec.ride_id) if rec.ride_id else None
+        if rec.kind == "ride" and (ride is None or not ride.open):
+            return False
+        target = None if rec.kind == "ride" else (
+            self.planner.cell_of_xy(*rec.waypoints[-1]) if rec.waypoints else None)
+        if rec.kind != "ride" and target is None:
+            return False
+        try:
+            built = self._build(rec.kind, self.planner.cell_of_xy(*cart.xy), ride, target)
+        except RouteError as exc:
+            log.info("cannot hold %s (%s): %s", rec.order_id, why, exc)
+            return False
+        wp = np.asarray(built["wp"], dtype=float)
+        speed = cart.pose.speed if cart.pose else 0.0
+        k = 0
+        if speed > 0.3 and len(wp) > 1:  # a moving cart stops ahead of itself, never turns back to a point behind
+            brake_m = speed * speed / (2.0 * self.traffic.limits.max_decel_mps2) + 1.0
+            along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
+            k = int(min(np.searchsorted(along, brake_m), len(wp) - 1))
+            k = min([k, *(int(st["index"]) for st in built["stops"])])
+        stops = [*built["stops"], {"index": k, "action": "wait", "dwell_s": 0.0}]
+        stops.sort(key=lambda st: (st["index"], st["action"] == "wait"))
+        built["stops"] = stops
+        built["schedule"] = tuple([0.0] * k + [HOLD_S] * (len(wp) - k))
+        built["t0"] = now
+        self._apply_built(rec, built, cart, now)
+        rec.update_id += 1
+        self._persist_order(rec)
+        self.traffic.hold(cart.cart_id, wp[: k + 1], now)
+        self._held[cart.cart_id] = now
+        self._held_since.setdefault(cart.cart_id, now)
+        self._count("traffic_hold_short")
+        self._notice(now, "warning", f"{cart.cart_id} stops short and waits: no route clear of the other carts "
+                     f"({why}); retried every {3 * self.cfg.retry_s:.0f} s")
+        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+        self._clear_way(cart.cart_id, wp[k], now, f"{cart.cart_id} waits in its way")
+        return True
+
+    def _clear_way(self, cart_id: str, xy, now: float, why: str) -> None:
+        """Replan (or hold) the carts whose reserved routes pass a point where ``cart_id`` now stands."""
+        for owner in self.traffic.owners_near(xy, now, exclude=cart_id):
+            other = self.carts.get(owner)
+            rec = self.orders.get(other.order_id) if other and other.order_id else None
+            if (other is not None and other.online and other.xy is not None and rec is not None
+                    and rec.status == "active" and owner not in self._held):
+                self._replan_or_hold(other, rec, now, why)
 
     def _order_message(self, rec: OrderRecord) -> Order:
         return self.stamp(Order(order_id=rec.order_id, order_update_id=rec.update_id, cart_id=rec.cart_id,
@@ -928,11 +1015,7 @@ class Dispatcher:
         if self.traffic is not None and cart.xy is not None:
             # A vanished cart is an obstacle where it was last seen; routes passing it are planned around it.
             self.traffic.stand(cart.cart_id, cart.xy, now)
-            for owner in self.traffic.owners_near(cart.xy, now, exclude=cart.cart_id):
-                other = self.carts.get(owner)
-                rec = self.orders.get(other.order_id) if other and other.order_id else None
-                if other is not None and other.online and rec is not None and rec.status == "active" and other.xy:
-                    self._replan(other, rec, now, f"{cart.cart_id} stands in its way")
+            self._clear_way(cart.cart_id, cart.xy, now, f"{cart.cart_id} stands in its way")
         ride = self.rides.get(cart.ride_id) if cart.ride_id else None
         if cart.task == "charge":
             self._release_cart(cart.cart_id, now, cancel=False)
@@ -1037,7 +1120,23 @@ class Dispatcher:
                             other = self.carts.get(owner)
                             rec = self.orders.get(other.order_id) if other and other.order_id else None
                             if other and other.online and other.xy and rec is not None and rec.status == "active":
-                                self._replan(other, rec, now, f"{cart.cart_id} cannot leave its spot")
+                                self._replan_or_hold(other, rec, now, f"{cart.cart_id} cannot leave its spot")
+        for cid, since in list(self._held.items()):
+            cart = self.carts.get(cid)
+            rec = self.orders.get(cart.order_id) if cart and cart.order_id else None
+            if cart is None or rec is None or rec.status != "active" or not cart.online:
+                self._held.pop(cid, None)
+            elif now - since >= 3 * self.cfg.retry_s:
+                self._held[cid] = now
+                if (not self._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since
+                        and self.sim(now - self._held_since[cid]) > STALL_NOTICE_S):
+                    del self._held_since[cid]  # told once per stop short
+                    self._count("traffic_stalls")
+                    self._notice(now, "error", f"{cid} has waited stopped short for over {STALL_NOTICE_S:.0f} s: "
+                                 "its way is blocked (a cart that cannot move, or a lane with no way round); "
+                                 "clear the way or drive it out by hand")
+        for cid in [c for c in self._held_since if c not in self._held]:
+            del self._held_since[cid]
         if len(online) < 2:
             return
         xy = np.array([c.xy for c in online])

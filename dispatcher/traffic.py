@@ -22,7 +22,16 @@ import numpy as np
 from scipy import ndimage
 
 from planner.kinematics import Limits
-from planner.traffic import INF, ReservationTable, halo, schedule_route, separation_m, stationary
+from planner.traffic import (
+    INF,
+    ReservationTable,
+    Trajectory,
+    densify,
+    halo,
+    schedule_route,
+    separation_m,
+    stationary,
+)
 
 from .errors import RouteError
 
@@ -80,6 +89,15 @@ class TrafficManager:
         until = INF if until_wall is None else self.fleet_time(until_wall)
         self.table.put(stationary(cart_id, float(xy[0]), float(xy[1]), self.fleet_time(wall), until))
 
+    def hold(self, cart_id: str, waypoints: np.ndarray, wall: float) -> None:
+        """Reserve the way of a cart told to stop short: every point of ``waypoints`` (course metres, from where
+        it is to where it stops) from now until it gets a route again (it crawls there, so no finer timing)."""
+        wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        zero = np.zeros(len(wp))
+        wp = densify(wp, zero, zero)[0]  # one metre apart, as the table keeps every route
+        t0 = self.fleet_time(wall)
+        self.table.put(Trajectory(cart_id, wp, np.full(len(wp), t0), np.full(len(wp), INF)))
+
     def forget(self, cart_id: str) -> None:
         self.table.remove(cart_id)
 
@@ -95,10 +113,18 @@ class TrafficManager:
         dwell: dict[int, float] = {}
         for s in stops:  # several entries at one waypoint add up (a stop and the turn after it)
             dwell[int(s["index"])] = dwell.get(int(s["index"]), 0.0) + float(s.get("dwell_s", 0.0))
-        turns = {int(s["index"]) for s in stops if s["action"] == "turn"}
+        # A cart turning round sweeps a circle of one turning radius beside its waypoint (see the dispatcher's
+        # turn centres; without them, every point within two radii of the waypoint).
+        sweeps: dict[int, list[tuple[tuple[float, float], float]]] = {}
+        for s in stops:
+            if s["action"] == "turn":
+                i = int(s["index"])
+                centres = s.get("centres") or [(float(wp[i, 0]), float(wp[i, 1]))]
+                r = TURN_RADIUS_M if s.get("centres") else 2 * TURN_RADIUS_M
+                sweeps.setdefault(i, []).extend((tuple(c), r) for c in centres)
+        turns = set(sweeps)
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
-                               min_hold_index=min_hold_index, ignore=ignore,
-                               extra_radius={i: 2 * TURN_RADIUS_M for i in turns})
+                               min_hold_index=min_hold_index, ignore=ignore, sweeps=sweeps)
         self.plans += 1
         if not sched.ok:
             self.failures += 1
@@ -112,7 +138,7 @@ class TrafficManager:
         # and if it cannot go, the routes that need the spot are planned around it.
         traj.t_out[-1] = sched.t_in[-1] + dwell.get(len(wp) - 1, 0.0) + self.park_s
         if turns:  # a cart turning round sweeps a circle around the point: reserve it while it turns
-            parts = [halo(wp[i], TURN_RADIUS_M, sched.t_in[i], sched.t_out[i]) for i in turns]
+            parts = [halo(c, r, sched.t_in[i], sched.t_out[i], n=12) for i in turns for c, r in sweeps[i]]
             traj.halo_xy = np.vstack([p[0] for p in parts])
             traj.halo_in = np.concatenate([p[1] for p in parts])
             traj.halo_out = np.concatenate([p[2] for p in parts])
@@ -165,9 +191,18 @@ class TrafficManager:
         return out
 
     def standing_points(self, exclude=None) -> list[tuple[float, float]]:
+        """Where carts stand (idle, vanished) or are held (stopped short: the whole way to the stop), course
+        metres: walls for a detour."""
         skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
-        return [(float(t.xy[0, 0]), float(t.xy[0, 1])) for o, t in self.table.trajectories.items()
-                if o not in skip and len(t.xy) == 1]
+        out = []
+        for o, t in self.table.trajectories.items():
+            if o in skip:
+                continue
+            if len(t.xy) == 1:
+                out.append((float(t.xy[0, 0]), float(t.xy[0, 1])))
+            elif np.isinf(t.windows[1]).all():  # held (see hold)
+                out.extend((float(x), float(y)) for x, y in t.xy[::2])
+        return out
 
     def late(self, late_s: float) -> bool:
         return late_s > self.late_margin_s
@@ -210,19 +245,23 @@ class PullOffs:
         return spot
 
 
-def make_way_spot(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
-                  clearance: float) -> tuple[int, int] | None:
-    """A reachable cell near ``xy`` at least ``clearance`` metres from the route and from the ``avoid`` points,
-    for an idle cart to wait at out of the way (nearest first, within 60 m)."""
+def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
+                   clearance: float, heading: float | None = None, count: int = 4) -> list[tuple[int, int]]:
+    """Up to ``count`` reachable cells near ``xy`` (course metres), each at least ``clearance`` metres from the
+    route and from the ``avoid`` points, for an idle cart to wait at out of the way: from the nearest ring of
+    candidates (6 to 60 m) that has any, and the ring after it; spots ahead of ``heading`` (radians, the cart
+    need not turn round) first, then nearest first."""
     grid = planner.grid
     course = planner.course
     r0, c0 = course.xy_to_cell(*xy)
     res = course.resolution_m
     route = np.asarray(route, dtype=float).reshape(-1, 2)
     labels = grid.grid.components
+    found: list[tuple[bool, float, tuple[int, int]]] = []
+    rings_with_spots = 0
     for radius_m in (6, 9, 12, 16, 20, 25, 30, 40, 50, 60):
         rad = int(math.ceil(radius_m / res))
-        best = None
+        before = len(found)
         for k in range(0, 360, 15):
             a = math.radians(k)
             r = int(round(r0 - rad * math.sin(a)))
@@ -234,12 +273,15 @@ def make_way_spot(planner, xy: tuple[float, float], route: np.ndarray, avoid: li
                 continue
             if any(math.hypot(px - x, py - y) < clearance for px, py in avoid):
                 continue
-            d = math.hypot(x - xy[0], y - xy[1])
-            if best is None or d < best[0]:
-                best = (d, (r, c))
-        if best is not None:
-            return best[1]
-    return None
+            behind = heading is not None and abs(
+                (math.atan2(y - xy[1], x - xy[0]) - heading + math.pi) % (2 * math.pi) - math.pi) > math.pi / 3
+            found.append((behind, math.hypot(x - xy[0], y - xy[1]), (r, c)))
+        if len(found) > before:
+            rings_with_spots += 1
+            if rings_with_spots == 2:
+                break
+    found.sort()
+    return [cell for _b, _d, cell in found[:count]]
 
 
 def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float, keep: list[tuple[int, int]],

@@ -189,30 +189,21 @@ class ReservationTable:
             i, lo, hi = i[keep], lo[keep], hi[keep]
             if len(i) == 0:
                 continue
-            order = np.lexsort((lo, i))
-            i, lo, hi = i[order], lo[order], hi[order]
-            starts = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
-            ends = np.r_[starts[1:], len(i)]
-            for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
-                out[int(i[a])].extend(_merge(lo[a:b], hi[a:b], owner, presorted=True))
+            j = j[keep]
+            # One window per pass: consecutive points of the trajectory (1 m apart, times in order) near the same
+            # point, with overlapping windows, are one window. Windows of separate passes may still overlap;
+            # every user of the windows allows for that.
+            order = np.lexsort((j, i))
+            i, j, lo, hi = i[order], j[order], lo[order], hi[order]
+            starts = np.flatnonzero(np.r_[True, (i[1:] != i[:-1]) | (j[1:] != j[:-1] + 1) | (lo[1:] > hi[:-1])])
+            run_lo = np.minimum.reduceat(lo, starts)
+            run_hi = np.maximum.reduceat(hi, starts)
+            for k, a, b in zip(i[starts].tolist(), run_lo.tolist(), run_hi.tolist(), strict=True):
+                out[k].append((a, b, owner))
         for k in range(len(out)):
             if len(out[k]) > 1:
                 out[k].sort()
         return out
-
-
-def _merge(lo: np.ndarray, hi: np.ndarray, owner: str, presorted: bool = False) -> list[tuple[float, float, str]]:
-    if not presorted:
-        order = np.argsort(lo)
-        lo, hi = lo[order], hi[order]
-    merged: list[tuple[float, float, str]] = []
-    for a, b in zip(lo.tolist(), hi.tolist(), strict=True):
-        if merged and a <= merged[-1][1]:
-            if b > merged[-1][1]:
-                merged[-1] = (merged[-1][0], b, owner)
-        else:
-            merged.append((a, b, owner))
-    return merged
 
 
 @dataclass
@@ -273,13 +264,14 @@ def time_route(xy: np.ndarray, t0: float, vmax: float, limits: Limits, dwell: di
 def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: float, dwell: dict[int, float],
                    vmax: float = 5.5, limits: Limits | None = None, park_s: float = 30.0,
                    min_hold_index: int = 0, attempts: int = 3, ignore: tuple[str, ...] = (),
-                   extra_radius: dict[int, float] | None = None) -> Schedule:
+                   sweeps: dict[int, list[tuple[tuple[float, float], float]]] | None = None) -> Schedule:
     """Fit a route into the table: the earliest timing, with holds at waypoints, such that no waypoint is passed
     (or stood at) while another cart is within the separation. ``dwell`` maps stop waypoints to dwell seconds;
     the cart then stands at the last waypoint for ``park_s`` more seconds (after that the dispatcher moves an idle
     cart out of the way of anyone who needs the spot; ``inf`` reserves it for good). Holds are placed at or after
     ``min_hold_index``. Carts in ``ignore`` are not kept clear of (a rescue cart must drive up to the cart it
-    rescues). ``extra_radius`` widens the check at some waypoints (where the cart turns round, off its line).
+    rescues). ``sweeps`` maps a waypoint to circles (centre in course metres, radius in metres) the cart sweeps
+    while it stands there (turning round, off its line): they are kept clear as well, for as long as it stays.
 
     Safe-interval planning along the route: for each waypoint the table's unsafe windows leave safe intervals;
     a forward pass keeps, per safe interval of each waypoint, the earliest arrival, waiting only at waypoints
@@ -289,11 +281,15 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     """
     limits = limits or Limits()
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    radius = np.full(len(xy), table.separation + 1.0)
-    for i, extra in (extra_radius or {}).items():
-        if 0 <= i < len(xy):
-            radius[i] += extra
-    windows = table.unsafe_windows(xy, exclude={owner, *ignore}, radius=radius, t_from=t0)
+    skip = {owner, *ignore}
+    windows = table.unsafe_windows(xy, exclude=skip, t_from=t0)
+    circles = [(i, c, r) for i, cs in (sweeps or {}).items() if 0 <= i < len(xy) for c, r in cs]
+    if circles:  # a point within the separation of a swept circle is within separation + radius of its centre
+        extra = table.unsafe_windows(np.array([c for _i, c, _r in circles], dtype=float), exclude=skip,
+                                     radius=np.array([table.separation + 1.0 + r for _i, _c, r in circles]), t_from=t0)
+        for (i, _c, _r), w in zip(circles, extra, strict=True):
+            if w:
+                windows[i] = sorted(windows[i] + w)
     nominal_in, nominal_out = time_route(xy, t0, vmax, limits, dwell, {})
     nominal = float(nominal_in[-1])
     travel = nominal_in[1:] - nominal_out[:-1]  # driving time of each segment without holds

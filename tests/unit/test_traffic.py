@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -119,3 +121,86 @@ def test_ten_carts_crossing_on_the_course_never_come_too_close(crossing_run):
     assert fleet.core.counters.get("near_misses", 0) == 0
     # The head-on pairs really met: someone had to wait or detour.
     assert fleet.core.counters.get("traffic_holds", 0) + fleet.core.counters.get("traffic_detours", 0) >= 2
+
+
+def lane_course():
+    """A 200 m one-lane path between trees (no passing place, no way round), places along it."""
+    from planner import Course, GeoReference, Place
+
+    from .fleet_sim import TERRAINS
+
+    g = np.full((40, 200), 3, dtype=np.uint8)  # trees
+    g[18:21, 4:197] = 1  # the lane, 3 m wide
+    places = {name: Place(name, (19, col), "tee") for name, col in
+              (("west", 8), ("p", 20), ("q", 150), ("r", 170), ("east", 190))}
+    return Course(name="lane", resolution_m=1.0, terrain=g, terrains=TERRAINS, georef=GeoReference(46.5, 6.6, 0.0),
+                  places=places, source="tests:lane")
+
+
+def test_a_cart_lost_on_a_one_lane_path_makes_the_one_behind_stop_short_and_drive_on_when_it_returns():
+    from dispatcher.core import HOLD_S, Config
+
+    course = lane_course()
+    cfg = Config(site="test", speedup=5.0, settle_s=0.0, boarding_s=10.0, alighting_s=5.0, mass_loss_fraction=1.0)
+    xy = {name: course.cell_to_xy(*course.places[name].cell) for name in ("west",)}
+    ahead = course.cell_to_xy(19, 60)
+    fleet = Fleet({"c01": xy["west"], "c02": ahead}, speedup=5.0, on_course=course, cfg=cfg)
+    fleet.record = True
+    first = fleet.request("r", "east", "lane-1").ride_id  # c02 is nearer: it drives east ahead of c01
+    assert fleet.run_until(lambda: fleet.ride(first).cart_id == "c02", max_s=5)
+    second = fleet.request("p", "q", "lane-2").ride_id  # c01 follows it along the lane
+    assert fleet.run_until(lambda: fleet.ride(second).cart_id == "c01", max_s=5)
+    # c01 has picked up and is on its way east; c02 is well ahead of it when it drops off the network.
+    assert fleet.run_until(lambda: fleet.ride(second).state == "to_dropoff" and fleet.carts["c01"].vehicle.speed > 3,
+                           max_s=120)
+    lost_at = (fleet.carts["c02"].vehicle.x, fleet.carts["c02"].vehicle.y)
+    fleet.take_offline("c02")
+    assert fleet.run_until(lambda: fleet.core.counters.get("traffic_hold_short", 0) >= 1, max_s=5)
+    hold = [o for cid, o in fleet.orders_sent if cid == "c01" and o.schedule and max(o.schedule) >= HOLD_S]
+    assert hold, "c01 was not told to stop short"
+    assert any(s.action == "wait" and hold[-1].schedule[s.index] >= HOLD_S for s in hold[-1].stops)
+    # Held: for a while it stays well clear of where the dispatcher last saw c02 (which cannot be planned around).
+    told = lambda: any("waited stopped short" in text for _ts, _lvl, text in fleet.core.notices)  # noqa: E731
+    fleet.run_until(lambda: False, max_s=10)
+    assert not told()
+    fleet.run_until(told, max_s=30)  # after 120 simulated seconds the operator is told the way is blocked
+    assert told() and fleet.core.counters.get("traffic_stalls", 0) == 1
+    c01 = fleet.carts["c01"].vehicle
+    assert c01.speed < 0.05 and math.dist((c01.x, c01.y), lost_at) >= separation_m()
+    assert fleet.ride(second).state == "to_dropoff"
+    # c02 comes back (it went on to its pickup meanwhile): the retry replans c01, which completes its ride.
+    fleet.bring_online("c02")
+    assert fleet.run_until(lambda: fleet.done(first, second), max_s=300)
+    assert fleet.states(second)[-1] == "completed"
+    assert any("drives on" in text for _ts, _lvl, text in fleet.core.notices)
+    tracks = {cid: (np.array([p[0] for p in pts]), np.array([(p[1], p[2]) for p in pts]))
+              for cid, pts in fleet.tracks.items()}
+    assert not violations(tracks, limit_m=separation_m(), dt=0.1)
+
+
+def test_turning_round_keeps_clear_on_the_side_it_turns_to_only():
+    # A cart at the origin facing east turns round to drive west along y = 0; another stands 6 m to its north.
+    table = ReservationTable()
+    table.put(stationary("X", 0.0, 6.0, 0.0))
+    west = lane(0, -60)
+    dwell = {0: 10.0}
+    left = schedule_route(table, "A", west, 0.0, dwell, sweeps={0: [((0.0, 2.4), 2.4)]}, park_s=0.0)
+    right = schedule_route(table, "A", west, 0.0, dwell, sweeps={0: [((0.0, -2.4), 2.4)]}, park_s=0.0)
+    plain = schedule_route(table, "A", west, 0.0, dwell, park_s=0.0)
+    assert plain.ok and right.ok  # the route itself and a turn to the south keep clear of X
+    assert not left.ok and left.conflict == (0, "X")  # turning north would sweep within the separation of it
+
+
+def test_a_cart_making_way_prefers_a_spot_it_can_reach_without_turning_round():
+    from dispatcher.traffic import make_way_spots
+
+    from .fleet_sim import RoutePlanner
+
+    planner = RoutePlanner(lane_course())
+    here = planner.course.cell_to_xy(19, 100)
+    far = np.array([[0.0, -500.0]])  # a route nowhere near
+    east = make_way_spots(planner, here, far, [], 5.0, heading=0.0)
+    west = make_way_spots(planner, here, far, [], 5.0, heading=np.pi)
+    x_of = lambda cell: planner.course.cell_to_xy(*cell)[0]  # noqa: E731
+    assert east and west
+    assert x_of(east[0]) > here[0] and x_of(west[0]) < here[0]
