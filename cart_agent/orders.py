@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 
 ERROR_TTL_S = 60.0
 FINISHED_MEMORY = 512
+HOLD_HERE_S = 3600.0  # (sim) a waypoint due later than this (and without a stop) means: stop before it and wait
+BRAKE_MPS2 = 1.5  # braking used to stop before such a waypoint (the reference cart's limit)
 
 
 @dataclass(frozen=True)
@@ -247,10 +249,36 @@ class OrderExecutor:
         p = self.vehicle.pose()
         dist = float(np.hypot(order.waypoints[j][0] - p.x, order.waypoints[j][1] - p.y))
         spare = due - now
-        if spare > 0.2 and dist / max(p.speed, 0.1) < spare:
+        hold_m = self._distance_to_hold(j, p, now)
+        if hold_m is not None:
+            # A waypoint ahead that is not due for hours and has no stop: the dispatcher holds the cart there
+            # (a stop short, whose wait the cart may already have passed when the update came). Brake so as to
+            # stop a metre before it rather than creep on.
+            self.vehicle.set_speed_limit(float(np.sqrt(2.0 * BRAKE_MPS2 * max(hold_m - 1.0, 0.0))))
+        elif spare > 0.2 and dist / max(p.speed, 0.1) < spare:
             self.vehicle.set_speed_limit(max(0.5, dist / spare))
         else:
             self.vehicle.set_speed_limit(None)
+
+    def _distance_to_hold(self, j: int, p, now: float) -> float | None:
+        """Metres to the first waypoint from ``j`` on, within braking distance (plus 5 m), due more than
+        HOLD_HERE_S from now and not the end of the current leg's stop; None if there is none."""
+        order = self.order
+        leg = self.legs[self.leg_index]
+        reach = p.speed * p.speed / (2.0 * BRAKE_MPS2) + 5.0
+        d = 0.0
+        prev = (p.x, p.y)
+        for m in range(j, len(order.waypoints)):
+            w = order.waypoints[m]
+            d += float(np.hypot(w[0] - prev[0], w[1] - prev[1]))
+            prev = w
+            if d > reach:
+                return None
+            if leg.stop is not None and m >= leg.end:
+                return None  # the leg ends at a stop: the cart stops there (a wait lasts until its time)
+            if self.sched_origin + order.schedule[m] - now > HOLD_HERE_S:
+                return d
+        return None
 
     def _next_leg(self) -> None:
         self.leg_index += 1

@@ -943,13 +943,13 @@ class Dispatcher:
             log.info("cannot hold %s (%s): %s", rec.order_id, why, exc)
             return False
         wp = np.asarray(built["wp"], dtype=float)
-        speed = cart.pose.speed if cart.pose else 0.0
-        k = 0
-        if speed > 0.3 and len(wp) > 1:  # a moving cart stops ahead of itself, never turns back to a point behind
-            brake_m = speed * speed / (2.0 * self.traffic.limits.max_decel_mps2) + 1.0
-            along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
-            k = int(min(np.searchsorted(along, brake_m), len(wp) - 1))
-            k = min([k, *(int(st["index"]) for st in built["stops"])])
+        k = self._stop_short_index(cart, rec, wp, now)
+        first_stop = min((int(st["index"]) for st in built["stops"]), default=len(wp))
+        if first_stop <= k:  # a stop comes first: the cart stops there anyway, and waits just after it
+            k = first_stop + 1
+        if k >= len(wp) - 1:
+            log.info("no stop short for %s (%s): its route ends within its braking distance", rec.order_id, why)
+            return False
         stops = [*built["stops"], {"index": k, "action": "wait", "dwell_s": 0.0}]
         stops.sort(key=lambda st: (st["index"], st["action"] == "wait"))
         built["stops"] = stops
@@ -965,12 +965,37 @@ class Dispatcher:
         self._notice(now, "warning", f"{cart.cart_id} stops short and waits: no route clear of the other carts "
                      f"({why}); retried every {3 * self.cfg.retry_s:.0f} s")
         self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
-        self._clear_way(cart.cart_id, wp[k], now, f"{cart.cart_id} waits in its way")
+        self._clear_way(cart.cart_id, np.vstack([[cart.xy], wp[: k + 1]]), now, f"{cart.cart_id} waits in its way")
         return True
 
+    def _stop_short_index(self, cart: Cart, rec: OrderRecord, wp: np.ndarray, now: float) -> int:
+        """The waypoint of ``wp`` (a route from where the cart is) where a cart told to stop short can stop: past
+        its braking distance and the way it covers before the update reaches it (the age of its pose, the
+        delivery lead), but not past a timed wait its current order has ahead (a planned passing place)."""
+        speed = cart.pose.speed if cart.pose else 0.0
+        if speed <= 0.3 or len(wp) < 2:
+            return 0  # standing: it waits where it is
+        delay_s = self.sim(max(0.0, now - cart.last_seen_ts)) + self.traffic.start_lead_s * self.cfg.speedup
+        ahead_m = speed * speed / (2.0 * self.traffic.limits.max_decel_mps2) + speed * delay_s + 1.0
+        st = cart.state
+        if st is not None and st.order_id == rec.order_id and rec.waypoints:
+            here = min(st.waypoint_index, len(rec.waypoints) - 1)
+            waits = [int(s["index"]) for s in rec.stops if s["action"] == "wait" and int(s["index"]) >= here]
+            if waits:
+                to_wait = math.dist(cart.xy, rec.waypoints[here]) + self.planner.remaining_m(rec.waypoints, here,
+                                                                                              min(waits))
+                ahead_m = min(ahead_m, to_wait)
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
+        return int(min(max(np.searchsorted(along, ahead_m), 1), len(wp) - 1))
+
     def _clear_way(self, cart_id: str, xy, now: float, why: str) -> None:
-        """Replan (or hold) the carts whose reserved routes pass a point where ``cart_id`` now stands."""
-        for owner in self.traffic.owners_near(xy, now, exclude=cart_id):
+        """Replan (or hold) the carts whose reserved routes pass the point(s) ``xy`` (course metres) where
+        ``cart_id`` now stands or is held."""
+        pts = np.asarray(xy, dtype=float).reshape(-1, 2)
+        owners: list[str] = []
+        for p in pts[::2] if len(pts) > 2 else pts:
+            owners += [o for o in self.traffic.owners_near(p, now, exclude=cart_id) if o not in owners]
+        for owner in owners:
             other = self.carts.get(owner)
             rec = self.orders.get(other.order_id) if other and other.order_id else None
             if (other is not None and other.online and other.xy is not None and rec is not None
@@ -1119,14 +1144,15 @@ class Dispatcher:
                         for owner in needers:
                             other = self.carts.get(owner)
                             rec = self.orders.get(other.order_id) if other and other.order_id else None
-                            if other and other.online and other.xy and rec is not None and rec.status == "active":
+                            if (other and other.online and other.xy and rec is not None and rec.status == "active"
+                                    and owner not in self._held):
                                 self._replan_or_hold(other, rec, now, f"{cart.cart_id} cannot leave its spot")
         for cid, since in list(self._held.items()):
             cart = self.carts.get(cid)
             rec = self.orders.get(cart.order_id) if cart and cart.order_id else None
-            if cart is None or rec is None or rec.status != "active" or not cart.online:
+            if cart is None or rec is None or rec.status != "active":
                 self._held.pop(cid, None)
-            elif now - since >= 3 * self.cfg.retry_s:
+            elif cart.online and cart.xy is not None and now - since >= 3 * self.cfg.retry_s:
                 self._held[cid] = now
                 if (not self._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since
                         and self.sim(now - self._held_since[cid]) > STALL_NOTICE_S):
@@ -1184,6 +1210,9 @@ class Dispatcher:
             order.sent_ts = now  # give the cart time to report before resending
             if order.charger:
                 self._charger_use[order.charger] = order.cart_id
+            if order.schedule and max(order.schedule) >= HOLD_S:  # stopped short when the journal was written
+                self._held[order.cart_id] = now
+                self._held_since[order.cart_id] = now
         for ride in list(self.open_rides.values()):
             if ride.state == "requested":
                 self._transition(ride, "queued", now, reason="recovered after a dispatcher restart")

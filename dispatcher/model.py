@@ -127,7 +127,12 @@ class OrderRecord:
     pickup_at_ts: float | None = None  # planned arrival at the pickup, wall unix seconds (for the rider's ETA)
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        # Copies of the lists, not dataclasses.asdict: a deep copy of a thousand waypoints costs milliseconds.
+        d = {name: getattr(self, name) for name in _ORDER_FIELDS}
+        d["waypoints"] = [[float(x), float(y)] for x, y in self.waypoints]
+        d["stops"] = [dict(s) for s in self.stops]
+        d["schedule"] = [float(v) for v in self.schedule]
+        return d
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> OrderRecord:
@@ -186,3 +191,6 @@ class Cart:
     @property
     def battery(self) -> float | None:
         return None if self.state is None else self.state.battery
+
+
+_ORDER_FIELDS = tuple(f.name for f in dataclasses.fields(OrderRecord))

@@ -119,9 +119,11 @@ class TrafficManager:
         for s in stops:
             if s["action"] == "turn":
                 i = int(s["index"])
-                centres = s.get("centres") or [(float(wp[i, 0]), float(wp[i, 1]))]
-                r = TURN_RADIUS_M if s.get("centres") else 2 * TURN_RADIUS_M
-                sweeps.setdefault(i, []).extend((tuple(c), r) for c in centres)
+                if s.get("centres"):
+                    sweeps.setdefault(i, []).extend((tuple(c), TURN_RADIUS_M) for c in s["centres"])
+                else:  # side unknown: the disc of two radii around the point (reserved as two rings)
+                    here = (float(wp[i, 0]), float(wp[i, 1]))
+                    sweeps.setdefault(i, []).extend([(here, TURN_RADIUS_M), (here, 2 * TURN_RADIUS_M)])
         turns = set(sweeps)
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
                                min_hold_index=min_hold_index, ignore=ignore, sweeps=sweeps)
@@ -310,13 +312,20 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
         rr, cc = np.ogrid[r0:r1, c0:c1]
         return (slice(r0, r1), slice(c0, c1)), (rr - r) ** 2 + (cc - c) ** 2 <= (radius_m / res) ** 2
 
-    def near_ends(x, y):
-        return any(math.hypot(x - ex, y - ey) < radius_m + 1.0 for ex, ey in kept)
+    kept_xy = np.asarray(kept, dtype=float).reshape(-1, 2)
+
+    def near_ends(pts: np.ndarray) -> np.ndarray:
+        """For each point (course metres), whether it is near the route's own start or goals."""
+        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+        if len(kept_xy) == 0 or len(pts) == 0:
+            return np.zeros(len(pts), dtype=bool)
+        d = np.hypot(pts[:, None, 0] - kept_xy[None, :, 0], pts[:, None, 1] - kept_xy[None, :, 1])
+        return (d < radius_m + 1.0).any(axis=1)
 
     centres = [np.asarray(pts, dtype=float).reshape(-1, 2) for pts in corridors]
     centres = np.vstack(centres) if centres else np.zeros((0, 2))
     if len(centres):
-        centres = centres[[not near_ends(x, y) for x, y in centres]]
+        centres = centres[~near_ends(centres)]
     if len(centres):
         # Mark the corridor centres on a window around them and grow them by the radius in one distance transform.
         rows_c, cols_c = course.xy_to_cell(centres[:, 0], centres[:, 1])
@@ -327,8 +336,9 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
         seeds[rows_c[inside] - r0, cols_c[inside] - c0] = False
         near = ndimage.distance_transform_edt(seeds) <= radius_m / res
         cost[r0:r1, c0:c1][near] *= corridor_factor
-    for x, y in obstacles:
-        if near_ends(x, y):
+    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
+    for (x, y), skip in zip(obstacles.tolist(), near_ends(obstacles).tolist(), strict=True):
+        if skip:
             continue  # a cart standing at our own start or goal cannot be planned around
         d = disk(x, y)
         if d is not None:

@@ -481,3 +481,122 @@ def astar_landmark_kernel(cost, rows, cols, start, goal, lm, act, margin, g, par
             parent[nb] = cur
             _rise(hf, hg, hn, pos, p, ng + h, ng, nb)
     return NO_PATH, expanded
+
+
+# --- safe-interval scheduling along a route (see planner.traffic) -----------------------------------------------
+@njit(cache=True, nogil=True)
+def safe_intervals_kernel(n, w_off, w_lo, w_hi, t0):
+    """Per point 0..n-1, the free time intervals left by its unsafe windows ``w_lo/w_hi[w_off[i]:w_off[i+1]]``
+    (sorted by start; they may overlap), from ``t0`` on. Returns flat ``(iv_off, iv_lo, iv_hi)``."""
+    iv_off = np.zeros(n + 1, dtype=np.int64)
+    iv_lo = np.empty(n + len(w_lo), dtype=np.float64)
+    iv_hi = np.empty(n + len(w_lo), dtype=np.float64)
+    m = 0
+    for i in range(n):
+        cur = t0
+        for k in range(w_off[i], w_off[i + 1]):
+            lo = w_lo[k]
+            hi = w_hi[k]
+            if hi <= cur:
+                continue
+            if lo > cur:
+                iv_lo[m] = cur
+                iv_hi[m] = lo
+                m += 1
+            if hi > cur:
+                cur = hi
+            if cur == INF:
+                break
+        if cur < INF:
+            iv_lo[m] = cur
+            iv_hi[m] = INF
+            m += 1
+        iv_off[i + 1] = m
+    return iv_off, iv_lo[:m], iv_hi[:m]
+
+
+@njit(cache=True, nogil=True)
+def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, min_hold_index):
+    """Earliest-arrival pass over (waypoint, safe interval) along a route of ``n = len(iv_off) - 1`` waypoints:
+    ``travel[i]`` seconds to drive from i to i + 1, ``dwell[i]`` seconds to stand at i, ``stop_loss`` seconds lost
+    by a hold, ``last_stay`` seconds to stand at the end. Moving from i to i + 1 must fall inside a safe interval
+    of both. Returns ``(ok, leave)``: ``leave[i]`` is the time to leave waypoint i after a hold there, or NaN."""
+    n = len(iv_off) - 1
+    m = len(iv_lo)
+    best = np.full(m, INF)
+    parent = np.full(m, -1, dtype=np.int64)
+    left = np.zeros(m)
+    waited = np.zeros(m, dtype=np.bool_)
+    hold_leave = np.full(n, np.nan)
+    for k in range(iv_off[0], iv_off[1]):
+        if iv_lo[k] <= t0 < iv_hi[k]:
+            best[k] = t0
+    for i in range(n - 1):
+        stay = dwell[i]
+        for k in range(iv_off[i], iv_off[i + 1]):
+            arrive = best[k]
+            if arrive == INF:
+                continue
+            hi_i = iv_hi[k]
+            ready = arrive + stay  # must stand here at least this long
+            if ready > hi_i:
+                continue
+            for k2 in range(iv_off[i + 1], iv_off[i + 2]):
+                lo = iv_lo[k2]
+                hi = iv_hi[k2]
+                leave = ready if ready >= lo else lo
+                w = leave > ready + 1e-9
+                if w and i < min_hold_index:
+                    continue
+                cand = leave + travel[i] + (stop_loss if w else 0.0)
+                if cand >= min(hi, hi_i):
+                    continue
+                if cand < best[k2]:
+                    best[k2] = cand
+                    parent[k2] = k
+                    left[k2] = leave
+                    waited[k2] = w
+    kbest = -1
+    tbest = INF
+    for k in range(iv_off[n - 1], iv_off[n]):
+        if best[k] < INF and best[k] + last_stay <= iv_hi[k] and best[k] < tbest:
+            tbest = best[k]
+            kbest = k
+    if kbest < 0:
+        return False, hold_leave
+    k = kbest
+    for i in range(n - 1, 0, -1):
+        if waited[k]:
+            hold_leave[i - 1] = left[k]
+        k = parent[k]
+    return True, hold_leave
+
+
+# --- the speed model's loops (see planner.kinematics) ------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def brake_limits(limit, seg, decel):
+    """In place: lower each point's speed limit (m/s) so the cart can brake at ``decel`` m/s^2 over the segments
+    ``seg`` (metres) in time for every limit ahead."""
+    for i in range(len(limit) - 2, -1, -1):
+        reach = np.sqrt(limit[i + 1] ** 2 + 2.0 * decel * seg[i])
+        if reach < limit[i]:
+            limit[i] = reach
+
+
+@njit(cache=True, nogil=True)
+def drive_times(vlim, seg, rest, accel):
+    """Seconds from leaving point 0 (at rest) to reaching each point: speeds under ``vlim`` (m/s) reached by
+    accelerating at ``accel`` m/s^2 over ``seg`` (metres), starting from rest after every ``rest`` point."""
+    n = len(vlim)
+    v = np.zeros(n)
+    for i in range(1, n):
+        start = 0.0 if rest[i - 1] else v[i - 1]
+        v[i] = min(vlim[i], np.sqrt(start * start + 2.0 * accel * seg[i - 1]))
+    times = np.zeros(n)
+    for i in range(1, n):
+        v0 = 0.0 if rest[i - 1] else v[i - 1]
+        avg = 0.5 * (v0 + v[i])
+        if avg < 1e-6:  # from rest to rest over a short gap: accelerate half way, brake the rest
+            avg = 0.5 * np.sqrt(accel * seg[i - 1])
+        times[i] = times[i - 1] + seg[i - 1] / max(avg, 0.05)
+    return times

@@ -7,10 +7,11 @@ Units: metres, seconds (simulated), m/s, m/s^2; points in course metres.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from ._kernels import brake_limits, drive_times
 
 
 @dataclass(frozen=True)
@@ -55,8 +56,7 @@ def speed_limits(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarr
         limit[np.asarray(rest, dtype=bool)] = 0.0
     limit[-1] = 0.0
     seg = segment_lengths(pts)
-    for i in range(len(pts) - 2, -1, -1):
-        limit[i] = min(limit[i], math.sqrt(limit[i + 1] ** 2 + 2 * limits.max_decel_mps2 * seg[i]))
+    brake_limits(limit, seg, float(limits.max_decel_mps2))
     return limit
 
 
@@ -70,15 +70,4 @@ def pass_times(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarray
     vlim = speed_limits(pts, vmax, limits, rest)
     seg = segment_lengths(pts)
     rest_mask = np.zeros(n, dtype=bool) if rest is None else np.asarray(rest, dtype=bool)
-    v = np.zeros(n)
-    for i in range(1, n):
-        start = 0.0 if rest_mask[i - 1] else v[i - 1]
-        v[i] = min(vlim[i], math.sqrt(start**2 + 2 * limits.max_accel_mps2 * seg[i - 1]))
-    times = np.zeros(n)
-    for i in range(1, n):
-        v0 = 0.0 if rest_mask[i - 1] else v[i - 1]
-        avg = 0.5 * (v0 + v[i])
-        if avg < 1e-6:  # from rest to rest over a short gap: accelerate half way, brake the rest
-            avg = 0.5 * math.sqrt(limits.max_accel_mps2 * seg[i - 1])
-        times[i] = times[i - 1] + seg[i - 1] / max(avg, 0.05)
-    return times
+    return drive_times(vlim, seg, rest_mask, float(limits.max_accel_mps2))

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._kernels import safe_intervals_kernel, sipp_kernel
 from .kinematics import Limits, pass_times
 
 CART_RADIUS_M = math.hypot(1.2, 0.6)  # half length 1.2 m, half width 0.6 m
@@ -53,12 +54,20 @@ class Trajectory:
     halo_in: np.ndarray | None = None
     halo_out: np.ndarray | None = None
     _tree: cKDTree | None = field(default=None, repr=False)
+    _cache: tuple | None = field(default=None, repr=False)  # (xy, t_in, t_out, box) of line and halo points
 
     def _all(self):
-        if self.halo_xy is None or len(self.halo_xy) == 0:
-            return self.xy, self.t_in, self.t_out
-        return (np.vstack([self.xy, self.halo_xy]), np.concatenate([self.t_in, self.halo_in]),
-                np.concatenate([self.t_out, self.halo_out]))
+        """Line and halo points with their windows, and their bounding box; computed once (a trajectory is not
+        changed once the table holds it)."""
+        if self._cache is None:
+            if self.halo_xy is None or len(self.halo_xy) == 0:
+                xy, t_in, t_out = self.xy, self.t_in, self.t_out
+            else:
+                xy = np.vstack([self.xy, self.halo_xy])
+                t_in = np.concatenate([self.t_in, self.halo_in])
+                t_out = np.concatenate([self.t_out, self.halo_out])
+            self._cache = (xy, t_in, t_out, (xy.min(axis=0), xy.max(axis=0)))
+        return self._cache
 
     @property
     def tree(self) -> cKDTree:
@@ -69,8 +78,13 @@ class Trajectory:
     @property
     def windows(self) -> tuple[np.ndarray, np.ndarray]:
         """(t_in, t_out) of every point the tree holds (line points, then halo points)."""
-        _, t_in, t_out = self._all()
+        _, t_in, t_out, _box = self._all()
         return t_in, t_out
+
+    @property
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper corners (course metres) of the box around every point."""
+        return self._all()[3]
 
     @property
     def t_start(self) -> float:
@@ -108,20 +122,24 @@ def stationary(owner: str, x: float, y: float, t_from: float, t_to: float = INF)
 
 def densify(xy: np.ndarray, t_in: np.ndarray, t_out: np.ndarray, step_m: float = 1.0):
     """Insert points so consecutive ones are at most ``step_m`` apart (times interpolated while moving)."""
-    out_xy, out_in, out_out = [xy[:1]], [t_in[:1]], [t_out[:1]]
-    for i in range(1, len(xy)):
-        d = float(np.hypot(*(xy[i] - xy[i - 1])))
-        n = int(d // step_m)
-        if n >= 1:
-            f = np.arange(1, n + 1) / (n + 1)
-            out_xy.append(xy[i - 1] + f[:, None] * (xy[i] - xy[i - 1]))
-            tt = t_out[i - 1] + f * (t_in[i] - t_out[i - 1])
-            out_in.append(tt)
-            out_out.append(tt)
-        out_xy.append(xy[i : i + 1])
-        out_in.append(t_in[i : i + 1])
-        out_out.append(t_out[i : i + 1])
-    return np.concatenate(out_xy), np.concatenate(out_in), np.concatenate(out_out)
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(xy) < 2:
+        return xy, np.asarray(t_in, dtype=float), np.asarray(t_out, dtype=float)
+    d = np.hypot(*np.diff(xy, axis=0).T)
+    extra = (d // step_m).astype(np.int64)  # points inserted after point i (i < n - 1)
+    counts = np.r_[extra + 1, 1]  # each original point plus what follows it
+    start = np.repeat(np.arange(len(xy)), counts)  # the original point each output point follows
+    k = np.arange(len(start)) - np.repeat(np.cumsum(counts) - counts, counts)  # 0 = the original point itself
+    nxt = np.minimum(start + 1, len(xy) - 1)
+    f = np.where(k > 0, k / np.repeat(np.r_[extra + 1, 1], counts), 0.0)
+    out_xy = xy[start] + f[:, None] * (xy[nxt] - xy[start])
+    t_in, t_out = np.asarray(t_in, dtype=float), np.asarray(t_out, dtype=float)
+    with np.errstate(invalid="ignore"):  # after an open-ended stay (inf) only the point itself is kept
+        moving = t_out[start] + f * (t_in[nxt] - t_out[start])
+    interp = (k > 0) & np.isfinite(moving)  # after an open-ended stay the inserted points share its window
+    out_in = np.where(interp, moving, t_in[start])
+    out_out = np.where(interp, moving, t_out[start])
+    return out_xy, out_in, out_out
 
 
 class ReservationTable:
@@ -149,61 +167,109 @@ class ReservationTable:
 
     def unsafe_windows(self, points: np.ndarray, exclude=None, radius=None, t_from: float = -INF
                        ) -> list[list[tuple[float, float, str]]]:
-        """For each point, merged time windows (start, end, owner) when another cart is within ``radius``
-        (default: the separation plus one metre for the spacing of points; a per-point array is allowed),
-        widened by the time buffer. ``exclude``: an owner or a collection of owners to leave out (the cart
+        """For each point, time windows (start, end, owner), sorted, when another cart is within ``radius`` of it:
+        the list form of :meth:`window_arrays` (same arguments)."""
+        n = len(np.asarray(points, dtype=float).reshape(-1, 2))
+        w = self.window_arrays(points, exclude, radius, t_from)
+        out: list[list[tuple[float, float, str]]] = [[] for _ in range(n)]
+        for k, a, b, o in zip(w.point.tolist(), w.lo.tolist(), w.hi.tolist(), w.owner.tolist(), strict=True):
+            out[k].append((a, b, w.owners[o]))
+        return out
+
+    def window_arrays(self, points: np.ndarray, exclude=None, radius=None, t_from: float = -INF) -> Windows:
+        """The time windows when another cart is within ``radius`` of each point (default: the separation plus
+        one metre for the spacing of points; a per-point array is allowed), widened by the time buffer, sorted
+        by point then start. One window per pass: consecutive points of a trajectory (1 m apart, times in order)
+        near the same point, with overlapping windows, make one window; windows of separate passes or of
+        different carts may overlap. ``exclude``: an owner or a collection of owners to leave out (the cart
         itself, a cart being rescued). Windows that end before ``t_from`` are of no interest and skipped."""
         skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
         r = np.full(len(pts), self.separation + 1.0) if radius is None else np.broadcast_to(
             np.asarray(radius, dtype=float), (len(pts),))
-        out: list[list[tuple[float, float, str]]] = [[] for _ in range(len(pts))]
-        if len(pts) == 0:
-            return out
-        buf = self.time_buffer_s
-        rmax = float(r.max())
-        lo_xy = pts.min(axis=0) - rmax
-        hi_xy = pts.max(axis=0) + rmax
-        route_tree = None
-        for owner, traj in self.trajectories.items():
-            if owner in skip:
-                continue
-            t_in, t_out = traj.windows
-            if float(t_out.max()) + buf < t_from:
-                continue  # over before this route starts
-            all_xy = traj.tree.data
-            if (all_xy[:, 0].max() < lo_xy[0] or all_xy[:, 0].min() > hi_xy[0]
-                    or all_xy[:, 1].max() < lo_xy[1] or all_xy[:, 1].min() > hi_xy[1]):
-                continue  # nowhere near
-            if route_tree is None:
-                route_tree = cKDTree(pts)
-            pairs = route_tree.sparse_distance_matrix(traj.tree, rmax, output_type="ndarray")
-            if len(pairs) == 0:
-                continue
-            i, j, d = pairs["i"], pairs["j"], pairs["v"]
-            keep = d <= r[i]
-            i, j = i[keep], j[keep]
-            lo = t_in[j] - buf
-            hi = t_out[j] + buf
-            keep = hi >= t_from
-            i, lo, hi = i[keep], lo[keep], hi[keep]
-            if len(i) == 0:
-                continue
-            j = j[keep]
-            # One window per pass: consecutive points of the trajectory (1 m apart, times in order) near the same
-            # point, with overlapping windows, are one window. Windows of separate passes may still overlap;
-            # every user of the windows allows for that.
-            order = np.lexsort((j, i))
-            i, j, lo, hi = i[order], j[order], lo[order], hi[order]
-            starts = np.flatnonzero(np.r_[True, (i[1:] != i[:-1]) | (j[1:] != j[:-1] + 1) | (lo[1:] > hi[:-1])])
-            run_lo = np.minimum.reduceat(lo, starts)
-            run_hi = np.maximum.reduceat(hi, starts)
-            for k, a, b in zip(i[starts].tolist(), run_lo.tolist(), run_hi.tolist(), strict=True):
-                out[k].append((a, b, owner))
-        for k in range(len(out)):
-            if len(out[k]) > 1:
-                out[k].sort()
-        return out
+        owners: list[str] = []
+        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        if len(pts):
+            buf = self.time_buffer_s
+            rmax = float(r.max())
+            lo_xy = pts.min(axis=0) - rmax
+            hi_xy = pts.max(axis=0) + rmax
+            route_tree = None
+            for owner, traj in self.trajectories.items():
+                if owner in skip:
+                    continue
+                t_in, t_out = traj.windows
+                if float(t_out.max()) + buf < t_from:
+                    continue  # over before this route starts
+                box_lo, box_hi = traj.box
+                if (box_hi[0] < lo_xy[0] or box_lo[0] > hi_xy[0] or box_hi[1] < lo_xy[1] or box_lo[1] > hi_xy[1]):
+                    continue  # nowhere near
+                if route_tree is None:
+                    route_tree = cKDTree(pts)
+                pairs = route_tree.sparse_distance_matrix(traj.tree, rmax, output_type="ndarray")
+                if len(pairs) == 0:
+                    continue
+                i, j, d = pairs["i"], pairs["j"], pairs["v"]
+                keep = (d <= r[i]) & (t_out[j] + buf >= t_from)
+                i, j = i[keep], j[keep]
+                if len(i) == 0:
+                    continue
+                order = np.lexsort((j, i))
+                i, j = i[order], j[order]
+                lo = t_in[j] - buf
+                hi = t_out[j] + buf
+                starts = np.flatnonzero(np.r_[True, (i[1:] != i[:-1]) | (j[1:] != j[:-1] + 1) | (lo[1:] > hi[:-1])])
+                parts.append((i[starts], np.minimum.reduceat(lo, starts), np.maximum.reduceat(hi, starts),
+                              np.full(len(starts), len(owners), dtype=np.int64)))
+                owners.append(owner)
+        if not parts:
+            e = np.zeros(0)
+            return Windows(len(pts), np.zeros(0, dtype=np.int64), e, e, np.zeros(0, dtype=np.int64), owners)
+        point, lo, hi, own = (np.concatenate(x) for x in zip(*parts, strict=True))
+        return Windows(len(pts), point, lo, hi, own, owners).sorted()
+
+
+@dataclass
+class Windows:
+    """Unsafe time windows of a route's points, flat: window k is ``[lo[k], hi[k]]`` (seconds) at point
+    ``point[k]``, caused by cart ``owners[owner[k]]``."""
+
+    n: int
+    point: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    owner: np.ndarray
+    owners: list[str]
+
+    def sorted(self) -> Windows:
+        order = np.lexsort((self.hi, self.lo, self.point))
+        return Windows(self.n, self.point[order], self.lo[order], self.hi[order], self.owner[order], self.owners)
+
+    def offsets(self) -> np.ndarray:
+        """``offsets[i]:offsets[i + 1]`` are the windows of point i (the windows must be sorted)."""
+        return np.searchsorted(self.point, np.arange(self.n + 1))
+
+    def with_extra(self, points: np.ndarray, extra: Windows) -> Windows:
+        """These windows and ``extra``'s (computed for other points), the latter put at ``points[j]``."""
+        owners = list(self.owners)
+        remap = np.array([_index(owners, o) for o in extra.owners], dtype=np.int64)
+        return Windows(self.n, np.r_[self.point, np.asarray(points, dtype=np.int64)[extra.point]],
+                       np.r_[self.lo, extra.lo], np.r_[self.hi, extra.hi],
+                       np.r_[self.owner, remap[extra.owner] if len(extra.owner) else extra.owner], owners).sorted()
+
+    def first_conflict(self, t_in: np.ndarray, t_out: np.ndarray) -> tuple[int, str] | None:
+        """The first point (and the cart) whose window overlaps the time the route is there, or None."""
+        hit = np.flatnonzero((self.lo < t_out[self.point]) & (self.hi > t_in[self.point]))
+        if len(hit) == 0:
+            return None
+        k = int(hit[0])
+        return int(self.point[k]), self.owners[int(self.owner[k])]
+
+
+def _index(items: list[str], item: str) -> int:
+    if item not in items:
+        items.append(item)
+    return items.index(item)
 
 
 @dataclass
@@ -282,32 +348,36 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     limits = limits or Limits()
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     skip = {owner, *ignore}
-    windows = table.unsafe_windows(xy, exclude=skip, t_from=t0)
+    windows = table.window_arrays(xy, exclude=skip, t_from=t0)
     circles = [(i, c, r) for i, cs in (sweeps or {}).items() if 0 <= i < len(xy) for c, r in cs]
     if circles:  # a point within the separation of a swept circle is within separation + radius of its centre
-        extra = table.unsafe_windows(np.array([c for _i, c, _r in circles], dtype=float), exclude=skip,
-                                     radius=np.array([table.separation + 1.0 + r for _i, _c, r in circles]), t_from=t0)
-        for (i, _c, _r), w in zip(circles, extra, strict=True):
-            if w:
-                windows[i] = sorted(windows[i] + w)
+        extra = table.window_arrays(np.array([c for _i, c, _r in circles], dtype=float), exclude=skip,
+                                    radius=np.array([table.separation + 1.0 + r for _i, _c, r in circles]), t_from=t0)
+        windows = windows.with_extra(np.array([i for i, _c, _r in circles]), extra)
+    iv_off, iv_lo, iv_hi = safe_intervals_kernel(len(xy), windows.offsets(), windows.lo, windows.hi, float(t0))
     nominal_in, nominal_out = time_route(xy, t0, vmax, limits, dwell, {})
     nominal = float(nominal_in[-1])
     travel = nominal_in[1:] - nominal_out[:-1]  # driving time of each segment without holds
+    dwell_arr = np.zeros(len(xy))
+    for i, v in dwell.items():
+        if 0 <= i < len(xy):
+            dwell_arr[i] += v
+    last_stay = float(dwell_arr[-1] + park_s)
     stop_loss = vmax / limits.max_accel_mps2  # time lost braking to a hold and pulling away again
     pad = 0.0
     last = None
     for attempt in range(attempts):
-        holds = _sipp(windows, t0, travel, dwell, stop_loss + pad, park_s, min_hold_index)
-        if holds is None:
+        ok, leave = sipp_kernel(iv_off, iv_lo, iv_hi, float(t0), travel, dwell_arr, stop_loss + pad, last_stay,
+                                min_hold_index)
+        if not ok:
             t_in, t_out = nominal_in, nominal_out
-            hit = _first_conflict(windows, t_in, _parked(t_out, park_s))
-            conflict = (hit[0], hit[1][2]) if hit else None
+            conflict = windows.first_conflict(t_in, _parked(t_out, park_s))
             return Schedule(t_in, _parked(t_out, park_s), {}, False, conflict, attempt, nominal)
+        holds = {int(i): float(leave[i]) for i in np.flatnonzero(~np.isnan(leave))}
         t_in, t_out = time_route(xy, t0, vmax, limits, dwell, holds)
-        hit = _first_conflict(windows, t_in, _parked(t_out, park_s))
-        last = Schedule(t_in, _parked(t_out, park_s), holds, hit is None, None if hit is None else (hit[0], hit[1][2]),
-                        attempt, nominal)
-        if hit is None:
+        conflict = windows.first_conflict(t_in, _parked(t_out, park_s))
+        last = Schedule(t_in, _parked(t_out, park_s), holds, conflict is None, conflict, attempt, nominal)
+        if conflict is None:
             return last
         pad += 2.0
     return last
@@ -317,81 +387,6 @@ def _parked(t_out: np.ndarray, park_s: float) -> np.ndarray:
     out = t_out.copy()
     out[-1] = out[-1] + park_s
     return out
-
-
-def _safe_intervals(windows: list[tuple[float, float, str]], t0: float) -> list[tuple[float, float]]:
-    free = []
-    cur = t0
-    for lo, hi, _ in windows:
-        if hi <= cur:
-            continue
-        if lo > cur:
-            free.append((cur, lo))
-        cur = max(cur, hi)
-        if not math.isfinite(cur):
-            break
-    if math.isfinite(cur):
-        free.append((cur, INF))
-    return free
-
-
-def _sipp(windows, t0, travel, dwell, stop_loss, park_s, min_hold_index):
-    """Earliest-arrival pass over (waypoint, safe interval); returns holds {waypoint: leave at} or None."""
-    n = len(windows)
-    intervals = [_safe_intervals(sorted(w), t0) for w in windows]
-    # best[i][k] = (arrival, parent k at i-1, departure from i-1, waited at i-1)
-    best: list[list[tuple[float, int, float, bool] | None]] = [[None] * len(iv) for iv in intervals]
-    for k, (a, b) in enumerate(intervals[0]):
-        if a <= t0 < b:
-            best[0][k] = (t0, -1, t0, False)
-    for i in range(n - 1):
-        stay = dwell.get(i, 0.0)
-        for k, entry in enumerate(best[i]):
-            if entry is None:
-                continue
-            arrive = entry[0]
-            hi_i = intervals[i][k][1]
-            ready = arrive + stay  # must stand here at least this long
-            if ready > hi_i:
-                continue
-            for k2, (lo, hi) in enumerate(intervals[i + 1]):
-                # Moving from i to i+1 the cart is near both: the whole move must fall inside a safe interval
-                # of each (this also rules out swapping places with a cart coming the other way).
-                leave = max(ready, lo)
-                waited = leave > ready + 1e-9
-                if waited and i < min_hold_index:
-                    continue
-                cand = leave + travel[i] + (stop_loss if waited else 0.0)
-                if cand >= min(hi, hi_i):
-                    continue
-                old = best[i + 1][k2]
-                if old is None or cand < old[0]:
-                    best[i + 1][k2] = (cand, k, leave, waited)
-    last_stay = dwell.get(n - 1, 0.0) + park_s
-    finals = [(e[0], k) for k, e in enumerate(best[n - 1]) if e is not None
-              and e[0] + last_stay <= intervals[n - 1][k][1]]
-    if not finals:
-        return None
-    _, k = min(finals)
-    holds = {}
-    for i in range(n - 1, 0, -1):
-        _arrival, parent, leave, waited = best[i][k]
-        if waited:
-            holds[i - 1] = leave
-        k = parent
-    return holds
-
-
-def _clear(windows: list[tuple[float, float, str]], a: float, b: float) -> bool:
-    return all(not (lo < b and hi > a) for lo, hi, _ in windows)
-
-
-def _first_conflict(windows, t_in, t_out):
-    for j in range(len(t_in)):
-        for w in windows[j]:
-            if w[0] < t_out[j] and w[1] > t_in[j]:
-                return j, w
-    return None
 
 
 # --- checking ---------------------------------------------------------------------------------------------------

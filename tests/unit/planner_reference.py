@@ -59,3 +59,72 @@ def assert_valid_path(cost: np.ndarray, cells: np.ndarray, start, goal) -> float
             assert np.isfinite(cost[r0, c1]) and np.isfinite(cost[r1, c0]), f"corner cut at ({r0},{c0})->({r1},{c1})"
         total += (SQRT2 if dr and dc else 1.0) * cost[r1, c1]
     return total
+
+
+# --- safe-interval scheduling: the straightforward Python version of planner._kernels.sipp_kernel ----------------
+INF = float("inf")
+
+
+def safe_intervals(windows: list[tuple[float, float, str]], t0: float) -> list[tuple[float, float]]:
+    free = []
+    cur = t0
+    for lo, hi, _ in windows:
+        if hi <= cur:
+            continue
+        if lo > cur:
+            free.append((cur, lo))
+        cur = max(cur, hi)
+        if cur == INF:
+            break
+    if cur != INF:
+        free.append((cur, INF))
+    return free
+
+
+def sipp(windows, t0, travel, dwell, stop_loss, park_s, min_hold_index):
+    """Earliest-arrival pass over (waypoint, safe interval); returns holds {waypoint: leave at} or None."""
+    n = len(windows)
+    intervals = [safe_intervals(sorted(w), t0) for w in windows]
+    # best[i][k] = (arrival, parent k at i-1, departure from i-1, waited at i-1)
+    best: list[list[tuple[float, int, float, bool] | None]] = [[None] * len(iv) for iv in intervals]
+    for k, (a, b) in enumerate(intervals[0]):
+        if a <= t0 < b:
+            best[0][k] = (t0, -1, t0, False)
+    for i in range(n - 1):
+        stay = dwell.get(i, 0.0)
+        for k, entry in enumerate(best[i]):
+            if entry is None:
+                continue
+            arrive = entry[0]
+            hi_i = intervals[i][k][1]
+            ready = arrive + stay  # must stand here at least this long
+            if ready > hi_i:
+                continue
+            for k2, (lo, hi) in enumerate(intervals[i + 1]):
+                # Moving from i to i+1 the cart is near both: the whole move must fall inside a safe interval
+                # of each (this also rules out swapping places with a cart coming the other way).
+                leave = max(ready, lo)
+                waited = leave > ready + 1e-9
+                if waited and i < min_hold_index:
+                    continue
+                cand = leave + travel[i] + (stop_loss if waited else 0.0)
+                if cand >= min(hi, hi_i):
+                    continue
+                old = best[i + 1][k2]
+                if old is None or cand < old[0]:
+                    best[i + 1][k2] = (cand, k, leave, waited)
+    last_stay = dwell.get(n - 1, 0.0) + park_s
+    finals = [(e[0], k) for k, e in enumerate(best[n - 1]) if e is not None
+              and e[0] + last_stay <= intervals[n - 1][k][1]]
+    if not finals:
+        return None
+    _, k = min(finals)
+    holds = {}
+    for i in range(n - 1, 0, -1):
+        _arrival, parent, leave, waited = best[i][k]
+        if waited:
+            holds[i - 1] = leave
+        k = parent
+    return holds
+
+

@@ -189,3 +189,27 @@ def test_core_reports_malformed_payloads_and_publishes_at_its_rates():
     assert states[-1].boot_id == core.boot_id and states[-1].mode == "idle"
     assert [p.seq for p in poses] == sorted(p.seq for p in poses)
     assert np.isclose(poses[-1].ts, 1.0e9 + mono)
+
+
+def test_an_update_during_a_wait_stop_releases_the_cart_at_once():
+    s = Sim()
+    hold = [0.0] * 4 + [1.0e6] * (len(LINE) - 4)  # a wait at waypoint 4 (20 m) that would last ~11 days
+    s.ex.receive(order("o1", 0, stops=(Stop(index=4, action="wait"),), schedule=tuple(hold)), s.now, sched_origin=0.0)
+    assert s.run(100, until=lambda s: s.ex.mode == "waiting")
+    assert abs(s.vehicle.x - 20.0) < 0.6
+    assert not s.run(20, until=lambda s: s.ex.mode != "waiting")  # it really waits
+    assert s.ex.receive(order("o1", 1), s.now) == "update"  # the release: the same route, no wait
+    assert s.ex.update_id == 1 and s.ex.mode == "driving"
+    assert s.run(200, until=lambda s: s.ex.status == "completed")
+
+
+def test_a_waypoint_due_in_hours_stops_the_cart_where_it_is():
+    # The wait of a stop short was already behind the cart when the update came: it must stop, not creep on.
+    s = Sim()
+    s.ex.receive(order("o1", 0, schedule=tuple([0.0] * 3 + [1.0e6] * (len(LINE) - 3))), s.now, sched_origin=0.0)
+    s.run(60)
+    assert s.vehicle.speed == pytest.approx(0.0, abs=1e-6)
+    assert 10.0 <= s.vehicle.x < 15.0  # past waypoint 2, short of waypoint 3
+    x = s.vehicle.x
+    s.run(60)
+    assert s.vehicle.x == pytest.approx(x, abs=1e-6) and s.ex.status == "active"

@@ -159,6 +159,11 @@ def test_a_cart_lost_on_a_one_lane_path_makes_the_one_behind_stop_short_and_driv
     hold = [o for cid, o in fleet.orders_sent if cid == "c01" and o.schedule and max(o.schedule) >= HOLD_S]
     assert hold, "c01 was not told to stop short"
     assert any(s.action == "wait" and hold[-1].schedule[s.index] >= HOLD_S for s in hold[-1].stops)
+    # The wait is the first endless stop (a pickup or drop-off before it keeps its own length), never the last.
+    (wait,) = [s for s in hold[-1].stops if s.action == "wait"]
+    assert all(hold[-1].schedule[s.index] < HOLD_S for s in hold[-1].stops if s.index < wait.index)
+    assert min(i for i, v in enumerate(hold[-1].schedule) if v >= HOLD_S) == wait.index
+    assert wait.index < len(hold[-1].waypoints) - 1
     # Held: for a while it stays well clear of where the dispatcher last saw c02 (which cannot be planned around).
     told = lambda: any("waited stopped short" in text for _ts, _lvl, text in fleet.core.notices)  # noqa: E731
     fleet.run_until(lambda: False, max_s=10)
@@ -204,3 +209,36 @@ def test_a_cart_making_way_prefers_a_spot_it_can_reach_without_turning_round():
     x_of = lambda cell: planner.course.cell_to_xy(*cell)[0]  # noqa: E731
     assert east and west
     assert x_of(east[0]) > here[0] and x_of(west[0]) < here[0]
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_compiled_safe_interval_pass_equals_the_plain_python_one(seed):
+    from planner._kernels import safe_intervals_kernel, sipp_kernel
+
+    from .planner_reference import sipp
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 40))
+    windows = []
+    for _ in range(n):
+        w = []
+        for _ in range(int(rng.poisson(1.0))):
+            a = float(rng.uniform(-20, 120))
+            b = a + float(rng.exponential(15.0)) if rng.random() > 0.05 else np.inf
+            w.append((a, b, "x"))
+        windows.append(sorted(w))
+    travel = rng.uniform(0.2, 3.0, n - 1)
+    dwell = {int(i): float(rng.uniform(0, 10)) for i in rng.choice(n, 2, replace=False)}
+    min_hold = int(rng.integers(0, 3))
+    want = sipp(windows, 0.0, travel, dwell, 3.0, 5.0, min_hold)
+    point = np.array([i for i, w in enumerate(windows) for _ in w], dtype=np.int64)
+    lo = np.array([a for w in windows for a, _b, _o in w])
+    hi = np.array([b for w in windows for _a, b, _o in w])
+    off = np.searchsorted(point, np.arange(n + 1))
+    iv_off, iv_lo, iv_hi = safe_intervals_kernel(n, off, lo, hi, 0.0)
+    dwell_arr = np.zeros(n)
+    for i, v in dwell.items():
+        dwell_arr[i] = v
+    ok, leave = sipp_kernel(iv_off, iv_lo, iv_hi, 0.0, travel, dwell_arr, 3.0, dwell_arr[-1] + 5.0, min_hold)
+    got = {int(i): float(leave[i]) for i in np.flatnonzero(~np.isnan(leave))} if ok else None
+    assert got == want
