@@ -8,6 +8,7 @@ in-process fleet used by the unit tests; no network), so the numbers are the pla
    Goal: p95 at most 100 ms.
 2. Delay: the same seeded stream of rides run with traffic on and off; trip time (request to completion) and
    the closest approach of any two carts (from their simulated positions).
+3. Dense runs: 14 carts, 40 rides, six seeds: every ride completed? closest approach, last resorts used.
 """
 
 from __future__ import annotations
@@ -108,6 +109,36 @@ def delay(quick: bool) -> dict:
     return out
 
 
+def dense(quick: bool) -> list[dict]:
+    """14 carts and 40 rides (a new rider every 10 simulated seconds) per seed, traffic on: whether every ride
+    completes, the closest approach of any two carts over the run, and how often the last resorts were used."""
+    from planner.traffic import min_separation, separation_m
+
+    out = []
+    for seed in (1, 2) if quick else (1, 2, 3, 4, 5, 6):
+        fleet = _fleet(14, traffic=True, speedup=5.0, record=True)
+        rng = random.Random(seed)
+        rides = []
+        for i, (a, b) in enumerate(_pairs(rng, 40)):
+            rides.append(fleet.request(a, b, f"s-{i}").ride_id)
+            fleet.run_until(lambda: False, max_s=2.0, dt=0.05)
+        fleet.run_until(lambda rides=rides, fleet=fleet: fleet.done(*rides), max_s=1500, dt=0.05)
+        tracks = {cid: (np.array([p[0] for p in pts]), np.array([(p[1], p[2]) for p in pts]))
+                  for cid, pts in fleet.tracks.items()}
+        seps = min_separation(tracks, dt=0.1)
+        c = fleet.core.counters
+        out.append({"seed": seed, "rides": len(rides),
+                    "completed": sum(1 for r in rides if fleet.core.rides[r].state == "completed"),
+                    "closest": min(d for d, _ in seps.values()),
+                    "too_close": sum(1 for d, _ in seps.values() if d < separation_m()),
+                    "near": c.get("near_misses", 0), "holds": c.get("traffic_holds", 0),
+                    "make_way": c.get("traffic_make_way", 0), "detours": c.get("traffic_detours", 0),
+                    "short": c.get("traffic_hold_short", 0), "stalls": c.get("traffic_stalls", 0),
+                    "sim_s": (fleet.t - 1.0e9) * fleet.speedup})
+        log.info("dense seed %d: %s", seed, out[-1])
+    return out
+
+
 def run(quick: bool) -> list[Section]:
     logging.getLogger("dispatcher").setLevel(logging.WARNING)
     logging.getLogger("cart_agent").setLevel(logging.WARNING)
@@ -147,4 +178,20 @@ def run(quick: bool) -> list[Section]:
            + ("it removes every close approach" if on["violating_pairs"] == 0 else
               f"**{on['violating_pairs']} pairs still came closer than the margin** (a bug to fix)")
            + f" ({off['violating_pairs']} pairs came closer than the margin without it).")
-    return [s1, s2]
+    log.info("dense traffic, several seeds")
+    rows = dense(quick)
+    s3 = Section("Traffic: dense runs, several seeds")
+    s3.add("14 carts, 40 rides per run (a new rider every 10 simulated seconds, seeded random trips between the "
+           "course's places), traffic on; closest approach from the carts' simulated positions every 0.1 s, "
+           f"against the separation of {2 * 1.342 + 1:.2f} m. Stops short and stalls are the last resorts "
+           "(a cart stopped because no clear route existed; a ride or cart reported to the operator after 120 s).")
+    s3.add()
+    s3.table(["seed", "completed", "closest approach m", "pairs too close", "near misses", "holds", "make-way",
+              "detours", "stops short", "stalls reported", "simulated s"],
+             [[r["seed"], f"{r['completed']}/{r['rides']}", r["closest"], r["too_close"], r["near"], r["holds"],
+               r["make_way"], r["detours"], r["short"], r["stalls"], r["sim_s"]] for r in rows])
+    done = sum(r["completed"] for r in rows)
+    total = sum(r["rides"] for r in rows)
+    s3.add(f"In all: {done}/{total} rides completed, {sum(r['too_close'] for r in rows)} pairs closer than the "
+           f"separation, closest approach {min(r['closest'] for r in rows):.2f} m.")
+    return [s1, s2, s3]

@@ -80,7 +80,10 @@ def warm_up(core: Dispatcher, enabled: bool) -> None:
         grid.grid.prepare_landmarks(8)  # exact A* (and each segment of segmented A*) then expands far fewer cells
         log.info("landmark heuristic ready (%.1f s)", time.perf_counter() - t0)
     try:
-        core.planner.plan(grid.cell_of(names[0]), grid.cell_of(names[-1]))
+        route = core.planner.plan(grid.cell_of(names[0]), grid.cell_of(names[-1]))
+        if core.traffic is not None:  # compile the reservation kernels too; the trial reservation is removed
+            core.traffic.plan("warm-up", route.waypoints, [], time.time())
+            core.traffic.forget("warm-up")
     except RouteError as exc:
         log.warning("warm-up route failed: %s", exc)
     if enabled:

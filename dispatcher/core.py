@@ -829,6 +829,10 @@ class Dispatcher:
         avoid = self.traffic.standing_points(exclude=cart.cart_id)
         heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
         spots = make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, heading)
+        # If none of the nearest can be reached clear of the others (a cart waits for it on the way there, say),
+        # spots further off and in other directions.
+        spots += [c for c in make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, None, count=24,
+                                            rings=10) if c not in spots][::3]
         self._moving.add(cart.cart_id)
         try:
             for spot in spots:
@@ -1152,7 +1156,12 @@ class Dispatcher:
             rec = self.orders.get(cart.order_id) if cart and cart.order_id else None
             if cart is None or rec is None or rec.status != "active":
                 self._held.pop(cid, None)
-            elif cart.online and cart.xy is not None and now - since >= 3 * self.cfg.retry_s:
+                continue
+            traj = self.traffic.table.get(cid)
+            if (cart.online and cart.pose is not None and cart.pose.speed < 0.05 and traj is not None
+                    and math.dist(traj.xy[-1], cart.xy) > 0.3):
+                self.traffic.hold(cid, np.array([cart.xy]), now)  # it has stopped: reserve where it really stands
+            if cart.online and cart.xy is not None and now - since >= 3 * self.cfg.retry_s:
                 self._held[cid] = now
                 if (not self._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since
                         and self.sim(now - self._held_since[cid]) > STALL_NOTICE_S):

@@ -38,6 +38,7 @@ from .errors import RouteError
 log = logging.getLogger(__name__)
 
 TURN_RADIUS_M = 2.4  # the simulated cart's turning radius at full lock (wheelbase 1.65 m, 0.6 rad)
+SWEEP_RADIUS_M = TURN_RADIUS_M + 0.3  # the circle kept clear while it turns (pure pursuit swings out a little)
 
 
 @dataclass
@@ -120,10 +121,18 @@ class TrafficManager:
             if s["action"] == "turn":
                 i = int(s["index"])
                 if s.get("centres"):
-                    sweeps.setdefault(i, []).extend((tuple(c), TURN_RADIUS_M) for c in s["centres"])
+                    sweeps.setdefault(i, []).extend((tuple(c), SWEEP_RADIUS_M) for c in s["centres"])
                 else:  # side unknown: the disc of two radii around the point (reserved as two rings)
                     here = (float(wp[i, 0]), float(wp[i, 1]))
-                    sweeps.setdefault(i, []).extend([(here, TURN_RADIUS_M), (here, 2 * TURN_RADIUS_M)])
+                    sweeps.setdefault(i, []).extend([(here, SWEEP_RADIUS_M), (here, 2 * SWEEP_RADIUS_M)])
+        # After turning round the cart takes a few metres to get back onto its line: while it passes (or waits
+        # at) the waypoints there it is somewhere in the swept circle, which is kept clear and reserved for them too.
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))] if len(wp) > 1 else np.zeros(1)
+        for i in list(sweeps):
+            j = i + 1
+            while j < len(wp) and along[j] - along[i] <= 3 * TURN_RADIUS_M:
+                sweeps.setdefault(j, []).extend(c for c in sweeps[i] if c not in sweeps.get(j, []))
+                j += 1
         turns = set(sweeps)
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
                                min_hold_index=min_hold_index, ignore=ignore, sweeps=sweeps)
@@ -248,11 +257,12 @@ class PullOffs:
 
 
 def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
-                   clearance: float, heading: float | None = None, count: int = 4) -> list[tuple[int, int]]:
+                   clearance: float, heading: float | None = None, count: int = 4, rings: int = 2
+                   ) -> list[tuple[int, int]]:
     """Up to ``count`` reachable cells near ``xy`` (course metres), each at least ``clearance`` metres from the
-    route and from the ``avoid`` points, for an idle cart to wait at out of the way: from the nearest ring of
-    candidates (6 to 60 m) that has any, and the ring after it; spots ahead of ``heading`` (radians, the cart
-    need not turn round) first, then nearest first."""
+    route and from the ``avoid`` points, for an idle cart to wait at out of the way: from the nearest ``rings``
+    rings of candidates (6 to 60 m) that have any; spots ahead of ``heading`` (radians, the cart need not turn
+    round) first, then nearest first."""
     grid = planner.grid
     course = planner.course
     r0, c0 = course.xy_to_cell(*xy)
@@ -280,7 +290,7 @@ def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: l
             found.append((behind, math.hypot(x - xy[0], y - xy[1]), (r, c)))
         if len(found) > before:
             rings_with_spots += 1
-            if rings_with_spots == 2:
+            if rings_with_spots == rings:
                 break
     found.sort()
     return [cell for _b, _d, cell in found[:count]]

@@ -516,10 +516,11 @@ def safe_intervals_kernel(n, w_off, w_lo, w_hi, t0):
 
 
 @njit(cache=True, nogil=True)
-def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, min_hold_index):
+def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, can_hold):
     """Earliest-arrival pass over (waypoint, safe interval) along a route of ``n = len(iv_off) - 1`` waypoints:
     ``travel[i]`` seconds to drive from i to i + 1, ``dwell[i]`` seconds to stand at i, ``stop_loss`` seconds lost
-    by a hold, ``last_stay`` seconds to stand at the end. Moving from i to i + 1 must fall inside a safe interval
+    by a hold (allowed at waypoint i only where ``can_hold[i]``), ``last_stay`` seconds to stand at the end.
+    Moving from i to i + 1 must fall inside a safe interval
     of both. Returns ``(ok, leave)``: ``leave[i]`` is the time to leave waypoint i after a hold there, or NaN."""
     n = len(iv_off) - 1
     m = len(iv_lo)
@@ -546,7 +547,7 @@ def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, m
                 hi = iv_hi[k2]
                 leave = ready if ready >= lo else lo
                 w = leave > ready + 1e-9
-                if w and i < min_hold_index:
+                if w and not can_hold[i]:
                     continue
                 cand = leave + travel[i] + (stop_loss if w else 0.0)
                 if cand >= min(hi, hi_i):

@@ -176,17 +176,21 @@ class ReservationTable:
             out[k].append((a, b, w.owners[o]))
         return out
 
-    def window_arrays(self, points: np.ndarray, exclude=None, radius=None, t_from: float = -INF) -> Windows:
+    def window_arrays(self, points: np.ndarray, exclude=None, radius=None, t_from: float = -INF,
+                      still_slack: float = 0.0) -> Windows:
         """The time windows when another cart is within ``radius`` of each point (default: the separation plus
         one metre for the spacing of points; a per-point array is allowed), widened by the time buffer, sorted
         by point then start. One window per pass: consecutive points of a trajectory (1 m apart, times in order)
         near the same point, with overlapping windows, make one window; windows of separate passes or of
         different carts may overlap. ``exclude``: an owner or a collection of owners to leave out (the cart
-        itself, a cart being rescued). Windows that end before ``t_from`` are of no interest and skipped."""
+        itself, a cart being rescued). Windows that end before ``t_from`` are of no interest and skipped.
+        ``still_slack`` metres come off the radius for a cart standing at a single point (no spacing of its
+        points to allow for), when the points themselves are exact (a swept circle, not a route's waypoints)."""
         skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
         r = np.full(len(pts), self.separation + 1.0) if radius is None else np.broadcast_to(
             np.asarray(radius, dtype=float), (len(pts),))
+        r_still = r - still_slack
         owners: list[str] = []
         parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         if len(pts):
@@ -210,7 +214,8 @@ class ReservationTable:
                 if len(pairs) == 0:
                     continue
                 i, j, d = pairs["i"], pairs["j"], pairs["v"]
-                keep = (d <= r[i]) & (t_out[j] + buf >= t_from)
+                keep = (d <= (r_still[i] if len(traj.xy) == 1 and traj.halo_xy is None else r[i])) & (
+                    t_out[j] + buf >= t_from)
                 i, j = i[keep], j[keep]
                 if len(i) == 0:
                     continue
@@ -348,11 +353,12 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     limits = limits or Limits()
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     skip = {owner, *ignore}
-    windows = table.window_arrays(xy, exclude=skip, t_from=t0)
+    windows = _leaving(table, xy, table.window_arrays(xy, exclude=skip, t_from=t0))
     circles = [(i, c, r) for i, cs in (sweeps or {}).items() if 0 <= i < len(xy) for c, r in cs]
     if circles:  # a point within the separation of a swept circle is within separation + radius of its centre
         extra = table.window_arrays(np.array([c for _i, c, _r in circles], dtype=float), exclude=skip,
-                                    radius=np.array([table.separation + 1.0 + r for _i, _c, r in circles]), t_from=t0)
+                                    radius=np.array([table.separation + 1.0 + r for _i, _c, r in circles]), t_from=t0,
+                                    still_slack=1.0)
         windows = windows.with_extra(np.array([i for i, _c, _r in circles]), extra)
     iv_off, iv_lo, iv_hi = safe_intervals_kernel(len(xy), windows.offsets(), windows.lo, windows.hi, float(t0))
     nominal_in, nominal_out = time_route(xy, t0, vmax, limits, dwell, {})
@@ -363,12 +369,13 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
         if 0 <= i < len(xy):
             dwell_arr[i] += v
     last_stay = float(dwell_arr[-1] + park_s)
+    can_hold = np.arange(len(xy)) >= min_hold_index
     stop_loss = vmax / limits.max_accel_mps2  # time lost braking to a hold and pulling away again
     pad = 0.0
     last = None
     for attempt in range(attempts):
         ok, leave = sipp_kernel(iv_off, iv_lo, iv_hi, float(t0), travel, dwell_arr, stop_loss + pad, last_stay,
-                                min_hold_index)
+                                can_hold)
         if not ok:
             t_in, t_out = nominal_in, nominal_out
             conflict = windows.first_conflict(t_in, _parked(t_out, park_s))
@@ -381,6 +388,31 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
             return last
         pad += 2.0
     return last
+
+
+def _leaving(table: ReservationTable, xy: np.ndarray, windows: Windows) -> Windows:
+    """Carts parked close together (a cart barn, a queue at the clubhouse) must be able to leave: the windows of
+    a cart standing at one point within the separation of the route's start are dropped at the first waypoints,
+    as long as the route moves away from it (it never comes closer than it already is). A turn at the start is
+    still kept clear of them (its swept circle is checked apart)."""
+    if not len(windows.point):
+        return windows
+    drop = np.zeros(len(windows.point), dtype=bool)
+    for o, owner in enumerate(windows.owners):
+        traj = table.get(owner)
+        if traj is None or len(traj.xy) != 1:
+            continue
+        d = np.hypot(xy[:, 0] - traj.xy[0, 0], xy[:, 1] - traj.xy[0, 1])
+        if d[0] >= table.separation + 1.0:
+            continue
+        bad = np.flatnonzero((np.diff(d) < -0.05) | (d[1:] >= table.separation + 1.0))
+        prefix = int(bad[0]) + 1 if len(bad) else len(d)  # waypoints 0 .. prefix - 1 only move away
+        drop |= (windows.owner == o) & (windows.point < prefix)
+    if not drop.any():
+        return windows
+    keep = ~drop
+    return Windows(windows.n, windows.point[keep], windows.lo[keep], windows.hi[keep], windows.owner[keep],
+                   windows.owners)
 
 
 def _parked(t_out: np.ndarray, park_s: float) -> np.ndarray:

@@ -239,6 +239,22 @@ def test_compiled_safe_interval_pass_equals_the_plain_python_one(seed):
     dwell_arr = np.zeros(n)
     for i, v in dwell.items():
         dwell_arr[i] = v
-    ok, leave = sipp_kernel(iv_off, iv_lo, iv_hi, 0.0, travel, dwell_arr, 3.0, dwell_arr[-1] + 5.0, min_hold)
+    ok, leave = sipp_kernel(iv_off, iv_lo, iv_hi, 0.0, travel, dwell_arr, 3.0, dwell_arr[-1] + 5.0,
+                            np.arange(n) >= min_hold)
     got = {int(i): float(leave[i]) for i in np.flatnonzero(~np.isnan(leave))} if ok else None
     assert got == want
+
+
+
+def test_a_cart_parked_beside_others_can_pull_out_but_not_drive_through_them():
+    table = ReservationTable()
+    for k, y in enumerate((-2.0, 2.0)):  # parked 2 m to each side of the start, for good
+        table.put(stationary(f"P{k}", 0.0, y, 0.0))
+    away = lane(0, 40)
+    assert schedule_route(table, "A", away, 0.0, {}).ok  # it drives away from both
+    table.put(stationary("Q", 20.0, 1.0, 0.0))  # one parked further along its way
+    blocked = schedule_route(table, "A", away, 0.0, {})
+    assert not blocked.ok and blocked.conflict[1] == "Q"
+    back = np.vstack([lane(0, -10), lane(-10, 0)[1:]])  # out and back: it would come close to them again
+    returning = schedule_route(table, "A", back, 0.0, {}, park_s=0.0)
+    assert not returning.ok and returning.conflict[1] in ("P0", "P1") and returning.conflict[0] > 0
