@@ -104,8 +104,13 @@ def load_settings(argv: list[str] | None) -> dict:
     return settings
 
 
+FLEET_SPACING_M = 8.0  # between the start positions of a --fleet's carts: room to turn round (2.7 m) past the separation
+
+
 def start_poses(course, start: str, count: int) -> list[tuple[float, float]]:
-    """Course-metre start positions: the start place (or x,y), and for a fleet distinct reachable cells near it."""
+    """Course-metre start positions: the start place (or x,y), and for a fleet reachable cells near it, at least
+    ``FLEET_SPACING_M`` apart (parking bays: carts parked closer than the dispatcher's separation could not all
+    pull out)."""
     grid = course.planning_grid()
     if "," in start:
         try:
@@ -122,7 +127,13 @@ def start_poses(course, start: str, count: int) -> list[tuple[float, float]]:
         return [course.cell_to_xy(*cell)]
     free = np.argwhere(grid.grid.components == grid.main_component)
     d = np.hypot(free[:, 0] - cell[0], free[:, 1] - cell[1])
-    picks = free[np.argsort(d, kind="stable")[: count * 9 : 9]]
+    spacing = FLEET_SPACING_M / course.resolution_m
+    picks: list[np.ndarray] = []
+    for rc in free[np.argsort(d, kind="stable")]:
+        if not picks or np.min(np.hypot(*(np.asarray(picks) - rc).T)) >= spacing:
+            picks.append(rc)
+            if len(picks) == count:
+                break
     return [course.cell_to_xy(int(r), int(c)) for r, c in picks]
 
 

@@ -50,6 +50,10 @@ from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make
 log = logging.getLogger(__name__)
 
 MAX_FINISHED = 20_000  # ended rides kept in memory (all stay in the journal)
+MAX_FAILED_FITS = 3  # failed fits (each may try make-way and a detour) per window before matching pauses
+FAILED_FITS_WINDOW_S = 0.5  # (wall)
+MAX_MOVERS = 3  # idle carts asked to make way for one route before it is detoured instead
+MAKE_WAY_PER_TICK = 2  # idle carts sent out of the way unprompted per tick (each may try 8 spots); the rest wait
 HOLD_S = 1.0e6  # (sim) schedule time of a stop-short wait: it ends only when a replan releases the cart
 STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
 TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4 s), plus slowing and pulling away
@@ -186,6 +190,7 @@ class Dispatcher:
         self._last_eta: float | None = None
         self._stall_since: dict[str, float] = {}  # ride -> when fitting it into traffic first failed
         self._stall_told: set[str] = set()  # carts whose route is being fitted (never asked to make way meanwhile)
+        self._fail_window: tuple[float, int] = (0.0, 0)  # (start, failed fits in it): see MAX_FAILED_FITS
         self._fit_backoff: dict[tuple[str, str], float] = {}  # (ride, cart) -> when a failed fit may be retried
         self._charger_use: dict[str, str] = {}
         if recovered:
@@ -653,13 +658,18 @@ class Dispatcher:
                                for r in window])
             ages = np.array([self.sim(now - r.queued_ts) for r in window])
             priority = np.array([r.rescue for r in window])
+            if now - self._fail_window[0] >= FAILED_FITS_WINDOW_S:
+                self._fail_window = (now, 0)
             for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
                 key = (window[ri].ride_id, free[ci].cart_id)
                 if self._fit_backoff.get(key, 0.0) > now:
                     continue
+                if self._fail_window[1] >= MAX_FAILED_FITS:
+                    break  # bounded work: the others are tried once the window is over
                 try:
                     self._assign(window[ri], free[ci], cells[ci], now)
                 except RouteError as exc:
+                    self._fail_window = (self._fail_window[0], self._fail_window[1] + 1)
                     self._fit_backoff[key] = now + 2 * self.cfg.retry_s
                     if len(self._fit_backoff) > 4096:
                         self._fit_backoff = {k: v for k, v in self._fit_backoff.items() if v > now}
@@ -722,7 +732,7 @@ class Dispatcher:
             try:
                 routes.append(self.planner.plan(a, b, grid=grid) if (i == 0 or grid is not None) else self._leg(a, b))
             except RouteError:
-                if action != "park":
+                if action != "park" or i == 0:  # a make-way order's only leg is a park leg too
                     raise
                 legs = legs[:i]  # no way to pull off: the ride simply ends at the drop-off
                 break
@@ -752,7 +762,7 @@ class Dispatcher:
         plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
         if not plan.ok and kind != "park":  # a cart making way never asks others to make way (no ping-pong)
             movers = [m for m in self.traffic.standing_near_route(built["wp"], {cart.cart_id, *ignore})
-                      if self._can_make_way(m) and m not in self._moving]
+                      if self._can_make_way(m) and m not in self._moving][:MAX_MOVERS]
             self._moving.add(cart.cart_id)
             try:
                 for m in movers:
@@ -761,7 +771,7 @@ class Dispatcher:
                 self._moving.discard(cart.cart_id)
             if movers:
                 plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
-        if not plan.ok:
+        if not plan.ok and kind != "park":  # a cart making way tries another spot instead
             # Detour the leg where the conflict is: around carts standing for good, and off the route of the cart
             # in the way where there is room (alongside a path, on the rough).
             ends = [start] + ([target] if target else []) + (
@@ -831,8 +841,8 @@ class Dispatcher:
         spots = make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, heading)
         # If none of the nearest can be reached clear of the others (a cart waits for it on the way there, say),
         # spots further off and in other directions.
-        spots += [c for c in make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, None, count=24,
-                                            rings=10) if c not in spots][::3]
+        spots += [c for c in make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, None, count=16,
+                                            rings=10) if c not in spots][::4]
         self._moving.add(cart.cart_id)
         try:
             for spot in spots:
@@ -1134,12 +1144,15 @@ class Dispatcher:
     def _traffic_tick(self, now: float) -> None:
         """Keep the reservations of idle carts where they stand, and watch for carts coming too close."""
         online = [c for c in self.carts.values() if c.online and c.xy is not None]
+        budget = MAKE_WAY_PER_TICK
         for cart in online:
             if cart.task is None:
                 self._reserve_idle(cart, now)
                 last = self._make_way_sent.get(cart.cart_id, -1e18)
                 if (now - last > 3 * self.cfg.retry_s and self._can_make_way(cart.cart_id)
+                        and budget > 0  # the rest wait for the next tick
                         and self.traffic.needed_elsewhere(cart.cart_id, cart.xy, now)):
+                    budget -= 1
                     self._make_way_sent[cart.cart_id] = now
                     needers = self.traffic.owners_near(cart.xy, now, exclude=cart.cart_id)
                     route = np.vstack([self.traffic.table.get(o).xy for o in needers])

@@ -375,3 +375,12 @@ def test_a_cart_reporting_a_fault_with_the_rider_aboard_is_handled_once():
     assert "reported fault" in f.core.incidents[next(iter(f.core.incidents))].text
     assert f.run_until(lambda: f.done(ride), max_s=900)
     assert f.states(ride)[-1] == "completed" and f.ride(ride).cart_id == "cart-02"
+
+
+def test_a_make_way_order_to_an_unreachable_spot_is_a_route_error_not_a_crash():
+    from dispatcher.errors import RouteError
+
+    fleet = Fleet({"c01": "a"})
+    start = fleet.planner.grid.cell_of("a")
+    with pytest.raises(RouteError):
+        fleet.core._build("park", start, target=(60, 100))  # the island in the pond: dry, but no way there
