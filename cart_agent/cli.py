@@ -128,13 +128,24 @@ def start_poses(course, start: str, count: int) -> list[tuple[float, float]]:
     free = np.argwhere(grid.grid.components == grid.main_component)
     d = np.hypot(free[:, 0] - cell[0], free[:, 1] - cell[1])
     spacing = FLEET_SPACING_M / course.resolution_m
-    picks: list[np.ndarray] = []
-    for rc in free[np.argsort(d, kind="stable")]:
-        if not picks or np.min(np.hypot(*(np.asarray(picks) - rc).T)) >= spacing:
-            picks.append(rc)
-            if len(picks) == count:
-                break
-    return [course.cell_to_xy(int(r), int(c)) for r, c in picks]
+    k = int(math.ceil(spacing))
+    taken = np.zeros(grid.grid.components.shape, dtype=bool)  # cells closer than the spacing to a pick
+    rr, cc = np.ogrid[-k : k + 1, -k : k + 1]
+    disc = rr * rr + cc * cc < spacing * spacing
+    rows, cols = taken.shape
+    picks: list[tuple[int, int]] = []
+    for r, c in free[np.argsort(d, kind="stable")].tolist():
+        if taken[r, c]:
+            continue
+        picks.append((r, c))
+        if len(picks) == count:
+            break
+        r0, r1, c0, c1 = max(r - k, 0), min(r + k + 1, rows), max(c - k, 0), min(c + k + 1, cols)
+        taken[r0:r1, c0:c1] |= disc[r0 - r + k : r1 - r + k, c0 - c + k : c1 - c + k]
+    if len(picks) < count:
+        raise ConfigError(f"--fleet {count}: only {len(picks)} start positions {FLEET_SPACING_M:.0f} m apart fit on "
+                          f"the course; use fewer carts")
+    return [course.cell_to_xy(r, c) for r, c in picks]
 
 
 def main(argv: list[str] | None = None) -> int:

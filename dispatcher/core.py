@@ -52,7 +52,7 @@ log = logging.getLogger(__name__)
 MAX_FINISHED = 20_000  # ended rides kept in memory (all stay in the journal)
 MAX_FAILED_FITS = 3  # failed fits (each may try make-way and a detour) per window before matching pauses
 FAILED_FITS_WINDOW_S = 0.5  # (wall)
-MAX_MOVERS = 3  # idle carts asked to make way for one route before it is detoured instead
+MAX_MOVERS = 8  # idle carts asked to make way for one route before it is detoured instead
 MAKE_WAY_PER_TICK = 2  # idle carts sent out of the way unprompted per tick (each may try 8 spots); the rest wait
 HOLD_S = 1.0e6  # (sim) schedule time of a stop-short wait: it ends only when a replan releases the cart
 STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
@@ -658,14 +658,14 @@ class Dispatcher:
                                for r in window])
             ages = np.array([self.sim(now - r.queued_ts) for r in window])
             priority = np.array([r.rescue for r in window])
-            if now - self._fail_window[0] >= FAILED_FITS_WINDOW_S:
+            if not 0.0 <= now - self._fail_window[0] < FAILED_FITS_WINDOW_S:  # (a clock stepped back resets it too)
                 self._fail_window = (now, 0)
             for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
                 key = (window[ri].ride_id, free[ci].cart_id)
                 if self._fit_backoff.get(key, 0.0) > now:
                     continue
-                if self._fail_window[1] >= MAX_FAILED_FITS:
-                    break  # bounded work: the others are tried once the window is over
+                if self._fail_window[1] >= MAX_FAILED_FITS and not window[ri].rescue:
+                    continue  # bounded work: the others are tried once the window is over (a rescue always)
                 try:
                     self._assign(window[ri], free[ci], cells[ci], now)
                 except RouteError as exc:
@@ -841,8 +841,8 @@ class Dispatcher:
         spots = make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, heading)
         # If none of the nearest can be reached clear of the others (a cart waits for it on the way there, say),
         # spots further off and in other directions.
-        spots += [c for c in make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, None, count=16,
-                                            rings=10) if c not in spots][::4]
+        spots += [c for c in make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, None, count=24,
+                                            rings=10) if c not in spots][::3]
         self._moving.add(cart.cart_id)
         try:
             for spot in spots:
@@ -1172,8 +1172,10 @@ class Dispatcher:
                 continue
             traj = self.traffic.table.get(cid)
             if (cart.online and cart.pose is not None and cart.pose.speed < 0.05 and traj is not None
-                    and math.dist(traj.xy[-1], cart.xy) > 0.3):
-                self.traffic.hold(cid, np.array([cart.xy]), now)  # it has stopped: reserve where it really stands
+                    and len(traj.xy) > 0 and math.dist(traj.xy[-1], cart.xy) > 0.3
+                    and cart.state is not None and cart.state.mode == "waiting"):
+                # It has stopped at its wait (not at a pickup on the way): reserve where it really stands.
+                self.traffic.hold(cid, np.array([cart.xy]), now)
             if cart.online and cart.xy is not None and now - since >= 3 * self.cfg.retry_s:
                 self._held[cid] = now
                 if (not self._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since

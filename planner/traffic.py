@@ -405,7 +405,7 @@ def _leaving(table: ReservationTable, xy: np.ndarray, windows: Windows) -> Windo
         d = np.hypot(xy[:, 0] - traj.xy[0, 0], xy[:, 1] - traj.xy[0, 1])
         if d[0] >= table.separation + 1.0:
             continue
-        bad = np.flatnonzero((np.diff(d) < -0.05) | (d[1:] >= table.separation + 1.0))
+        bad = np.flatnonzero((d[1:] < d[0] - 0.05) | (d[1:] >= table.separation + 1.0))  # closer than at the start
         prefix = int(bad[0]) + 1 if len(bad) else len(d)  # waypoints 0 .. prefix - 1 only move away
         drop |= (windows.owner == o) & (windows.point < prefix)
     if not drop.any():

@@ -258,3 +258,13 @@ def test_a_cart_parked_beside_others_can_pull_out_but_not_drive_through_them():
     back = np.vstack([lane(0, -10), lane(-10, 0)[1:]])  # out and back: it would come close to them again
     returning = schedule_route(table, "A", back, 0.0, {}, park_s=0.0)
     assert not returning.ok and returning.conflict[1] in ("P0", "P1") and returning.conflict[0] > 0
+
+
+def test_pulling_out_may_not_creep_closer_to_a_parked_cart_a_little_at_a_time():
+    table = ReservationTable()
+    table.put(stationary("P", 0.0, 3.0, 0.0))
+    k = np.arange(26)
+    r, a = 3.0 - 0.04 * k, 0.3 * k  # round P, edging 4 cm closer at every waypoint (about 0.9 m apart)
+    creep = np.column_stack([r * np.sin(a), 3.0 - r * np.cos(a)])
+    s = schedule_route(table, "A", creep, 0.0, {}, park_s=0.0)
+    assert not s.ok and s.conflict[1] == "P"
