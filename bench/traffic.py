@@ -95,8 +95,7 @@ def delay(quick: bool) -> dict:
             h = fleet.core.rides[r].history
             if h[-1][0] == "completed":
                 trips.append((h[-1][1] - h[0][1]) * fleet.speedup)
-        tracks = {cid: (np.array([p[0] for p in pts]), np.array([(p[1], p[2]) for p in pts]))
-                  for cid, pts in fleet.tracks.items()}
+        tracks = fleet.track_arrays()
         seps = min_separation(tracks, dt=0.1)
         limit = 2 * CART_RADIUS_M + SAFETY_MARGIN_M
         out[traffic] = {
@@ -123,8 +122,7 @@ def dense(quick: bool) -> list[dict]:
             rides.append(fleet.request(a, b, f"s-{i}").ride_id)
             fleet.run_until(lambda: False, max_s=2.0, dt=0.05)
         fleet.run_until(lambda rides=rides, fleet=fleet: fleet.done(*rides), max_s=1500, dt=0.05)
-        tracks = {cid: (np.array([p[0] for p in pts]), np.array([(p[1], p[2]) for p in pts]))
-                  for cid, pts in fleet.tracks.items()}
+        tracks = fleet.track_arrays()
         seps = min_separation(tracks, dt=0.1)
         c = fleet.core.counters
         out.append({"seed": seed, "rides": len(rides),

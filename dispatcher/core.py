@@ -839,10 +839,6 @@ class Dispatcher:
         avoid = self.traffic.standing_points(exclude=cart.cart_id)
         heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
         spots = make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, heading)
-        # If none of the nearest can be reached clear of the others (a cart waits for it on the way there, say),
-        # spots further off and in other directions.
-        spots += [c for c in make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, None, count=24,
-                                            rings=10) if c not in spots][::3]
         self._moving.add(cart.cart_id)
         try:
             for spot in spots:
@@ -906,16 +902,20 @@ class Dispatcher:
         self._transition(ride, "assigned", now, reason=f"{cart.cart_id}, {self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index or 0):.0f} m away"
                          + (" (rescue)" if ride.rescue else ""))
 
+    def _goal_of(self, rec: OrderRecord) -> tuple[Ride | None, tuple[int, int] | None] | None:
+        """What a route planned afresh for ``rec`` leads to: (its open ride, None) for a ride order, (None, the
+        cell of its last waypoint) for a park or charge order; None when there is nothing left to plan for."""
+        if rec.kind == "ride":
+            ride = self.rides.get(rec.ride_id) if rec.ride_id else None
+            return (ride, None) if ride is not None and ride.open else None
+        return (None, self.planner.cell_of_xy(*rec.waypoints[-1])) if rec.waypoints else None
+
     def _replan(self, cart: Cart, rec: OrderRecord, now: float, why: str) -> bool:
         """Replace the rest of an order by a route from where the cart is now (an order update)."""
-        ride = self.rides.get(rec.ride_id) if rec.ride_id else None
-        if rec.kind == "ride" and (ride is None or not ride.open):
+        goal = self._goal_of(rec)
+        if goal is None:
             return False
-        target = None
-        if rec.kind != "ride":
-            target = self.planner.cell_of_xy(*rec.waypoints[-1]) if rec.waypoints else None
-            if target is None:
-                return False
+        ride, target = goal
         try:
             built = self._fit(cart, rec.kind, self.planner.cell_of_xy(*cart.xy), now, ride, target)
         except RouteError as exc:
@@ -942,15 +942,10 @@ class Dispatcher:
         it only in ~11 days). The whole way to the stopping point is reserved; the traffic tick tries to replan
         it every few seconds and the replan releases it. Carts whose routes pass the stopping point are replanned
         (or held) in turn. A cart never drives on into a cart that could not make way."""
-        if not (cart.online and cart.xy is not None and rec.status == "active"):
+        goal = self._goal_of(rec)
+        if not (cart.online and cart.xy is not None and rec.status == "active") or goal is None:
             return False
-        ride = self.rides.get(rec.ride_id) if rec.ride_id else None
-        if rec.kind == "ride" and (ride is None or not ride.open):
-            return False
-        target = None if rec.kind == "ride" else (
-            self.planner.cell_of_xy(*rec.waypoints[-1]) if rec.waypoints else None)
-        if rec.kind != "ride" and target is None:
-            return False
+        ride, target = goal
         try:
             built = self._build(rec.kind, self.planner.cell_of_xy(*cart.xy), ride, target)
         except RouteError as exc:

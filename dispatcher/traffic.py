@@ -26,7 +26,6 @@ from planner.traffic import (
     INF,
     ReservationTable,
     Trajectory,
-    densify,
     halo,
     schedule_route,
     separation_m,
@@ -94,8 +93,6 @@ class TrafficManager:
         """Reserve the way of a cart told to stop short: every point of ``waypoints`` (course metres, from where
         it is to where it stops) from now until it gets a route again (it crawls there, so no finer timing)."""
         wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
-        zero = np.zeros(len(wp))
-        wp = densify(wp, zero, zero)[0]  # one metre apart, as the table keeps every route
         t0 = self.fleet_time(wall)
         self.table.put(Trajectory(cart_id, wp, np.full(len(wp), t0), np.full(len(wp), INF)))
 
@@ -103,7 +100,7 @@ class TrafficManager:
         self.table.remove(cart_id)
 
     def plan(self, cart_id: str, waypoints: np.ndarray, stops: list[dict], wall: float, vmax: float = 5.5,
-             min_hold_index: int = 0, ignore: tuple[str, ...] = ()) -> Plan:
+             ignore: tuple[str, ...] = ()) -> Plan:
         """Fit a route for ``cart_id`` starting now; on success its reservation replaces the cart's old one.
         Carts in ``ignore`` are not kept clear of (the stranded cart a rescue drives up to)."""
         wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
@@ -135,7 +132,7 @@ class TrafficManager:
                 j += 1
         turns = set(sweeps)
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
-                               min_hold_index=min_hold_index, ignore=ignore, sweeps=sweeps)
+                               ignore=ignore, sweeps=sweeps)
         self.plans += 1
         if not sched.ok:
             self.failures += 1
@@ -257,23 +254,23 @@ class PullOffs:
 
 
 def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
-                   clearance: float, heading: float | None = None, count: int = 4, rings: int = 2
+                   clearance: float, heading: float | None = None, near: int = 4, far: int = 8
                    ) -> list[tuple[int, int]]:
-    """Up to ``count`` reachable cells near ``xy`` (course metres), each at least ``clearance`` metres from the
-    route and from the ``avoid`` points, for an idle cart to wait at out of the way: from the nearest ``rings``
-    rings of candidates (6 to 60 m) that have any; spots ahead of ``heading`` (radians, the cart need not turn
-    round) first, then nearest first."""
+    """Reachable cells around ``xy`` (course metres), each at least ``clearance`` metres from the route and from
+    the ``avoid`` points, for an idle cart to wait at out of the way, in the order to try them. Candidates lie on
+    rings of 6 to 60 m (every 15 degrees). First up to ``near`` from the nearest two rings that have any: those
+    ahead of ``heading`` (radians: the cart need not turn round) first, then nearest first. Then up to ``far``
+    spread over every direction and distance (every third of the 24 nearest others), for when the near ones
+    cannot be reached clear of the traffic."""
     grid = planner.grid
     course = planner.course
     r0, c0 = course.xy_to_cell(*xy)
     res = course.resolution_m
     route = np.asarray(route, dtype=float).reshape(-1, 2)
     labels = grid.grid.components
-    found: list[tuple[bool, float, tuple[int, int]]] = []
-    rings_with_spots = 0
-    for radius_m in (6, 9, 12, 16, 20, 25, 30, 40, 50, 60):
+    found: list[tuple[int, bool, float, tuple[int, int]]] = []  # (ring, behind, distance m, cell)
+    for ring, radius_m in enumerate((6, 9, 12, 16, 20, 25, 30, 40, 50, 60)):
         rad = int(math.ceil(radius_m / res))
-        before = len(found)
         for k in range(0, 360, 15):
             a = math.radians(k)
             r = int(round(r0 - rad * math.sin(a)))
@@ -287,13 +284,12 @@ def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: l
                 continue
             behind = heading is not None and abs(
                 (math.atan2(y - xy[1], x - xy[0]) - heading + math.pi) % (2 * math.pi) - math.pi) > math.pi / 3
-            found.append((behind, math.hypot(x - xy[0], y - xy[1]), (r, c)))
-        if len(found) > before:
-            rings_with_spots += 1
-            if rings_with_spots == rings:
-                break
-    found.sort()
-    return [cell for _b, _d, cell in found[:count]]
+            found.append((ring, behind, math.hypot(x - xy[0], y - xy[1]), (r, c)))
+    rings = sorted({f[0] for f in found})[:2]
+    first = sorted((b, d, cell) for ring, b, d, cell in found if ring in rings)[:near]
+    chosen = [cell for _b, _d, cell in first]
+    others = sorted((d, cell) for _ring, _b, d, cell in found)[:24]
+    return chosen + [cell for _d, cell in others if cell not in chosen][::3][:far]
 
 
 def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float, keep: list[tuple[int, int]],

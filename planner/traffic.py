@@ -4,12 +4,12 @@ Every cart's plan is a :class:`Trajectory`: points in course metres, each with t
 seconds on the fleet clock) during which the cart is there: a moment while driving, longer while it dwells at a
 stop or holds, and open-ended where it parks. A :class:`ReservationTable` holds the trajectories of the fleet.
 
-A new route is fitted into the table by :func:`schedule_route`: safe-interval planning along the route. For
-every waypoint the table gives the intervals when some other cart is within the separation distance of it;
-the route is then timed with the cart's speed model (:mod:`planner.kinematics`), and wherever it would pass a
-waypoint inside an unsafe interval, a timed hold is inserted at the latest earlier waypoint where waiting is
-itself safe (a passing place), until the whole route is clear. The holds go into the order, so the cart waits
-there. Routes are fitted one at a time in priority order (older rides first): prioritized planning.
+A new route is fitted into the table by :func:`schedule_route`: safe-interval planning (SIPP) along the route.
+For every waypoint the table gives the windows when some other cart is within the separation distance of it,
+which leave safe intervals; a compiled earliest-arrival pass over (waypoint, safe interval) finds where to wait
+(a passing place) and until when, the result is re-timed with the cart's speed model
+(:mod:`planner.kinematics`) and checked again. The holds go into the order, so the cart waits there. Routes are
+fitted one at a time in the order they are planned: prioritized planning.
 
 Separation: carts are bounded by circles of ``cart_radius_m``; keeping centres ``2 * radius + margin`` apart keeps
 bodies ``margin`` apart. :func:`min_separation` checks recorded or simulated trajectories against that.
@@ -164,17 +164,6 @@ class ReservationTable:
 
     def get(self, owner: str) -> Trajectory | None:
         return self.trajectories.get(owner)
-
-    def unsafe_windows(self, points: np.ndarray, exclude=None, radius=None, t_from: float = -INF
-                       ) -> list[list[tuple[float, float, str]]]:
-        """For each point, time windows (start, end, owner), sorted, when another cart is within ``radius`` of it:
-        the list form of :meth:`window_arrays` (same arguments)."""
-        n = len(np.asarray(points, dtype=float).reshape(-1, 2))
-        w = self.window_arrays(points, exclude, radius, t_from)
-        out: list[list[tuple[float, float, str]]] = [[] for _ in range(n)]
-        for k, a, b, o in zip(w.point.tolist(), w.lo.tolist(), w.hi.tolist(), w.owner.tolist(), strict=True):
-            out[k].append((a, b, w.owners[o]))
-        return out
 
     def window_arrays(self, points: np.ndarray, exclude=None, radius=None, t_from: float = -INF,
                       still_slack: float = 0.0) -> Windows:

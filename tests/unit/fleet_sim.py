@@ -146,6 +146,12 @@ class Fleet:
                     self.core.cart_pose(msg, self.t)
         self.apply(self.core.tick(self.t))
 
+    def track_arrays(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The recorded tracks (``record = True``) as cart -> (sim times s, (N, 2) positions in course metres), the
+        form ``planner.traffic.min_separation`` takes."""
+        return {cid: (np.array([p[0] for p in pts]), np.array([(p[1], p[2]) for p in pts]))
+                for cid, pts in self.tracks.items()}
+
     def run_until(self, predicate, max_s: float = 600.0, dt: float = 0.1) -> bool:
         end = self.t + max_s
         while self.t < end:

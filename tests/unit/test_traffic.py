@@ -111,8 +111,7 @@ def crossing_run():
 def test_ten_carts_crossing_on_the_course_never_come_too_close(crossing_run):
     fleet, rides = crossing_run
     assert all(fleet.states(r)[-1] == "completed" for r in rides)
-    tracks = {cid: (np.array([p[0] for p in pts]), np.array([(p[1], p[2]) for p in pts]))
-              for cid, pts in fleet.tracks.items()}
+    tracks = fleet.track_arrays()
     limit = 2 * CART_RADIUS_M + SAFETY_MARGIN_M
     bad = violations(tracks, limit_m=limit, dt=0.1)
     closest = min(d for d, _ in min_separation(tracks).values())
@@ -178,8 +177,7 @@ def test_a_cart_lost_on_a_one_lane_path_makes_the_one_behind_stop_short_and_driv
     assert fleet.run_until(lambda: fleet.done(first, second), max_s=300)
     assert fleet.states(second)[-1] == "completed"
     assert any("drives on" in text for _ts, _lvl, text in fleet.core.notices)
-    tracks = {cid: (np.array([p[0] for p in pts]), np.array([(p[1], p[2]) for p in pts]))
-              for cid, pts in fleet.tracks.items()}
+    tracks = fleet.track_arrays()
     assert not violations(tracks, limit_m=separation_m(), dt=0.1)
 
 
