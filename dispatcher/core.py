@@ -26,7 +26,6 @@ from schemas import (
     FleetStatus,
     FleetStatusQuery,
     HistoryItem,
-    Location,
     Order,
     Pose,
     RideAccepted,
@@ -43,7 +42,18 @@ from schemas import Incident as IncidentMsg
 
 from .assignment import match
 from .errors import LocationError, RouteError
-from .model import ABOARD, CANCELLABLE, FORWARD, TERMINAL, TRANSITIONS, Cart, Incident, OrderRecord, Ride
+from .model import (
+    ABOARD,
+    CANCELLABLE,
+    FORWARD,
+    TERMINAL,
+    TRANSITIONS,
+    Cart,
+    Incident,
+    OrderRecord,
+    Ride,
+    secret_hash,
+)
 from .routes import RoutePlanner, resolve_location
 from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make_way_spots
 
@@ -291,6 +301,10 @@ class Dispatcher:
                 self._reject(token, "duplicate_request", f"request_id {msg.request_id!r} was already used for ride "
                              f"{ride.ride_id} with other places; use a new request_id for a new ride",
                              request_id=msg.request_id, ride_id=ride.ride_id)
+            elif ride.secret_hash != secret_hash(msg.secret):
+                self._reject(token, "duplicate_request", f"request_id {msg.request_id!r} was already used for ride "
+                             f"{ride.ride_id} with another secret; use a new request_id for a new ride",
+                             request_id=msg.request_id, ride_id=ride.ride_id)
             else:
                 self._reply(token, self._accepted(ride))
             return self._take()
@@ -317,7 +331,8 @@ class Dispatcher:
         ride_id = self._next_id("next_ride", "ride-")
         ride = Ride(ride_id=ride_id, request_id=msg.request_id, pickup=msg.pickup, dropoff=msg.dropoff,
                     pickup_xy=(px, py), dropoff_xy=(dx, dy), passengers=msg.passengers, rider=msg.rider,
-                    created_ts=now, updated_ts=now, history=[("requested", now)], event_index=1)
+                    created_ts=now, updated_ts=now, history=[("requested", now)], event_index=1,
+                    secret_hash=secret_hash(msg.secret))
         self.rides[ride_id] = ride
         self.open_rides[ride_id] = ride
         self.by_request[msg.request_id] = ride_id
@@ -336,10 +351,19 @@ class Dispatcher:
         return RideAccepted(request_id=ride.request_id, ride_id=ride.ride_id, state=ride.state, cart_id=ride.cart_id,
                             eta_s=ride.eta_s, queue_position=position)
 
-    def cancel(self, msg: RideCancel, token, now: float) -> list:
+    def cancel(self, msg: RideCancel, token, now: float, operator: bool = False) -> list:
+        """A rider cancels their ride (``msg.secret`` must be the one it was requested with), or an operator
+        (``operator``: the query came on the operators' key, which the site's access control reserves) any ride."""
         ride = self.rides.get(msg.ride_id)
         if ride is None:
             self._reject(token, "unknown_ride", f"no ride {msg.ride_id!r} on site {self.cfg.site}", ride_id=msg.ride_id)
+            return self._take()
+        if not operator and not ride.owned_by(msg.secret):
+            self._count("cancels_refused")
+            why = ("it was requested without a secret" if ride.secret_hash is None
+                   else "the secret is missing or not the one it was requested with")
+            self._reject(token, "not_cancellable", f"ride {ride.ride_id} can be cancelled only by its rider, with the "
+                         f"secret it was requested with, or by an operator: {why}", ride_id=ride.ride_id)
             return self._take()
         if ride.state == "cancelled":
             self._reply(token, self._status(ride))
@@ -1078,8 +1102,7 @@ class Dispatcher:
             ride.incident_id = iid
             ride.rescue = True
             ride.stranded_cart = cart.cart_id
-            ride.pickup_xy = (float(xy[0]), float(xy[1]))
-            ride.pickup = Location(x=float(xy[0]), y=float(xy[1]))
+            ride.pickup_xy = (float(xy[0]), float(xy[1]))  # the rescue picks the rider up there
             ride.queued_ts = now
             self._transition(ride, "stranded", now, reason=f"{cart.cart_id} {why} with the rider aboard")
         else:

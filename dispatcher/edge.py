@@ -31,7 +31,8 @@ log = logging.getLogger(__name__)
 ENCODING = "application/msgpack"
 MAX_QUEUE = 5000
 POSE_RING = 4096
-QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery}
+QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery,
+               "ops_cancel": RideCancel}
 
 
 class DispatcherNode:
@@ -85,7 +86,8 @@ class DispatcherNode:
         try:
             entities.append(s.liveliness().declare_token(self.keys.dispatcher_alive))
             for kind, key in (("request", self.keys.ride_request), ("cancel", self.keys.ride_cancel),
-                              ("status", self.keys.ride_status), ("fleet", self.keys.fleet_status)):
+                              ("status", self.keys.ride_status), ("fleet", self.keys.fleet_status),
+                              ("ops_cancel", self.keys.ops_ride_cancel)):
                 entities.append(s.declare_queryable(key, self._on_query(kind)))
             entities.append(s.liveliness().declare_subscriber(self.keys.all_carts_alive, self._on_alive, history=True))
             entities.append(s.declare_subscriber(self.keys.all_states, self._on_state))
@@ -215,6 +217,8 @@ class DispatcherNode:
         except schemas.SchemaError as exc:
             self._count_bad("query", exc, count=False)
             return self.core.bad_request(query, f"not a valid {expected.TYPE} message: {exc}", now)
+        if kind == "ops_cancel":  # the site's access control lets only operators query this key
+            return self.core.cancel(msg, query, now, operator=True)
         handler = {"request": self.core.request, "cancel": self.core.cancel, "status": self.core.ride_status,
                    "fleet": self.core.fleet_status}[kind]
         return handler(msg, query, now)

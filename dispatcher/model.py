@@ -8,6 +8,8 @@ course). Rides, orders and incidents are what the journal stores (as JSON, see :
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import hmac
 import itertools
 from dataclasses import dataclass, field
 from typing import Any
@@ -71,10 +73,17 @@ class Ride:
     incident_id: str | None = None
     rescue: bool = False  # the next leg picks the rider up from a stranded cart
     stranded_cart: str | None = None
+    secret_hash: str | None = None  # sha256 (hex) of the rider's secret: whoever shows the secret owns the ride
 
     @property
     def open(self) -> bool:
         return self.state not in TERMINAL
+
+    def owned_by(self, secret: str | None) -> bool:
+        """True when ``secret`` is the one the ride was requested with (a ride requested without one has no
+        owner: only an operator can change it)."""
+        return (self.secret_hash is not None and secret is not None
+                and hmac.compare_digest(self.secret_hash, secret_hash(secret)))
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -92,6 +101,11 @@ class Ride:
         d["history"] = [tuple(h) for h in d.get("history", [])]
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def secret_hash(secret: str | None) -> str | None:
+    """What the journal keeps of a rider's secret (never the secret itself)."""
+    return None if secret is None else hashlib.sha256(secret.encode()).hexdigest()
 
 
 def _location(v) -> Location:

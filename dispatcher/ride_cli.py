@@ -1,12 +1,18 @@
 """``fleet-ride``: ask for, follow, cancel and inspect rides from a terminal (what a kiosk does).
 
     fleet-ride request --from clubhouse --to tee-7 [--passengers 2] [--wait]
-    fleet-ride cancel RIDE
+    fleet-ride cancel RIDE [--secret S] [--operator]
     fleet-ride status [RIDE]
     fleet-ride fleet
 
 Locations are place names, ``x,y`` in course metres, or ``geo:LAT,LON``. Exit status: 0 done, 1 the dispatcher
 refused (the reason is printed), 2 bad usage, 3 no dispatcher answered.
+
+Every ride is requested with a fresh random secret (protocol 1.1): only whoever shows it may cancel the ride.
+``fleet-ride`` keeps the secrets of the rides it asked for in a small JSON file (``--secrets``, default
+``$XDG_STATE_HOME/fairway/ride-secrets.json``, i.e. ``~/.local/state/fairway/ride-secrets.json``), so that a later
+``fleet-ride cancel RIDE`` finds it; ``--operator`` cancels through the operators' key instead (the site's access
+control lets only operator credentials use it).
 """
 
 from __future__ import annotations
@@ -14,10 +20,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import queue
+import secrets
 import sys
 import time
 import uuid
+from pathlib import Path
 
 import zenoh
 
@@ -63,6 +72,47 @@ def parse_location(text: str) -> Location:
     return Location(place=text)
 
 
+def new_secret() -> str:
+    """A ride secret: 128 random bits as 22 characters of base64url."""
+    return secrets.token_urlsafe(16)
+
+
+def default_secrets_path() -> Path:
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / "fairway" / "ride-secrets.json"
+
+
+class SecretStore:
+    """The secrets of rides this client asked for: a JSON map ride id -> secret, readable only by its owner.
+    At most ``keep`` rides are remembered (the oldest are forgotten)."""
+
+    def __init__(self, path: Path, keep: int = 500):
+        self.path = Path(path)
+        self.keep = keep
+
+    def _load(self) -> dict[str, str]:
+        try:
+            data = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return {}
+        return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+
+    def get(self, ride_id: str) -> str | None:
+        return self._load().get(ride_id)
+
+    def put(self, ride_id: str, secret: str) -> None:
+        data = self._load()
+        data.pop(ride_id, None)
+        data[ride_id] = secret
+        data = dict(list(data.items())[-self.keep:])
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f)
+        os.replace(tmp, self.path)
+
+
 class Client:
     """A rider client over one Zenoh session (also used by fleet-demo and the benchmarks)."""
 
@@ -71,6 +121,7 @@ class Client:
         self.keys = schemas.Keys(site)
         self.timeout = timeout
         self.stamp = schemas.Stamper(sender or f"rider-{uuid.uuid4().hex[:8]}")
+        self.secrets: dict[str, str] = {}  # ride id or "request:ID" -> the secret it was requested with
 
     def call(self, key: str, msg: schemas.Message, expect) -> schemas.Message:
         """Send one query; return the reply message, raise Refused or Unavailable."""
@@ -93,13 +144,25 @@ class Client:
                           f"for site {self.keys.site!r}?")
 
     def request(self, pickup: Location, dropoff: Location, passengers: int = 1, request_id: str | None = None,
-                rider: str | None = None) -> RideAccepted:
-        msg = RideRequest(request_id=request_id or f"r-{uuid.uuid4().hex[:16]}", pickup=pickup, dropoff=dropoff,
-                          passengers=passengers, rider=rider)
-        return self.call(self.keys.ride_request, msg, RideAccepted)
+                rider: str | None = None, secret: str | None = None) -> RideAccepted:
+        """Ask for a ride owned by ``secret`` (default: a new one, or the one this client used before for the same
+        ``request_id``); the client remembers it for :meth:`cancel`."""
+        request_id = request_id or f"r-{uuid.uuid4().hex[:16]}"
+        secret = secret or self.secrets.get(f"request:{request_id}") or new_secret()
+        msg = RideRequest(request_id=request_id, pickup=pickup, dropoff=dropoff, passengers=passengers, rider=rider,
+                          secret=secret)
+        accepted = self.call(self.keys.ride_request, msg, RideAccepted)
+        if len(self.secrets) > 20_000:
+            self.secrets.clear()
+        self.secrets[f"request:{request_id}"] = self.secrets[accepted.ride_id] = secret
+        return accepted
 
-    def cancel(self, ride_id: str, reason: str | None = None) -> RideStatus:
-        return self.call(self.keys.ride_cancel, RideCancel(ride_id=ride_id, reason=reason), RideStatus)
+    def cancel(self, ride_id: str, reason: str | None = None, secret: str | None = None,
+               operator: bool = False) -> RideStatus:
+        """Cancel a ride: as its rider (with its ``secret``) or, with ``operator``, on the operators' key."""
+        key = self.keys.ops_ride_cancel if operator else self.keys.ride_cancel
+        secret = secret or (None if operator else self.secrets.get(ride_id))
+        return self.call(key, RideCancel(ride_id=ride_id, reason=reason, secret=secret), RideStatus)
 
     def status(self, ride_id: str) -> RideStatus:
         return self.call(self.keys.ride_status, RideStatusQuery(ride_id=ride_id), RideStatus)
@@ -152,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 client config (TLS, credentials)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the dispatcher")
     p.add_argument("--json", action="store_true", help="print replies as JSON")
+    p.add_argument("--secrets", type=Path, default=None, help="where the secrets of your rides are kept (default "
+                   "$XDG_STATE_HOME/fairway/ride-secrets.json)")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("request", help="ask for a ride")
     r.add_argument("--from", dest="pickup", required=True, help="place name, x,y (course metres) or geo:lat,lon")
@@ -163,6 +228,9 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("cancel", help="cancel a ride (before boarding)")
     c.add_argument("ride")
     c.add_argument("--reason")
+    c.add_argument("--secret", help="the ride's secret (default: the one kept when this client asked for it)")
+    c.add_argument("--operator", action="store_true", help="cancel any ride through the operators' key "
+                   "(needs operator credentials)")
     s = sub.add_parser("status", help="a ride's state, or every open ride")
     s.add_argument("ride", nargs="?")
     sub.add_parser("fleet", help="a table of carts: mode, battery, ride")
@@ -183,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         return 3
     try:
         client = Client(session, args.site, timeout=args.timeout)
+        store = SecretStore(args.secrets or default_secrets_path())
         events: queue.Queue = queue.Queue()
         if args.cmd == "request" and args.wait:
             def on_event(sample):
@@ -191,7 +260,13 @@ def main(argv: list[str] | None = None) -> int:
             _sub = session.declare_subscriber(client.keys.all_ride_events, on_event)
         try:
             if args.cmd == "request":
-                acc = client.request(pickup, dropoff, args.passengers, args.request_id, args.rider)
+                # A retry with the same --request-id must show the same secret (else it is another ride).
+                again = store.get(f"request:{args.request_id}") if args.request_id else None
+                secret = again or new_secret()
+                acc = client.request(pickup, dropoff, args.passengers, args.request_id, args.rider, secret)
+                store.put(acc.ride_id, secret)
+                if args.request_id:
+                    store.put(f"request:{args.request_id}", secret)
                 if args.json:
                     print(json.dumps(acc.to_wire()))
                 else:
@@ -201,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
                     return follow(session, client, acc.ride_id, events, set())
                 return 0
             if args.cmd == "cancel":
-                st = client.cancel(args.ride, args.reason)
+                secret = args.secret or (None if args.operator else store.get(args.ride))
+                st = client.cancel(args.ride, args.reason, secret=secret, operator=args.operator)
                 print(json.dumps(st.to_wire()) if args.json else f"ride {st.ride_id}: {st.state}")
                 return 0
             if args.cmd == "status":

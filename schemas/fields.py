@@ -99,6 +99,21 @@ def text(max_len: int = TEXT_MAX) -> Check:
     return c
 
 
+SECRET_MIN, SECRET_MAX = 16, 128
+
+
+def secret(value: Any, path: str = "secret") -> str:
+    """A rider's ride secret: 16-128 printable ASCII characters without spaces (a random token the client makes,
+    e.g. 22 characters of base64url for 128 bits)."""
+    if type(value) is not str:
+        raise SchemaError(f"must be a string, got {type(value).__name__}", path)
+    if not SECRET_MIN <= len(value) <= SECRET_MAX:
+        raise SchemaError(f"must be {SECRET_MIN}-{SECRET_MAX} characters, got {len(value)}", path)
+    if not all("!" <= ch <= "~" for ch in value):
+        raise SchemaError("must be printable ASCII without spaces", path)
+    return value
+
+
 def choice(*options: str) -> Check:
     allowed = frozenset(options)
 

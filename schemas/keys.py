@@ -3,6 +3,7 @@
 Layout under ``fairway/{site}`` (``docs/protocol.md`` has who writes and reads each):
 
     api/ride/request  api/ride/cancel  api/ride/status  api/fleet/status     queryables of the dispatcher
+    api/ops/ride/cancel                                                     operators' queryables
     ride/{ride_id}/event                                                    ride events
     cart/{cart_id}/order  cart/{cart_id}/pose  cart/{cart_id}/state          per-cart traffic
     cart/{cart_id}/alive  dispatcher/alive                                  liveliness tokens
@@ -27,6 +28,7 @@ class Keys:
         self.ride_cancel = f"{p}/api/ride/cancel"
         self.ride_status = f"{p}/api/ride/status"
         self.fleet_status = f"{p}/api/fleet/status"
+        self.ops_ride_cancel = f"{p}/api/ops/ride/cancel"  # operators: cancel any ride (no secret needed)
         self.all_ride_events = f"{p}/ride/*/event"
         self.all_orders = f"{p}/cart/*/order"
         self.all_poses = f"{p}/cart/*/pose"

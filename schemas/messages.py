@@ -28,11 +28,12 @@ from .fields import (
     opt,
     points2,
     real,
+    secret,
     str_map,
     text,
 )
 
-PROTOCOL_VERSION = "1.0"
+PROTOCOL_VERSION = "1.1"
 PROTOCOL_MAJOR = 1
 MAX_WAYPOINTS = 10_000
 MAX_STOPS = 100
@@ -317,6 +318,7 @@ class RideRequest(Message):
     dropoff: Location = spec(check_location)
     passengers: int = spec(integer(1, 8), 1)
     rider: str | None = spec(opt(text(64)), None)
+    secret: str | None = spec(opt(secret), None)  # 1.1: the rider's proof of ownership (cancel needs it)
 
 
 @message("ride_accepted")
@@ -351,6 +353,7 @@ class RideCancel(Message):
 
     ride_id: str = spec(check_id)
     reason: str | None = spec(opt(text(200)), None)
+    secret: str | None = spec(opt(secret), None)  # 1.1: the secret the ride was requested with
 
 
 @message("ride_status_query")

@@ -115,6 +115,7 @@ class Rider:
     def __init__(self, session: zenoh.Session, name: str = "kiosk-1"):
         self.session = session
         self.out = Sender(name)
+        self.secrets: dict[str, str] = {}  # ride id -> the secret it was requested with
         self.lock = threading.Lock()
         self.events: dict[str, dict[int, dict]] = {}
         self.bad_events: list[str] = []  # a callback cannot fail the test (Zenoh swallows its exceptions)
@@ -160,12 +161,24 @@ class Rider:
         raise NoDispatcher("no reply")
 
     def request(self, pickup, dropoff, request_id: str | None = None, **extra) -> tuple[bool, dict]:
+        """§5.2: every ride is asked for with a fresh secret (kept for cancelling it), unless ``secret`` is given."""
+        extra.setdefault("secret", secrets.token_urlsafe(16))
         payload = self.out.pack("ride_request", request_id=request_id or f"r-{uuid.uuid4().hex[:12]}",
                                 pickup=pickup, dropoff=dropoff, **extra)
-        return self.query("ride/request", payload, "ride_accepted")
+        ok, reply = self.query("ride/request", payload, "ride_accepted")
+        if ok:
+            self.secrets[reply["ride_id"]] = extra["secret"]
+        return ok, reply
 
-    def cancel(self, ride_id: str, reason: str | None = None) -> tuple[bool, dict]:
-        return self.query("ride/cancel", self.out.pack("ride_cancel", ride_id=ride_id, reason=reason), "ride_status")
+    def cancel(self, ride_id: str, reason: str | None = None, secret: str | None = None,
+               operator: bool = False) -> tuple[bool, dict]:
+        """§7.3: as the rider (with the ride's secret) on api/ride/cancel, or as an operator on api/ops/ride/cancel."""
+        if operator:
+            return self.query("ops/ride/cancel", self.out.pack("ride_cancel", ride_id=ride_id, reason=reason),
+                              "ride_status")
+        payload = self.out.pack("ride_cancel", ride_id=ride_id, reason=reason,
+                                secret=secret or self.secrets.get(ride_id))
+        return self.query("ride/cancel", payload, "ride_status")
 
     def status(self, ride_id: str) -> tuple[bool, dict]:
         return self.query("ride/status", self.out.pack("ride_status_query", ride_id=ride_id), "ride_status")
@@ -593,17 +606,23 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
         newer = msgpack.packb({"v": "1.9", "type": "ride_request", "ts": time.time(), "seq": 99,
                                "sender": "kiosk-1", "request_id": "newer-1", "pickup": "green-3",
                                "dropoff": {"x": 443.5, "y": 131.5}, "passengers": 3,
-                               "luggage": {"bags": 2}, "priority": "high"})
+                               "secret": "newer-1-secret-0123456789", "luggage": {"bags": 2}, "priority": "high"})
         ok, acc = rider.query("ride/request", newer, "ride_accepted")
         assert ok and acc["request_id"] == "newer-1" and acc["state"] == "queued", acc  # no cart at all
         assert acc["cart_id"] is None and acc["queue_position"] == 0
         ride = acc["ride_id"]
+        rider.secrets[ride] = "newer-1-secret-0123456789"
         ok, again = rider.query("ride/request", newer, "ride_accepted")
         assert ok and again["ride_id"] == ride
         ok, dup = rider.request("green-3", "tee-2", request_id="newer-1")
         assert not ok and dup["code"] == "duplicate_request" and dup["ride_id"] == ride, dup
 
-        # §7.3: a queued ride can be cancelled; cancelling again answers the same.
+        # §7.3: only the rider (with the ride's secret) or an operator cancels a ride.
+        for wrong in ("not-the-secret-of-this-ride", None):
+            payload = rider.out.pack("ride_cancel", ride_id=ride, secret=wrong)
+            ok, reply = rider.query("ride/cancel", payload, "ride_status")
+            assert not ok and reply["code"] == "not_cancellable" and "secret" in reply["message"], reply
+        # A queued ride can be cancelled; cancelling again answers the same.
         ok, st = rider.cancel(ride, reason="changed my mind")
         assert ok and st["type"] == "ride_status" and st["state"] == "cancelled", st
         ok, st = rider.cancel(ride)
@@ -615,6 +634,11 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
         assert events[-1]["reason"] == "changed my mind"
         ok, st = rider.status(ride)
         assert ok and [h["state"] for h in st["history"]] == ["requested", "queued", "cancelled"]
+        # An operator cancels any ride on api/ops/ride/cancel, no secret needed.
+        ok, other = rider.request("green-3", "tee-2")
+        assert ok, other
+        ok, op = rider.cancel(other["ride_id"], reason="course closed", operator=True)
+        assert ok and op["state"] == "cancelled" and op["reason"] == "course closed", op
         assert st["pickup"] == "green-3" and st["dropoff"] == {"x": 443.5, "y": 131.5} and st["passengers"] == 3
 
         # §6: a query with no payload, or a zero-length one, has no payload: the fleet status answers it with the

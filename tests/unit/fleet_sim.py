@@ -73,6 +73,7 @@ class Fleet:
         self.online: set[str] = set()
         self.events: dict[str, list[schemas.RideEvent]] = {}
         self.replies: list[Reply] = []
+        self.secrets: dict[str, str] = {}  # ride id -> the secret it was requested with
         self.batches: list[list] = []
         self.orders_sent: list[tuple[str, schemas.Order]] = []
         self.tracks: dict[str, list[tuple[float, float, float]]] = {}  # cart -> (sim time, x, y) every step
@@ -161,17 +162,27 @@ class Fleet:
         return bool(predicate())
 
     # --- rider side ------------------------------------------------------------------------------------------
-    def request(self, pickup, dropoff, request_id: str, passengers: int = 1) -> schemas.Message:
+    def request(self, pickup, dropoff, request_id: str, passengers: int = 1, secret: str | None = None
+                ) -> schemas.Message:
+        """Ask for a ride as a rider; the secret (default: one made from the request id) is remembered for
+        :meth:`cancel`."""
         loc = lambda v: schemas.Location(place=v) if isinstance(v, str) else schemas.Location(x=v[0], y=v[1])  # noqa: E731
+        secret = secret or f"secret-of-{request_id}".ljust(16, "x")
         msg = schemas.RideRequest(request_id=request_id, pickup=loc(pickup), dropoff=loc(dropoff),
-                                  passengers=passengers)
+                                  passengers=passengers, secret=secret)
         token = object()
         cmds = self.apply(self.core.request(msg, token, self.t))
-        return next(c.message for c in cmds if isinstance(c, Reply) and c.token is token)
+        reply = next(c.message for c in cmds if isinstance(c, Reply) and c.token is token)
+        if isinstance(reply, schemas.RideAccepted):
+            self.secrets[reply.ride_id] = secret
+        return reply
 
-    def cancel(self, ride_id: str) -> Reply:
+    def cancel(self, ride_id: str, secret: str | None = None, operator: bool = False) -> Reply:
+        """Cancel as the ride's rider (with the remembered secret unless one is given) or as an operator."""
         token = object()
-        cmds = self.apply(self.core.cancel(schemas.RideCancel(ride_id=ride_id), token, self.t))
+        secret = secret or self.secrets.get(ride_id)
+        cmds = self.apply(self.core.cancel(schemas.RideCancel(ride_id=ride_id, secret=secret), token, self.t,
+                                           operator=operator))
         return next(c for c in cmds if isinstance(c, Reply) and c.token is token)
 
     def states(self, ride_id: str) -> list[str]:

@@ -171,6 +171,30 @@ def test_cancel_before_boarding_stops_the_cart_and_frees_it():
     assert f.cancel(ride).message.state == "cancelled"  # cancelling again is harmless
 
 
+def test_only_the_rider_or_an_operator_can_cancel_a_ride():
+    f = Fleet({"cart-01": "clubhouse"})
+    ride = f.request("d", "a", "r1", secret="the-riders-own-secret").ride_id
+    for wrong in ("someone-elses-secret", None):
+        f.secrets.pop(ride, None)
+        reply = f.cancel(ride, secret=wrong)
+        assert not reply.ok and reply.message.code == "not_cancellable" and "secret" in reply.message.message
+        assert f.ride(ride).state != "cancelled"
+    # The same request id with another secret is not the same ride; with the same one it is.
+    other = f.request("d", "a", "r1", secret="someone-elses-secret")
+    assert isinstance(other, schemas.RideRejected) and other.code == "duplicate_request"
+    assert f.request("d", "a", "r1", secret="the-riders-own-secret").ride_id == ride
+    assert f.cancel(ride, secret="the-riders-own-secret").message.state == "cancelled"
+    # A ride requested without a secret (a 1.0 client) can be cancelled by an operator only.
+    token = object()
+    f.apply(f.core.request(schemas.RideRequest(request_id="old", pickup=schemas.Location(place="d"),
+                                               dropoff=schemas.Location(place="a")), token, f.t))
+    unowned = f.core.by_request["old"]
+    assert not f.cancel(unowned).ok
+    assert f.cancel(unowned, operator=True).message.state == "cancelled"
+    # The journal keeps a hash of the secret, never the secret itself.
+    assert "the-riders-own-secret" not in str(f.core.rides[ride].to_json())
+
+
 def test_cancel_after_boarding_is_refused():
     f = Fleet({"cart-01": "clubhouse"})
     ride = f.request("clubhouse", "d", "r1").ride_id

@@ -105,7 +105,7 @@ def test_round_trip(msg):
 
 def test_envelope_on_the_wire():
     raw = msgpack.unpackb(encode(EXAMPLES[-3]))
-    assert raw["type"] == "pose" and raw["v"] == "1.0" and raw["seq"] == 7 and raw["sender"] == "dispatcher-1"
+    assert raw["type"] == "pose" and raw["v"] == schemas.PROTOCOL_VERSION and raw["seq"] == 7 and raw["sender"] == "dispatcher-1"
     assert raw["ts"] == ENV["ts"]
 
 
@@ -275,7 +275,7 @@ def test_valid_messages_with_extra_fields_and_newer_minor_decode(msg, extra, min
     raw["v"] = f"1.{minor}"
     back = decode(msgpack.packb(raw, use_bin_type=True))
     assert type(back) is type(msg)
-    assert back.to_wire() | {"v": "1.0"} == msg.to_wire()
+    assert back.to_wire() | {"v": msg.v} == msg.to_wire()
 
 
 def test_keys_are_built_from_valid_ids():
