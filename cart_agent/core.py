@@ -26,6 +26,8 @@ POSE_MIN_WALL_S = 0.02  # but never more than 50 poses per wall second
 STATE_PERIOD_SIM_S = 1.0  # a CartState at least once a simulated second
 STATE_MIN_WALL_S = 0.1  # and at most 10 periodic states per wall second
 MAX_TICK_WALL_S = 0.25  # longest wall-time step simulated in one tick
+FROZEN_WALL_S = 1.0  # a tick later than this (wall) means the agent was frozen: half a lease, the dispatcher
+# may already treat the cart as lost, so its order is suspended until the dispatcher confirms it
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,7 @@ class CartCore:
         self.stamp = Stamper(self.cart_id)
         self.rejected_messages = 0
         self.dispatcher_online: bool | None = None
+        self.connected = True  # to the site's router (the edge tells us)
         self._mono0 = mono
         self._last_mono = mono
         self._next_pose_sim = 0.0
@@ -105,6 +108,20 @@ class CartCore:
             self.executor.report_error("dispatcher_lost", "warning", "no dispatcher online; finishing the current "
                                        "order and waiting at its last stop", self.sim_time(mono))
 
+    def set_connected(self, connected: bool, mono: float) -> None:
+        """The edge's view of the link to the site router. Losing it suspends the order: the dispatcher may give
+        the cart's job to another cart meanwhile, so the cart drives on (or boards anyone) only once the
+        dispatcher has sent it an update (docs/protocol.md §8.6)."""
+        if connected == self.connected:
+            return
+        self.connected = connected
+        if connected:
+            log.info("connected to the site router again")
+            return
+        log.warning("cut off from the site router: braking and holding the order until the dispatcher confirms it")
+        self.executor.suspend("cut_off", "cut off from the site router: holding the order until the dispatcher "
+                              "sends an update", self.sim_time(mono))
+
     # --- time -----------------------------------------------------------------------------------------------
     def tick(self, mono: float, wall: float) -> list[Outgoing]:
         """Advance the simulation to ``mono`` and return the messages due.
@@ -115,8 +132,10 @@ class CartCore:
         gap = max(0.0, mono - self._last_mono)
         if gap > MAX_TICK_WALL_S:
             self._mono0 += gap - MAX_TICK_WALL_S  # simulated time does not pass while frozen
-            if gap > 1.0:
+            if gap > FROZEN_WALL_S:
                 log.warning("the agent was not scheduled for %.1f s (frozen?); the cart did not move meanwhile", gap)
+                self.executor.suspend("frozen", f"the agent was frozen for {gap:.1f} s: holding the order until the "
+                                      "dispatcher sends an update", self.sim_time(mono))
             gap = MAX_TICK_WALL_S
         dt = gap * self.speedup
         self._last_mono = mono
@@ -155,7 +174,7 @@ class CartCore:
             order_status=ex.status, ride_id=order.ride_id if order else None, waypoint_index=ex.waypoint_index,
             stops_done=ex.stops_done, last_action=ex.last_action, errors=ex.errors,
             rejected_messages=self.rejected_messages, odometer_m=getattr(self.vehicle, "odometer_m", 0.0),
-            late_s=ex.late_s,
+            late_s=ex.late_s, needs_update=ex.suspended is not None,
         )
         return self._stamp(msg, wall)
 

@@ -51,6 +51,14 @@ class CartNode:
         except zenoh.ZError as exc:  # e.g. while the session is closing
             log.debug("put on %s failed: %s", key, exc)
 
+    def _connected(self) -> bool:
+        """Whether the session has a router (about a microsecond per call). A link that stops carrying data is
+        dropped after the router's lease (2 s), the same time after which the dispatcher sees the cart lost."""
+        try:
+            return bool(self.session.info.routers_zid())
+        except zenoh.ZError:
+            return False
+
     def run(self, stop: threading.Event) -> None:
         tokens, subs = [], []
         start = time.monotonic()
@@ -68,7 +76,9 @@ class CartNode:
                 wall = time.time()
                 with self._dlock:
                     online = bool(self._dispatchers)
+                connected = self._connected()
                 for core, sub in zip(self.cores, subs, strict=True):
+                    core.set_connected(connected, mono)
                     self._drain(core, sub, mono)
                     if online or mono - start > DISPATCHER_GRACE_S:
                         core.set_dispatcher_online(online, mono)

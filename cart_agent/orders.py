@@ -11,6 +11,11 @@ The rules follow VDA 5050 in spirit (``docs/protocol.md`` has them in full):
 - ``cancel=true`` with a higher update id stops the cart (within its braking limit) and ends the order as
   cancelled; a cancel for an order the cart does not run is reported and ignored;
 - an order for another cart is rejected.
+A cart *suspends* its order (:meth:`OrderExecutor.suspend`) when it is cut off from the site (no router) or its agent
+was frozen longer than a lease: it brakes, finishes a stop already in progress, starts nothing new, and waits
+until an update of the order, a new order or a cancel arrives (an update is the dispatcher's confirmation that
+the order is still the cart's job: a cart never boards a rider, or drives on, on an order the dispatcher may have
+given to another cart while it could not hear it).
 An order is driven as legs: from the start to the first stop, from stop to stop, and on to the last waypoint.
 At a stop the cart dwells ``dwell_s`` seconds (a ``charge`` stop charges until the battery reaches
 ``charge_target``, at least ``dwell_s``). With no order the cart stands still: it never drives without one.
@@ -68,6 +73,7 @@ class OrderExecutor:
         self.sched_origin: float | None = None  # executor time of the current order's schedule time 0
         self.late_s = 0.0  # how far behind its schedule the cart passed its last waypoint (s; < 0 = early)
         self._passed = -1
+        self.suspended: str | None = None  # why the order is held until the dispatcher sends an update
         self._finished: OrderedDict[str, int] = OrderedDict()  # order_id -> last update id, for ended orders
         self._errors: dict[str, tuple[ErrorItem, float]] = {}
         self._dirty = True
@@ -131,6 +137,18 @@ class OrderExecutor:
         self._apply(order, is_update, sched_origin)
         return "update" if is_update else "new"
 
+    def suspend(self, why: str, text: str, now: float) -> None:
+        """Hold the active order at a standstill until the dispatcher sends an update, a new order or a cancel:
+        brake now, finish a stop in progress (a rider boarding gets in), start no leg and no stop. ``why`` is
+        ``cut_off`` or ``frozen``; ``text`` goes into the ``suspended`` error the cart reports."""
+        if self.status != "active" or self.suspended is not None:
+            return
+        self.suspended = why
+        if self.dwell_until is None:
+            self.vehicle.hold()
+        self._error("suspended", "urgent", text, now, ttl=1.0e9)
+        log.warning("order %s suspended (%s): waiting for the dispatcher", self.order.order_id, why)
+
     def _at_wait(self) -> bool:
         leg = self.legs[self.leg_index] if self.order is not None and self.leg_index < len(self.legs) else None
         return leg is not None and leg.stop is not None and self.order.stops[leg.stop].action == "wait"
@@ -146,6 +164,9 @@ class OrderExecutor:
         self.status = "active"
         self.stops_done = 0
         self.pending = None
+        if self.suspended is not None:
+            self.suspended = None
+            self._errors.pop("suspended", None)
         self.sched_origin = sched_origin if order.schedule else None
         self.late_s = 0.0
         self._passed = -1
@@ -204,9 +225,13 @@ class OrderExecutor:
             self._dirty = True
             if self.pending is not None:
                 self._apply(self.pending, True, self.pending_origin)
-            else:
+            elif self.suspended is None:
                 self._next_leg()
+            else:
+                self.vehicle.hold()  # the stop is done; the cart stays until the dispatcher confirms its order
             return
+        if self.suspended is not None:
+            return  # held: no motion and no new stop until an update comes
         if not self.vehicle.arrived:
             self._keep_schedule(now)
             return
@@ -290,6 +315,9 @@ class OrderExecutor:
 
     def _end(self, status: str) -> None:
         self.status = status
+        if self.suspended is not None:
+            self.suspended = None
+            self._errors.pop("suspended", None)
         self._remember(self.order.order_id, self.update_id)
         self._dirty = True
 
@@ -299,9 +327,9 @@ class OrderExecutor:
         while len(self._finished) > FINISHED_MEMORY:
             self._finished.popitem(last=False)
 
-    def _error(self, code: str, level: str, text: str, now: float) -> None:
+    def _error(self, code: str, level: str, text: str, now: float, ttl: float = ERROR_TTL_S) -> None:
         log.warning("%s: %s", code, text)
-        self._errors[code] = (ErrorItem(code=code, level=level, text=text[:500]), now + ERROR_TTL_S)
+        self._errors[code] = (ErrorItem(code=code, level=level, text=text[:500]), now + ttl)
         self._dirty = True
 
     def report_error(self, code: str, level: str, text: str, now: float) -> None:
@@ -320,6 +348,8 @@ class OrderExecutor:
                 if leg.stop is not None and self.order.stops[leg.stop].action == "wait":
                     return "waiting"
                 return "charging" if v.charging else "dwelling"
+            if self.suspended is not None and v.pose().speed <= 1e-3:
+                return "waiting"
             return "driving"
         if v.pose().speed > 1e-3:
             return "driving"  # braking after a cancel

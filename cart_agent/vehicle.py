@@ -210,7 +210,7 @@ class SimulatedVehicle(Vehicle):
         path = self._path
         if path is None:
             return 0
-        if self.arrived:
+        if self.speed <= 1e-3 and self._at_end():
             return len(path.points)
         # The next kept point strictly ahead of the arc position, mapped to the caller's indices.
         k = int(np.searchsorted(path.s, self._s + 1e-6, side="left"))
@@ -222,6 +222,12 @@ class SimulatedVehicle(Vehicle):
         if self.speed > 1e-3:
             return False
         if self._holding or self._path is None:
+            return True
+        return self._at_end()
+
+    def _at_end(self) -> bool:
+        """Within the arrival tolerance of the end of the path (wherever the cart holds)."""
+        if self._path is None:
             return True
         remaining = self._path.length - self._s
         end = self._path.p[-1]

@@ -5,6 +5,16 @@ state or pose, a clock tick) and returns commands (:class:`Persist`, :class:`Pub
 :class:`PublishEvent`, :class:`Reply`). The edge must execute every Persist of a batch in one committed
 transaction *before* it publishes or replies anything of that batch: a ride accepted is a ride journaled.
 
+This module is the ride lifecycle: requests, matching rides to carts, orders, what the carts' reports mean for
+their rides, lost carts, rescues, deadlines and recovery after a restart. Keeping carts apart (fitting routes
+into the traffic, stopping short, making way, pull-off spots) is :class:`dispatcher.traffic.TrafficPolicy`.
+
+The rules for lost carts (docs/protocol.md §7.4 and §8.6, docs/architecture.md) in short: a cart cut off from the
+site suspends its order (brakes, finishes a stop in progress, boards nobody) until the dispatcher sends an update;
+so a ride whose cart is lost before the pickup can be given to another cart at once, and a cart that comes back is
+reconciled from what it reports before anything else is decided for it. With the rider aboard the ride is
+``stranded`` at once (an incident), and a rescue is sent only after ``rescue_after_s``, unless the cart comes back.
+
 Time: ``now`` is unix seconds (wall clock). Driving times, ETAs, dwell and waiting ages are simulated seconds
 (wall seconds x ``speedup``; the same on a real course). Positions are course metres; cells (row, col).
 """
@@ -13,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -55,40 +66,17 @@ from .model import (
     secret_hash,
 )
 from .routes import RoutePlanner, resolve_location
-from .traffic import TURN_RADIUS_M, PullOffs, TrafficManager, blocked_grid, make_way_spots
+from .traffic import HOLD_S, STALL_NOTICE_S, TrafficPolicy
 
 log = logging.getLogger(__name__)
 
 MAX_FINISHED = 20_000  # ended rides kept in memory (all stay in the journal)
 MAX_FAILED_FITS = 3  # failed fits (each may try make-way and a detour) per window before matching pauses
 FAILED_FITS_WINDOW_S = 0.5  # (wall)
-MAX_MOVERS = 8  # idle carts asked to make way for one route before it is detoured instead
-MAKE_WAY_PER_TICK = 2  # idle carts sent out of the way unprompted per tick (each may try 8 spots); the rest wait
-HOLD_S = 1.0e6  # (sim) schedule time of a stop-short wait: it ends only when a replan releases the cart
-STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
-TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4 s), plus slowing and pulling away
-
-
-def _turn_angle(heading: float, here, there) -> float | None:
-    """How far (radians, 0..pi) a cart heading ``heading`` at ``here`` must turn to drive toward ``there``."""
-    signed = _signed_turn(heading, here, there)
-    return None if signed is None else abs(signed)
-
-
-def _signed_turn(heading: float, here, there) -> float | None:
-    """The turn (radians, -pi..pi, positive to the left) from ``heading`` toward ``there``; None if too close."""
-    dx, dy = there[0] - here[0], there[1] - here[1]
-    if math.hypot(dx, dy) < 0.5:
-        return None
-    return (math.atan2(dy, dx) - heading + math.pi) % (2 * math.pi) - math.pi
-
-
-def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]]:
-    """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
-    turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
-    sides = [1.0, -1.0] if abs(turn) > math.radians(160) else [math.copysign(1.0, turn)]
-    return [(float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2),
-             float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2)) for side in sides]
+CHARGE_BACKOFF_S = (2.0, 60.0)  # (wall) a cart that could not be sent to charge is retried after 2, 4, ... 60 s
+RETURN_NEAR_M = 6.0  # a stranded cart whose restarted agent reports within this of where it was lost has the rider
+NEAR_PICKUP_M = 4.0  # a cart lost this close to its pickup may have begun boarding: the rider may be aboard
+FREEZE_S = 1.0  # (wall) a main loop this late was frozen (SIGSTOP, swap): re-learn the carts before acting
 
 
 # --- commands ---------------------------------------------------------------------------------------------------
@@ -137,13 +125,20 @@ class Config:
     grace_s: float = 10.0  # (wall) after a mass loss, wait this long before reassigning anything
     settle_s: float = 3.0  # (wall) after start, wait for carts to report before assigning
     retry_s: float = 2.0  # (wall) resend an order the cart has not reported
+    rescue_after_s: float = 20.0  # (wall) a cart lost with the rider aboard has this long to come back first
     starve_after_s: float = 600.0  # (sim) a ride waiting this long is served before younger ones
     max_queue_s: float = 3600.0  # (sim) a ride waiting this long fails
+    ack_timeout_s: float = 10.0  # (wall) an assigned cart that does not report its order is taken off the ride
+    pickup_overdue_s: float = 300.0  # (sim) later than planned at the pickup: the ride goes to another cart
+    aboard_overdue_s: float = 600.0  # (sim) boarding or on the way this much later than planned: an incident
+    rescue_overdue_s: float = 900.0  # (sim) stranded this long without the rider picked up: an incident
     max_open_rides: int = 1000
     match_window: int = 24  # at most this many waiting rides are costed per matching round
     max_cancel_memory: int = 4096
     traffic: bool = True  # keep carts apart with space-time reservations (holds, detours, make-way)
     late_margin_s: float = 2.0  # (sim) a cart this far behind its schedule is replanned
+    lost_skew_s: float = 0.5  # (wall) how much later than the dispatcher a cut-off cart may notice it is cut off
+    work_budget_s: float = 0.04  # (wall) CPU per tick for background planning (make-way, retries, charging)
 
 
 @dataclass
@@ -178,6 +173,7 @@ class Dispatcher:
         self.started = now
         self.settle_until = now + config.settle_s
         self._settled = config.settle_s <= 0
+        self.blind = False  # our own link to the site router is down: carts' comings and goings mean nothing
         self.grace_until = 0.0
         self._losses: deque[tuple[float, str]] = deque()
         self._pending_lost: dict[str, float] = {}
@@ -187,24 +183,22 @@ class Dispatcher:
         self._route_cache: dict[tuple, Any] = {}
         self._cancel_sent: dict[str, float] = {}
         self._chargers = [p.name for p in self.course.places_of_kind("charger")]
-        self.traffic = TrafficManager(config.speedup, now, late_margin_s=config.late_margin_s) if config.traffic else None
-        # Far enough off the paths that a cart turning round on a path (a sweep of 2 turning radii) passes clear.
-        self._clear_m = self.traffic.separation + 1.5 + 2 * TURN_RADIUS_M if self.traffic else 0.0
-        self._pull_offs = PullOffs(planner, self._clear_m) if self.traffic else None
-        self.near_misses: deque[tuple[float, str, str, float, float, float]] = deque(maxlen=200)
-        self._close_pairs: set[tuple[str, str]] = set()
-        self._make_way_sent: dict[str, float] = {}
-        self._moving: set[str] = set()
-        self._held: dict[str, float] = {}  # cart -> when it was last told to stop short (or retried)
-        self._held_since: dict[str, float] = {}  # cart -> when it was first stopped short (for the stall notice)
+        self.traffic = TrafficPolicy(self, now, config.lost_skew_s) if config.traffic else None
         self._last_eta: float | None = None
         self._stall_since: dict[str, float] = {}  # ride -> when fitting it into traffic first failed
-        self._stall_told: set[str] = set()  # carts whose route is being fitted (never asked to make way meanwhile)
+        self._stall_told: set[str] = set()
         self._fail_window: tuple[float, int] = (0.0, 0)  # (start, failed fits in it): see MAX_FAILED_FITS
         self._fit_backoff: dict[tuple[str, str], float] = {}  # (ride, cart) -> when a failed fit may be retried
+        self._charge_backoff: dict[str, tuple[float, float]] = {}  # cart -> (next try, current back-off)
+        self._confirm_sent: dict[str, float] = {}  # cart -> when a suspended order was last confirmed
         self._charger_use: dict[str, str] = {}
+        self._work_until = math.inf  # perf_counter deadline of this tick's background planning
         if recovered:
             self._recover(recovered, now)
+
+    @property
+    def near_misses(self):
+        return self.traffic.near_misses if self.traffic is not None else deque()
 
     # --- helpers ------------------------------------------------------------------------------------------------
     def _take(self) -> list:
@@ -238,6 +232,9 @@ class Dispatcher:
     def _persist_order(self, rec: OrderRecord) -> None:
         self._out.append(Persist("order", rec.order_id, rec.to_json()))
 
+    def _publish_order(self, rec: OrderRecord) -> None:
+        self._out.append(PublishOrder(rec.cart_id, self._order_message(rec)))
+
     def _reply(self, token, msg, ok=True) -> None:
         if token is not None:
             self._out.append(Reply(token, self.stamp(msg), ok))
@@ -253,6 +250,19 @@ class Dispatcher:
             cart = self.carts[cart_id] = Cart(cart_id)
         return cart
 
+    def _budget(self) -> bool:
+        """True while this tick's CPU budget for background planning lasts."""
+        return time.perf_counter() < self._work_until
+
+    def _done(self, rec: OrderRecord, st: CartState) -> int:
+        """How many of the ride's two real stops (pickup, drop-off) are done, by a report of ``rec``: the stops
+        done before this update plus the pickup and drop-off stops among the first ``stops_done`` of it."""
+        return rec.done_before + sum(1 for s in rec.stops[: st.stops_done] if s["action"] in ("pickup", "dropoff"))
+
+    @staticmethod
+    def _boarding(st: CartState) -> bool:
+        return st.mode == "dwelling" and st.last_action == "pickup"
+
     # --- lifecycle ------------------------------------------------------------------------------------------
     def _transition(self, ride: Ride, state: str, now: float, reason: str | None = None) -> None:
         if state not in TRANSITIONS[ride.state]:
@@ -264,8 +274,13 @@ class Dispatcher:
         del ride.history[:-150]
         index = ride.event_index
         ride.event_index += 1
-        if state == "queued":
-            ride.queued_ts = now
+        if state == "queued" and not ride.queued_ts:
+            ride.queued_ts = now  # a ride given back to the queue keeps its place (its first queued time)
+        if ride.incident_id and state in ("boarding", "to_dropoff", "completed", "cancelled"):
+            # The stranding is over: the rescue has the rider, or the lost cart came back with them.
+            self._resolve_incident(ride.incident_id, now, reason or f"ride {ride.ride_id} is {state}")
+        if state in ("boarding", "to_dropoff", "completed") and ride.rescue:
+            ride.rescue, ride.stranded_cart = False, None
         if state in TERMINAL:
             ride.eta_s = None
             self._count(f"rides_{state}")
@@ -358,6 +373,9 @@ class Dispatcher:
         if ride is None:
             self._reject(token, "unknown_ride", f"no ride {msg.ride_id!r} on site {self.cfg.site}", ride_id=msg.ride_id)
             return self._take()
+        if ride.state == "cancelled" and (operator or ride.owned_by(msg.secret)):
+            self._reply(token, self._status(ride))
+            return self._take()
         if not operator and not ride.owned_by(msg.secret):
             self._count("cancels_refused")
             why = ("it was requested without a secret" if ride.secret_hash is None
@@ -365,11 +383,9 @@ class Dispatcher:
             self._reject(token, "not_cancellable", f"ride {ride.ride_id} can be cancelled only by its rider, with the "
                          f"secret it was requested with, or by an operator: {why}", ride_id=ride.ride_id)
             return self._take()
-        if ride.state == "cancelled":
-            self._reply(token, self._status(ride))
-            return self._take()
-        if ride.state not in CANCELLABLE:
-            why = "the rider is aboard" if ride.state in (*ABOARD, "stranded") else f"it has {ride.state}"
+        if ride.state not in CANCELLABLE or (ride.rescue and not operator):
+            why = ("the rider is aboard" if ride.state in (*ABOARD, "stranded") or ride.rescue
+                   else f"it has {ride.state}")
             self._reject(token, "not_cancellable", f"ride {ride.ride_id} can no longer be cancelled: {why}",
                          ride_id=ride.ride_id)
             return self._take()
@@ -455,12 +471,18 @@ class Dispatcher:
         online_before = sum(1 for c in self.carts.values() if c.online)
         cart.online = False
         cart.offline_since_ts = now
+        cart.lost_xy = cart.xy
+        if self.blind:
+            return self._take()  # our own link is down: its token is gone for us, that says nothing about it
         self._notice(now, "warning", f"{cart_id} went offline")
+        if self.traffic is not None:
+            self.traffic.lost(cart, now)  # at once: routes through where it may stand are planned again
         self._losses.append((now, cart_id))
         while self._losses and now - self._losses[0][0] > self.cfg.loss_window_s:
             self._losses.popleft()
         lost = len({c for _, c in self._losses})
-        if lost >= 2 and lost >= self.cfg.mass_loss_fraction * online_before and now >= self.grace_until:
+        if (lost >= 2 and lost >= self.cfg.mass_loss_fraction * online_before and now >= self.grace_until
+                and not self._settling(now)):  # (while settling nothing is decided anyway)
             self.grace_until = now + self.cfg.grace_s
             self._count("mass_losses")
             self._notice(now, "warning", f"{lost} carts lost within {self.cfg.loss_window_s:.0f} s: the network or "
@@ -469,27 +491,24 @@ class Dispatcher:
         return self._take()
 
     def cart_state(self, st: CartState, now: float) -> list:
+        """A CartState from a cart whose token exists. What it says of its ride and order is applied at once,
+        also while the dispatcher settles after a start (a report is never dropped); decisions (resends,
+        cancels, replans, new jobs) wait until the settle time is over."""
         cart = self.carts.get(st.cart_id)
         if cart is None or not cart.online:
             self._count("untrusted_reports")  # only a cart whose liveliness token exists is believed
             return self._take()
+        if cart.state is not None and cart.state.boot_id != st.boot_id:
+            self._notice(now, "info", f"{cart.cart_id}'s agent restarted (boot {st.boot_id})")
         cart.state = st
         cart.last_seen_ts = now
-        if now < self.settle_until:
-            # Just started: learn where every cart is, act once the settle time is over (riders' clients that
-            # lost their router with the old dispatcher are back by then and see the events).
-            return self._take()
-        if (st.mode == "fault" or st.order_status == "failed") and cart.task is not None:
-            # The cart cannot go on (flat battery, a failure it reports): its job is handled as if it were lost.
-            self._notice(now, "error", f"{cart.cart_id} reports {st.mode}/{st.order_status}: taking its job back")
-            self._count("carts_failed")
-            self._handle_lost(cart, now, why=f"reported {st.mode if st.mode == 'fault' else 'a failed order'}")
-            return self._take()
-        self._track(cart, st, now)
+        self._reconcile(cart, st, now)
         if self.traffic is not None and cart.task is None:
-            self._reserve_idle(cart, now)
+            self.traffic.reserve_idle(cart, now)
         if not self._settling(now):
-            self._dispatch(now)
+            self._act(cart, st, now)
+            if cart.task is None and self._waiting(now):
+                self._dispatch(now)
         return self._take()
 
     def cart_pose(self, pose: Pose, now: float) -> None:
@@ -501,31 +520,46 @@ class Dispatcher:
         cart.last_seen_ts = now
 
     def _settling(self, now: float) -> bool:
-        return now < self.settle_until or now < self.grace_until
+        return self.blind or now < self.settle_until or now < self.grace_until
 
-    def _track(self, cart: Cart, st: CartState, now: float) -> None:
-        """Follow a cart's report: ride progress, order acknowledgement, stray orders."""
-        rec = self.orders.get(cart.order_id) if cart.order_id else None
-        if st.order_id is not None and (rec is None or st.order_id != rec.order_id):
-            other = self.orders.get(st.order_id)
-            if other is not None and self._resume_stranded(cart, other, st, now):
-                return
-            newer_pending = rec is not None and not rec.acked and now - rec.sent_ts < 2 * self.cfg.retry_s
-            if st.order_status == "active" and other is not None and other.status == "revoked" and not newer_pending:
-                # The cart drives an order that is no longer its job (revoked while it was away): stop it.
-                self._cancel_cart_order(cart.cart_id, other, max(st.order_update_id or 0, other.update_id) + 1, now)
-        if rec is None:
+    def resumed(self, now: float, gap_s: float) -> list:
+        """The main loop did not run for ``gap_s`` wall seconds (the process was frozen or starved): carts came
+        and went unseen meanwhile, so re-learn them (a settle time) before acting on anything."""
+        self._count("loop_freezes")
+        self._notice(now, "warning", f"the dispatcher did not run for {gap_s:.1f} s; re-learning the carts for "
+                     f"{self.cfg.settle_s:.0f} s before acting")
+        self.settle_until = max(self.settle_until, now + self.cfg.settle_s)
+        self._settled = False
+        return self._take()
+
+    def set_blind(self, blind: bool, now: float) -> list:
+        """Our own session lost (``blind``) or regained the site router. While blind nothing a cart's token does
+        means anything; once back, the carts are re-learned for a settle time before anything is decided."""
+        if blind == self.blind:
+            return self._take()
+        self.blind = blind
+        if blind:
+            self._count("router_losses")
+            self._notice(now, "error", "the dispatcher lost its link to the site router: nothing is decided until "
+                         "it is back")
+        else:
+            self._notice(now, "info", f"the dispatcher reached the site router again; re-learning the carts for "
+                         f"{self.cfg.settle_s:.0f} s")
+            self.settle_until = now + self.cfg.settle_s
+            self._settled = False
+        return self._take()
+
+    def _reconcile(self, cart: Cart, st: CartState, now: float) -> None:
+        """What a trusted report says happened: a stranded ride's cart back with its rider, ride progress, an
+        order acknowledged or finished. Bookkeeping only: nothing is sent from here."""
+        if self._reclaim(cart, st, now):
             return
-        if st.order_id != rec.order_id or (st.order_update_id or 0) < rec.update_id:
-            if now - rec.sent_ts >= self.cfg.retry_s:
-                self._resend(cart, rec, now)
+        rec = self.orders.get(cart.order_id) if cart.order_id else None
+        if rec is None or st.order_id != rec.order_id or (st.order_update_id or 0) < rec.update_id:
             return
         rec.acked = True
-        if (self.traffic is not None and st.order_status == "active" and self.traffic.late(st.late_s)
-                and st.mode == "driving" and now - rec.sent_ts > 2 * self.cfg.retry_s and cart.xy is not None):
-            self._count("late_replans")
-            self._replan_or_hold(cart, rec, now, f"running {st.late_s:.0f} s behind its schedule")
-            return
+        if st.mode == "fault" or st.order_status == "failed":
+            return  # its job is taken back by _act
         if rec.kind == "ride":
             self._ride_progress(cart, rec, st, now)
         elif rec.kind == "charge":
@@ -535,17 +569,65 @@ class Dispatcher:
         elif st.order_status in ("completed", "cancelled"):
             self._finish_order(cart, rec, now)
 
+    def _act(self, cart: Cart, st: CartState, now: float) -> None:
+        """What to do about a report: take back a faulted cart's job, stop an order that is no longer the cart's
+        job, resend an order it has not taken, confirm a suspended order, replan a cart late on its schedule."""
+        if (st.mode == "fault" or st.order_status == "failed") and cart.task is not None:
+            # The cart cannot go on (flat battery, a failure it reports): its job is handled as if it were lost.
+            self._notice(now, "error", f"{cart.cart_id} reports {st.mode}/{st.order_status}: taking its job back")
+            self._count("carts_failed")
+            self._handle_lost(cart, now, why=f"reported {st.mode if st.mode == 'fault' else 'a failed order'}",
+                              faulted=True)
+            return
+        rec = self.orders.get(cart.order_id) if cart.order_id else None
+        if st.order_id is not None and st.order_status == "active" and (rec is None or st.order_id != rec.order_id):
+            other = self.orders.get(st.order_id)
+            newer_pending = rec is not None and not rec.acked and now - rec.sent_ts < 2 * self.cfg.retry_s
+            if other is not None and not newer_pending and (
+                    other.status == "revoked" or (other.status == "done" and st.needs_update)):
+                # It drives (or holds, suspended) an order that is no longer its job: stop it.
+                self._cancel_cart_order(cart.cart_id, other, max(st.order_update_id or 0, other.update_id) + 1, now)
+        if rec is None:
+            return
+        if st.order_id != rec.order_id or (st.order_update_id or 0) < rec.update_id:
+            if now - rec.sent_ts >= self.cfg.retry_s:
+                self._resend(cart, rec, now)
+            return
+        if st.needs_update and st.order_status == "active":
+            self._confirm(cart, rec, now)
+            return
+        if (self.traffic is not None and st.order_status == "active" and self.traffic.manager.late(st.late_s)
+                and st.mode == "driving" and now - rec.sent_ts > 2 * self.cfg.retry_s and cart.xy is not None):
+            self._count("late_replans")
+            self.traffic.replan_or_hold(cart, rec, now, f"running {st.late_s:.0f} s behind its schedule")
+
+    def _confirm(self, cart: Cart, rec: OrderRecord, now: float) -> None:
+        """A cart holds its order, suspended (it was cut off or frozen), and waits for the dispatcher: the order is
+        still its job, so plan it afresh from where the cart stands and send that as an update (at most once a
+        second per cart)."""
+        if now - self._confirm_sent.get(cart.cart_id, -1e18) < 1.0:
+            return
+        self._confirm_sent[cart.cart_id] = now
+        self._count("orders_confirmed")
+        if self.traffic is not None and cart.xy is not None and cart.pose is not None and cart.pose.speed < 0.05:
+            self.traffic.stand(cart.cart_id, cart.xy, now)  # it stands here, not where it was lost
+        why = "confirming its order after it was cut off"
+        if self.traffic is not None:
+            self.traffic.replan_or_hold(cart, rec, now, why)
+        else:
+            self._replan(cart, rec, now, why)
+
     def _ride_progress(self, cart: Cart, rec: OrderRecord, st: CartState, now: float) -> None:
         ride = self.rides.get(rec.ride_id)
-        if ride is None or not ride.open:
+        if ride is None or not ride.open or ride.cart_id != cart.cart_id:
             return
         # Stops of the whole ride done (pickup, then drop-off); timed holds ("wait" stops) do not count.
-        done = rec.done_before + sum(1 for s in rec.stops[: st.stops_done] if s["action"] in ("pickup", "dropoff"))
+        done = self._done(rec, st)
         if st.order_status == "completed" or done >= 2:
             target = "completed"
         elif done >= 1:
             target = "to_dropoff"
-        elif st.mode == "dwelling" and st.last_action == "pickup":
+        elif self._boarding(st):
             target = "boarding"
         elif st.order_status == "active":
             target = "to_pickup"
@@ -561,10 +643,7 @@ class Dispatcher:
             ride.eta_s = self.planner.remaining_m(rec.waypoints, st.waypoint_index, drop) / self.planner.cruise_mps
         if target == "completed":
             ride.eta_s = None
-        was = ride.state
         self._advance(ride, target, now)
-        if ride.state == "boarding" and was != "boarding" and ride.incident_id:
-            self._resolve_incident(ride.incident_id, now, f"rider picked up by {cart.cart_id}")
         if ride.state == "completed":
             self._finish_order(cart, rec, now)
 
@@ -592,38 +671,73 @@ class Dispatcher:
         rec.sent_ts = now
         rec.boot_id = cart.state.boot_id
         self._count("orders_resent")
-        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+        self._publish_order(rec)
 
-    def _resume_stranded(self, cart: Cart, other: OrderRecord, st: CartState, now: float) -> bool:
-        """A cart that was lost with a rider aboard is back: if it still carries the rider, it finishes the ride."""
-        ride = self.rides.get(other.ride_id) if other.ride_id else None
-        if (ride is None or ride.state != "stranded" or ride.stranded_cart != cart.cart_id or cart.task is not None
-                or st.mode == "fault" or st.order_update_id != other.update_id):
+    def _reclaim(self, cart: Cart, st: CartState, now: float) -> bool:
+        """A cart lost with a rider aboard is back, and no rescue has the rider yet: reconcile from what it
+        reports. Still on the ride's order with the rider aboard (pickup done, or boarding): it keeps the ride
+        and any rescue is called off; already at the drop-off: the ride is completed; it never reached the
+        rider: it is given the ride again. A restarted agent (no order) standing where the cart was lost still
+        has the rider aboard: it gets a new order to the drop-off."""
+        ride = next((r for r in self.open_rides.values() if r.rescue and r.stranded_cart == cart.cart_id), None)
+        if ride is None or ride.state not in ("stranded", "assigned", "to_pickup"):
             return False
-        done = other.done_before + sum(1 for s in other.stops[: st.stops_done] if s["action"] in ("pickup", "dropoff"))
-        if done >= 2:
-            outcome = "completed"
-        elif st.order_status == "active" and done >= 1:
-            outcome = "to_dropoff"
+        if st.mode == "fault" or st.order_status == "failed":
+            return False
+        old = self.orders.get(st.order_id) if st.order_id else None
+        if old is not None and old.ride_id == ride.ride_id and (st.order_update_id or 0) >= old.update_id:
+            done = self._done(old, st)
+            outcome = ("completed" if done >= 2 or (st.order_status == "completed" and done >= 1) else
+                       "aboard" if done >= 1 or self._boarding(st) else
+                       "before_pickup" if st.order_status == "active" else None)
+        elif (st.order_status in ("none", "completed", "cancelled") and ride.stranded_xy is not None
+              and cart.xy is not None and math.dist(cart.xy, ride.stranded_xy) <= RETURN_NEAR_M
+              and (old is None or old.kind != "ride")):
+            outcome, old = "restarted", None
         else:
             return False
-        if ride.cart_id is not None:
-            self._release_cart(ride.cart_id, now, cancel=True)  # call the rescue off
-        other.status = "active" if outcome == "to_dropoff" else "done"
-        self._persist_order(other)
-        ride.cart_id, ride.order_id = cart.cart_id, other.order_id
-        ride.rescue, ride.stranded_cart = False, None
-        if outcome == "to_dropoff":
-            cart.task, cart.ride_id, cart.order_id = "ride", ride.ride_id, other.order_id
-        self._transition(ride, outcome, now, reason=f"{cart.cart_id} came back with the rider")
-        if ride.incident_id:
-            self._resolve_incident(ride.incident_id, now, f"{cart.cart_id} came back online with the rider")
+        if outcome is None:
+            return False
+        if ride.cart_id is not None:  # call the rescue off
+            rescuer = ride.cart_id
+            self._release_cart(rescuer, now, cancel=True)
+            ride.cart_id = None
+            self._transition(ride, "stranded", now, reason=f"rescue by {rescuer} called off: {cart.cart_id} is back")
+        ride.rescue, ride.stranded_cart, ride.rescue_xy = False, None, None
+        if outcome == "completed":
+            old.status = "done"
+            self._persist_order(old)
+            ride.cart_id, ride.order_id = cart.cart_id, old.order_id
+            self._transition(ride, "completed", now, reason=f"{cart.cart_id} came back: the rider was set down")
+            return True
+        if outcome == "before_pickup":
+            old.status = "active"
+            self._persist_order(old)
+            ride.cart_id, ride.order_id = cart.cart_id, old.order_id
+            cart.task, cart.ride_id, cart.order_id = "ride", ride.ride_id, old.order_id
+            self._transition(ride, "assigned", now, reason=f"{cart.cart_id} came back; it had not boarded the rider")
+            self._count("rides_reclaimed")
+            return True
+        ride.cart_id = cart.cart_id
+        self._transition(ride, "to_dropoff", now, reason=f"{cart.cart_id} came back with the rider")
+        self._count("rides_reclaimed")
+        if old is not None:
+            old.status = "active"
+            self._persist_order(old)
+            ride.order_id = old.order_id
+            cart.task, cart.ride_id, cart.order_id = "ride", ride.ride_id, old.order_id
+            if self.traffic is not None and not st.needs_update:
+                self.traffic.reserve_order(cart, old, now)  # it went on driving its order: that is where it is
+        else:
+            self._send_order(cart, "ride", self.planner.cell_of_xy(*cart.xy), now, ride=ride, or_hold=True)
         return True
 
     def _cancel_cart_order(self, cart_id: str, rec: OrderRecord, update_id: int, now: float) -> None:
         last = self._cancel_sent.get(rec.order_id)
         if last is not None and now - last < self.cfg.retry_s:
             return
+        if len(self._cancel_sent) > self.cfg.max_cancel_memory:
+            self._cancel_sent = {k: v for k, v in self._cancel_sent.items() if now - v < self.cfg.retry_s}
         self._cancel_sent[rec.order_id] = now
         self._count("orders_cancelled")
         self._notice(now, "info", f"{cart_id} still runs order {rec.order_id}, which is no longer its job: "
@@ -650,56 +764,88 @@ class Dispatcher:
                                                                          cart_id=cart_id, cancel=True))))
             self._persist_order(rec)
         cart.order_id = cart.ride_id = cart.task = None
-        self._held.pop(cart_id, None)
-        if cancel and self.traffic is not None and cart.xy is not None:
-            self.traffic.stand(cart_id, cart.xy, now)  # it brakes to a stop about here
+        if self.traffic is not None:
+            self.traffic.released(cart_id)
+            if cancel and cart.online and cart.xy is not None:
+                self.traffic.stand(cart_id, cart.xy, now)  # it brakes to a stop about here
 
     # --- availability and assignment ---------------------------------------------------------------------------
-    def _available(self, cart: Cart) -> bool:
+    def _stranded_carts(self) -> set[str]:
+        """Carts lost with a rider aboard that no rescue has picked up yet: they take no other job."""
+        return {r.stranded_cart for r in self.open_rides.values() if r.rescue and r.stranded_cart}
+
+    def _available(self, cart: Cart, stranded: set[str] | None = None) -> bool:
         st = cart.state
         if not cart.online or st is None or cart.task not in (None, "park") or st.mode == "fault":
             return False
         if st.battery < self.cfg.battery_reserve:
             return False
+        if cart.cart_id in (self._stranded_carts() if stranded is None else stranded):
+            return False
         # A cart still running an order we do not know (after a journal loss) is busy until it ends.
         return not (st.order_status == "active" and (st.order_id not in self.orders) and cart.task is None)
 
-    def _waiting(self) -> list[Ride]:
+    def _waiting(self, now: float) -> list[Ride]:
+        """Rides waiting for a cart: queued ones, and stranded ones whose lost cart had its time to come back."""
         rides = [r for r in self.open_rides.values()
-                 if (r.state == "queued" or (r.state == "stranded" and r.cart_id is None))]
+                 if r.state == "queued" or (r.state == "stranded" and r.cart_id is None and r.rescue
+                                             and r.rescue_after_ts <= now)]
         rides.sort(key=lambda r: (not r.rescue, r.queued_ts))
         return rides
 
+    def _pickup_xy(self, ride: Ride) -> tuple[float, float]:
+        """Where the next leg picks the rider up: the pickup, or for a rescue a spot beside the stranded cart."""
+        if ride.rescue and ride.stranded_xy is not None:
+            if ride.rescue_xy is None:
+                ride.rescue_xy = ride.stranded_xy
+                if self.traffic is not None:
+                    ride.rescue_xy = self.traffic.spot_beside(ride.stranded_xy, ride.stranded_cart) or ride.rescue_xy
+                    # The stranded cart may stand anywhere on the stretch it is lost on: when that covers the
+                    # drop-off, the rider is set down beside it instead.
+                    if self.traffic.blocks(ride.stranded_cart, ride.dropoff_xy):
+                        ride.dropoff_xy = (self.traffic.spot_beside(ride.dropoff_xy, ride.stranded_cart)
+                                           or ride.dropoff_xy)
+            return ride.rescue_xy
+        return ride.pickup_xy
+
     def _dispatch(self, now: float) -> None:
+        """Match waiting rides to free carts by travel time (one matching round) and send the orders."""
         if self._settling(now):
             return
-        waiting = self._waiting()
-        free = [c for c in self.carts.values() if self._available(c) and c.xy is not None]
-        if waiting and free:
-            window = waiting[: min(self.cfg.match_window, len(free) + 4)]
-            cells = [self.planner.cell_of_xy(*c.xy) for c in free]
-            times = np.vstack([self.planner.travel_times_to(self.planner.cell_of_xy(*r.pickup_xy), cells)
-                               for r in window])
-            ages = np.array([self.sim(now - r.queued_ts) for r in window])
-            priority = np.array([r.rescue for r in window])
-            if not 0.0 <= now - self._fail_window[0] < FAILED_FITS_WINDOW_S:  # (a clock stepped back resets it too)
-                self._fail_window = (now, 0)
-            for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
-                key = (window[ri].ride_id, free[ci].cart_id)
-                if self._fit_backoff.get(key, 0.0) > now:
-                    continue
-                if self._fail_window[1] >= MAX_FAILED_FITS and not window[ri].rescue:
-                    continue  # bounded work: the others are tried once the window is over (a rescue always)
-                try:
-                    self._assign(window[ri], free[ci], cells[ci], now)
-                except RouteError as exc:
-                    self._fail_window = (self._fail_window[0], self._fail_window[1] + 1)
-                    self._fit_backoff[key] = now + 2 * self.cfg.retry_s
-                    if len(self._fit_backoff) > 4096:
-                        self._fit_backoff = {k: v for k, v in self._fit_backoff.items() if v > now}
-                    log.info("could not route %s to %s yet: %s", free[ci].cart_id, window[ri].ride_id, exc)
-                    self._stalled(window[ri], str(exc), now)
-        self._send_to_charge(now)
+        waiting = self._waiting(now)
+        if not waiting:
+            return
+        stranded = self._stranded_carts()
+        free = [c for c in self.carts.values() if self._available(c, stranded) and c.xy is not None]
+        if not free:
+            return
+        window = waiting[: min(self.cfg.match_window, len(free) + 4)]
+        cells = [self.planner.cell_of_xy(*c.xy) for c in free]
+        times = np.vstack([self.planner.travel_times_to(self.planner.cell_of_xy(*self._pickup_xy(r)), cells)
+                           for r in window])
+        if self._fit_backoff:  # a cart that failed this ride a moment ago is not matched to it now
+            rows = {r.ride_id: i for i, r in enumerate(window)}
+            cols = {c.cart_id: i for i, c in enumerate(free)}
+            for (rid, cid), until in self._fit_backoff.items():
+                if until > now and rid in rows and cid in cols:
+                    times[rows[rid], cols[cid]] = np.inf
+        ages = np.array([self.sim(now - r.queued_ts) for r in window])
+        priority = np.array([r.rescue for r in window])
+        if not 0.0 <= now - self._fail_window[0] < FAILED_FITS_WINDOW_S:  # (a clock stepped back resets it too)
+            self._fail_window = (now, 0)
+        for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
+            key = (window[ri].ride_id, free[ci].cart_id)
+            if not window[ri].rescue and (self._fail_window[1] >= MAX_FAILED_FITS or not self._budget()):
+                continue  # bounded work: the others are tried in a later round (a rescue always)
+            try:
+                self._assign(window[ri], free[ci], cells[ci], now)
+            except RouteError as exc:
+                self._fail_window = (self._fail_window[0], self._fail_window[1] + 1)
+                self._fit_backoff[key] = now + 2 * self.cfg.retry_s
+                if len(self._fit_backoff) > 4096:
+                    self._fit_backoff = {k: v for k, v in self._fit_backoff.items() if v > now}
+                log.info("could not route %s to %s yet: %s", free[ci].cart_id, window[ri].ride_id, exc)
+                self._stalled(window[ri], str(exc), now)
 
     def _stalled(self, ride: Ride, why: str, now: float) -> None:
         """A ride that no cart can be routed to clear of the traffic: tell the operator once it has lasted."""
@@ -724,10 +870,11 @@ class Dispatcher:
             self._route_cache[key] = leg
         return leg
 
-    def _leg_plan(self, kind: str, start: tuple[int, int], ride: Ride | None, target) -> list[tuple]:
+    def _leg_plan(self, kind: str, start: tuple[int, int], ride: Ride | None, target, cart_id: str | None = None
+                  ) -> list[tuple]:
         """The legs of an order as (from cell, to cell, stop action, dwell s): a ride goes to the pickup then the
         drop-off (or straight to the drop-off with the rider aboard) and, with traffic on, pulls off the path
-        beside the drop-off; a charge or park order goes to ``target``."""
+        to a spot beside the drop-off that no other cart is given; a charge or park order goes to ``target``."""
         if kind != "ride":
             action, dwell = ("charge", 60.0) if kind == "charge" else ("park", 0.0)
             return [(start, target, action, dwell)]
@@ -735,19 +882,19 @@ class Dispatcher:
         if ride.state in ("boarding", "to_dropoff"):
             legs = [(start, dropoff, "dropoff", self.cfg.alighting_s)]
         else:
-            pickup = self.planner.cell_of_xy(*ride.pickup_xy)
+            pickup = self.planner.cell_of_xy(*self._pickup_xy(ride))
             legs = [(start, pickup, "pickup", self.cfg.boarding_s), (pickup, dropoff, "dropoff", self.cfg.alighting_s)]
-        if self._pull_offs is not None:
-            spot = self._pull_offs.near(dropoff)
+        if self.traffic is not None:
+            spot = self.traffic.pull_off(dropoff, cart_id)
             if spot is not None and spot != dropoff:
                 legs.append((dropoff, spot, "park", 0.0))
         return legs
 
     def _build(self, kind: str, start: tuple[int, int], ride: Ride | None = None, target: tuple[int, int] | None = None,
-               grid=None, redo: int | None = None, previous: dict | None = None) -> dict:
+               grid=None, redo: int | None = None, previous: dict | None = None, cart_id: str | None = None) -> dict:
         """Waypoints and stops of an order from ``start`` (see :meth:`_leg_plan`). With ``previous`` and ``redo``
         only that leg is planned again (on ``grid``), the others are reused."""
-        legs = self._leg_plan(kind, start, ride, target)
+        legs = self._leg_plan(kind, start, ride, target, cart_id)
         routes = []
         for i, (a, b, action, _dwell) in enumerate(legs):
             if previous is not None and redo is not None and i != redo and i < len(previous["routes"]):
@@ -772,116 +919,29 @@ class Dispatcher:
         done_before = 1 if kind == "ride" and pickup_index is None else 0
         return {"wp": wp, "stops": stops, "pickup_index": pickup_index, "done_before": done_before,
                 "length_m": float(sum(r.length_m for r in routes)), "eta_s": routes[0].travel_s(self.planner.cruise_mps),
-                "routes": routes, "ends": ends}
+                "routes": routes, "ends": ends, "schedule": (), "t0": None}
 
-    def _fit(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None) -> dict:
-        """Build the order's route and fit it into the traffic (holds, or a detour, or idle carts made to move).
-        Raises RouteError when no conflict-free route exists right now."""
-        built = self._build(kind, start, ride, target)
-        built["schedule"], built["t0"] = (), None
-        if self.traffic is None:
-            return built
-        ignore = (ride.stranded_cart,) if ride is not None and ride.rescue and ride.stranded_cart else ()
-        built["stops"] = self._with_turn(cart, built["wp"], built["stops"])
-        plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
-        if not plan.ok and kind != "park":  # a cart making way never asks others to make way (no ping-pong)
-            movers = [m for m in self.traffic.standing_near_route(built["wp"], {cart.cart_id, *ignore})
-                      if self._can_make_way(m) and m not in self._moving][:MAX_MOVERS]
-            self._moving.add(cart.cart_id)
-            try:
-                for m in movers:
-                    self._make_way(self.carts[m], built["wp"], now)
-            finally:
-                self._moving.discard(cart.cart_id)
-            if movers:
-                plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
-        if not plan.ok and kind != "park":  # a cart making way tries another spot instead
-            # Detour the leg where the conflict is: around carts standing for good, and off the route of the cart
-            # in the way where there is room (alongside a path, on the rough).
-            ends = [start] + ([target] if target else []) + (
-                [self.planner.cell_of_xy(*ride.pickup_xy), self.planner.cell_of_xy(*ride.dropoff_xy)] if ride else [])
-            blocker = self.traffic.table.get(plan.blocker) if plan.blocker else None
-            corridors = [blocker.xy] if blocker is not None and len(blocker.xy) > 1 else []
-            standing = self.traffic.standing_points(exclude={cart.cart_id, *ignore})
-            j = plan.conflict_index if plan.conflict_index is not None else 0
-            leg = next((i for i, e in enumerate(built["ends"]) if j <= e), len(built["ends"]) - 1)
-            try:
-                grid = blocked_grid(self.planner, standing, self.traffic.separation + 2.0, ends, corridors)
-                built = self._build(kind, start, ride, target, grid=grid, redo=leg, previous=built)
-                built["schedule"], built["t0"] = (), None
-                built["stops"] = self._with_turn(cart, built["wp"], built["stops"])
-                plan = self.traffic.plan(cart.cart_id, built["wp"], built["stops"], now, ignore=ignore)
-                if plan.ok:
-                    self._count("traffic_detours")
-            except RouteError:
-                pass
-        if not plan.ok:
-            self._count("traffic_unresolved")
-            raise RouteError(f"no route for {cart.cart_id} clear of the other carts right now"
-                             + (f" ({plan.blocker} is in the way)" if plan.blocker else ""))
-        if plan.holds:
-            self._count("traffic_holds", plan.holds)
-        built["stops"], built["schedule"], built["t0"] = plan.stops, plan.schedule, plan.t0_wall
-        built["delay_s"] = plan.delay_s
-        if built.get("pickup_index") is not None:
-            built["eta_s"] = plan.arrival[built["pickup_index"]] + (plan.t0_wall - now) * self.cfg.speedup
-            built["pickup_at_ts"] = plan.t0_wall + plan.arrival[built["pickup_index"]] / self.cfg.speedup
-        return built
-
-    def _with_turn(self, cart: Cart, wp: np.ndarray, stops: list[dict]) -> list[dict]:
-        """Allow in the timing for turning round: at the start when the cart faces away from its route, and at a
-        stop where the route doubles back. At full lock and a crawl a U-turn takes about 10 simulated seconds.
-        Modelled as "turn" dwells, which shape the schedule but are not sent to the cart as stops."""
-        extra = []
-        heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
-        pts = np.asarray(wp, dtype=float)
-        if heading is not None and len(pts) >= 2:
-            turn = _signed_turn(heading, pts[0], pts[min(3, len(pts) - 1)])
-            if turn is not None and abs(turn) > math.radians(45):
-                extra.append({"index": 0, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
-                              "centres": _turn_centres(heading, pts[0], turn)})
-        for s in stops:
-            i = int(s["index"])
-            if 0 < i < len(pts) - 1:
-                back, ahead = pts[max(i - 3, 0)], pts[min(i + 3, len(pts) - 1)]
-                inbound = math.atan2(pts[i][1] - back[1], pts[i][0] - back[0])
-                turn = _signed_turn(inbound, pts[i], ahead)
-                if turn is not None and abs(turn) > math.radians(45):
-                    extra.append({"index": i, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
-                                  "centres": _turn_centres(inbound, pts[i], turn)})
-        return [*extra, *stops] if extra else stops
-
-    def _can_make_way(self, cart_id: str) -> bool:
-        cart = self.carts.get(cart_id)
-        st = cart.state if cart else None
-        return bool(cart and cart.online and st and cart.task in (None, "park") and st.mode in ("idle", "charging")
-                    and cart.xy is not None)
-
-    def _make_way(self, cart: Cart, route: np.ndarray, now: float) -> bool:
-        """Send an idle cart standing in the way of ``route`` to a nearby spot off it; False if it cannot go.
-        Several spots are tried (those it can drive to without turning round first)."""
-        avoid = self.traffic.standing_points(exclude=cart.cart_id)
-        heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
-        spots = make_way_spots(self.planner, cart.xy, route, avoid, self._clear_m, heading)
-        self._moving.add(cart.cart_id)
-        try:
-            for spot in spots:
-                try:
-                    self._send_order(cart, "park", self.planner.cell_of_xy(*cart.xy), now, target=spot)
-                    break
-                except RouteError as exc:
-                    log.info("%s cannot make way to cell %s: %s", cart.cart_id, spot, exc)
-            else:
-                return False
-        finally:
-            self._moving.discard(cart.cart_id)
-        self._count("traffic_make_way")
-        self._notice(now, "info", f"{cart.cart_id} moves out of the way of another cart's route")
-        return True
+    def _route(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None) -> dict:
+        """The order's route, fitted into the traffic when traffic is on (RouteError when it cannot be)."""
+        if self.traffic is not None:
+            return self.traffic.fit(cart, kind, start, now, ride, target)
+        return self._build(kind, start, ride, target, cart_id=cart.cart_id)
 
     def _send_order(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None,
-                    charger: str | None = None) -> OrderRecord:
-        built = self._fit(cart, kind, start, now, ride, target)
+                    charger: str | None = None, or_hold: bool = False) -> OrderRecord:
+        """Make and send a new order. With ``or_hold``, a route that cannot be fitted into the traffic yet is sent
+        held at its start (a wait with no end, retried like a stop short) instead of raising RouteError."""
+        try:
+            built = self._route(cart, kind, start, now, ride, target)
+        except RouteError:
+            if not (or_hold and self.traffic is not None):
+                raise
+            built = self._build(kind, start, ride, target, cart_id=cart.cart_id)
+            built["stops"] = sorted([*built["stops"], {"index": 0, "action": "wait", "dwell_s": 0.0}],
+                                    key=lambda st: (st["index"], st["action"] == "wait"))
+            built["schedule"], built["t0"] = tuple([HOLD_S] * len(built["wp"])), now
+            self.traffic.held[cart.cart_id] = now
+            self.traffic.stand(cart.cart_id, cart.xy, now)
         self._last_eta = built.get("eta_s")
         old = self.orders.get(cart.order_id) if cart.order_id else None
         if old is not None and old.status == "active":
@@ -895,12 +955,13 @@ class Dispatcher:
         rec = OrderRecord(order_id=order_id, cart_id=cart.cart_id, kind=kind, update_id=0, waypoints=[],
                           stops=[], ride_id=ride.ride_id if ride else None, sent_ts=now, charger=charger)
         self._apply_built(rec, built, cart, now)
-        self._held.pop(cart.cart_id, None)  # a new order replaces a stop short
+        if self.traffic is not None and not (built["schedule"] and built["schedule"][0] >= HOLD_S):
+            self.traffic.released(cart.cart_id)  # a new order replaces a stop short
         self.orders[order_id] = rec
         cart.task, cart.order_id = kind, order_id
         cart.ride_id = ride.ride_id if ride else None
         self._persist_order(rec)
-        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+        self._publish_order(rec)
         return rec
 
     def _apply_built(self, rec: OrderRecord, built: dict, cart: Cart, now: float) -> None:
@@ -917,14 +978,36 @@ class Dispatcher:
         rec.boot_id = cart.state.boot_id if cart.state else None
 
     def _assign(self, ride: Ride, cart: Cart, start: tuple[int, int], now: float) -> None:
-        rec = self._send_order(cart, "ride", start, now, ride=ride)
+        if ride.rescue and self.traffic is not None and ride.stranded_xy is not None:
+            rec = self._send_rescue(ride, cart, start, now)
+        else:
+            rec = self._send_order(cart, "ride", start, now, ride=ride)
         self._stall_since.pop(ride.ride_id, None)
         self._stall_told.discard(ride.ride_id)
         ride.cart_id, ride.order_id = cart.cart_id, rec.order_id
         ride.eta_s = self._last_eta
         self._count("assignments")
-        self._transition(ride, "assigned", now, reason=f"{cart.cart_id}, {self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index or 0):.0f} m away"
+        away = self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index or 0)
+        self._transition(ride, "assigned", now, reason=f"{cart.cart_id}, {away:.0f} m away"
                          + (" (rescue)" if ride.rescue else ""))
+
+    def _send_rescue(self, ride: Ride, cart: Cart, start: tuple[int, int], now: float) -> OrderRecord:
+        """A rescue stops beside the stranded cart, clear of where it may stand: the places beside it are tried
+        nearest first, one per direction, then as far off as a cart turning round there needs, until one can be
+        reached clear of the traffic."""
+        spots = self.traffic.spots_beside(ride.stranded_xy, ride.stranded_cart, n=3)
+        spots += self.traffic.spots_beside(ride.stranded_xy, ride.stranded_cart, n=3, clearance_m=self.traffic.clear_m)
+        spots = spots or [ride.stranded_xy]
+        if ride.rescue_xy is not None and ride.rescue_xy not in spots:
+            spots.insert(0, ride.rescue_xy)
+        error = None
+        for spot in spots:
+            ride.rescue_xy = spot
+            try:
+                return self._send_order(cart, "ride", start, now, ride=ride)
+            except RouteError as exc:
+                error = exc
+        raise error
 
     def _goal_of(self, rec: OrderRecord) -> tuple[Ride | None, tuple[int, int] | None] | None:
         """What a route planned afresh for ``rec`` leads to: (its open ride, None) for a ride order, (None, the
@@ -937,103 +1020,23 @@ class Dispatcher:
     def _replan(self, cart: Cart, rec: OrderRecord, now: float, why: str) -> bool:
         """Replace the rest of an order by a route from where the cart is now (an order update)."""
         goal = self._goal_of(rec)
-        if goal is None:
+        if goal is None or cart.xy is None:
             return False
         ride, target = goal
         try:
-            built = self._fit(cart, rec.kind, self.planner.cell_of_xy(*cart.xy), now, ride, target)
+            built = self._route(cart, rec.kind, self.planner.cell_of_xy(*cart.xy), now, ride, target)
         except RouteError as exc:
             log.info("cannot replan %s (%s): %s", rec.order_id, why, exc)
             return False
         self._apply_built(rec, built, cart, now)
         rec.update_id += 1
         self._persist_order(rec)
-        if self._held.pop(cart.cart_id, None) is not None:
+        if self.traffic is not None and self.traffic.released(cart.cart_id):
             self._notice(now, "info", f"{cart.cart_id} drives on: its way is clear again")
         self._count("orders_replanned")
         log.info("replanned %s for %s: %s", rec.order_id, cart.cart_id, why)
-        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
+        self._publish_order(rec)
         return True
-
-    def _replan_or_hold(self, cart: Cart, rec: OrderRecord, now: float, why: str) -> bool:
-        """Replan a cart whose way is no longer clear; if no clear route exists, stop it short (see :meth:`_hold`).
-        False only if neither could be sent."""
-        return self._replan(cart, rec, now, why) or self._hold(cart, rec, now, why)
-
-    def _hold(self, cart: Cart, rec: OrderRecord, now: float, why: str) -> bool:
-        """The last resort when no route clear of the other carts exists: an order update that keeps the route but
-        stops the cart short, just past its braking distance, with a wait that has no end (the schedule releases
-        it only in ~11 days). The whole way to the stopping point is reserved; the traffic tick tries to replan
-        it every few seconds and the replan releases it. Carts whose routes pass the stopping point are replanned
-        (or held) in turn. A cart never drives on into a cart that could not make way."""
-        goal = self._goal_of(rec)
-        if not (cart.online and cart.xy is not None and rec.status == "active") or goal is None:
-            return False
-        ride, target = goal
-        try:
-            built = self._build(rec.kind, self.planner.cell_of_xy(*cart.xy), ride, target)
-        except RouteError as exc:
-            log.info("cannot hold %s (%s): %s", rec.order_id, why, exc)
-            return False
-        wp = np.asarray(built["wp"], dtype=float)
-        k = self._stop_short_index(cart, rec, wp, now)
-        first_stop = min((int(st["index"]) for st in built["stops"]), default=len(wp))
-        if first_stop <= k:  # a stop comes first: the cart stops there anyway, and waits just after it
-            k = first_stop + 1
-        if k >= len(wp) - 1:
-            log.info("no stop short for %s (%s): its route ends within its braking distance", rec.order_id, why)
-            return False
-        stops = [*built["stops"], {"index": k, "action": "wait", "dwell_s": 0.0}]
-        stops.sort(key=lambda st: (st["index"], st["action"] == "wait"))
-        built["stops"] = stops
-        built["schedule"] = tuple([0.0] * k + [HOLD_S] * (len(wp) - k))
-        built["t0"] = now
-        self._apply_built(rec, built, cart, now)
-        rec.update_id += 1
-        self._persist_order(rec)
-        self.traffic.hold(cart.cart_id, wp[: k + 1], now)
-        self._held[cart.cart_id] = now
-        self._held_since.setdefault(cart.cart_id, now)
-        self._count("traffic_hold_short")
-        self._notice(now, "warning", f"{cart.cart_id} stops short and waits: no route clear of the other carts "
-                     f"({why}); retried every {3 * self.cfg.retry_s:.0f} s")
-        self._out.append(PublishOrder(cart.cart_id, self._order_message(rec)))
-        self._clear_way(cart.cart_id, np.vstack([[cart.xy], wp[: k + 1]]), now, f"{cart.cart_id} waits in its way")
-        return True
-
-    def _stop_short_index(self, cart: Cart, rec: OrderRecord, wp: np.ndarray, now: float) -> int:
-        """The waypoint of ``wp`` (a route from where the cart is) where a cart told to stop short can stop: past
-        its braking distance and the way it covers before the update reaches it (the age of its pose, the
-        delivery lead), but not past a timed wait its current order has ahead (a planned passing place)."""
-        speed = cart.pose.speed if cart.pose else 0.0
-        if speed <= 0.3 or len(wp) < 2:
-            return 0  # standing: it waits where it is
-        delay_s = self.sim(max(0.0, now - cart.last_seen_ts)) + self.traffic.start_lead_s * self.cfg.speedup
-        ahead_m = speed * speed / (2.0 * self.traffic.limits.max_decel_mps2) + speed * delay_s + 1.0
-        st = cart.state
-        if st is not None and st.order_id == rec.order_id and rec.waypoints:
-            here = min(st.waypoint_index, len(rec.waypoints) - 1)
-            waits = [int(s["index"]) for s in rec.stops if s["action"] == "wait" and int(s["index"]) >= here]
-            if waits:
-                to_wait = math.dist(cart.xy, rec.waypoints[here]) + self.planner.remaining_m(rec.waypoints, here,
-                                                                                              min(waits))
-                ahead_m = min(ahead_m, to_wait)
-        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
-        return int(min(max(np.searchsorted(along, ahead_m), 1), len(wp) - 1))
-
-    def _clear_way(self, cart_id: str, xy, now: float, why: str) -> None:
-        """Replan (or hold) the carts whose reserved routes pass the point(s) ``xy`` (course metres) where
-        ``cart_id`` now stands or is held."""
-        pts = np.asarray(xy, dtype=float).reshape(-1, 2)
-        owners: list[str] = []
-        for p in pts[::2] if len(pts) > 2 else pts:
-            owners += [o for o in self.traffic.owners_near(p, now, exclude=cart_id) if o not in owners]
-        for owner in owners:
-            other = self.carts.get(owner)
-            rec = self.orders.get(other.order_id) if other and other.order_id else None
-            if (other is not None and other.online and other.xy is not None and rec is not None
-                    and rec.status == "active" and owner not in self._held):
-                self._replan_or_hold(other, rec, now, why)
 
     def _order_message(self, rec: OrderRecord) -> Order:
         return self.stamp(Order(order_id=rec.order_id, order_update_id=rec.update_id, cart_id=rec.cart_id,
@@ -1043,12 +1046,17 @@ class Dispatcher:
                                 schedule=tuple(rec.schedule)))
 
     def _send_to_charge(self, now: float) -> None:
+        """Send free carts below their battery reserve to the nearest free charger. A cart that cannot be routed
+        there yet is retried after a back-off (2 s, doubling up to 60 s); the work stops with the tick's budget."""
         for cart in self.carts.values():
             st = cart.state
             if not (cart.online and st is not None and cart.task in (None, "park") and cart.xy is not None):
                 continue
             if st.battery >= self.cfg.battery_reserve or st.mode == "fault" or (
                     st.order_status == "active" and cart.task is None):
+                continue
+            nxt, backoff = self._charge_backoff.get(cart.cart_id, (0.0, CHARGE_BACKOFF_S[0]))
+            if now < nxt or not self._budget():
                 continue
             free = [c for c in self._chargers if c not in self._charger_use]
             if not free:
@@ -1062,51 +1070,68 @@ class Dispatcher:
             try:
                 self._send_order(cart, "charge", start, now, target=cells[best], charger=free[best])
             except RouteError as exc:
-                log.info("cannot send %s to a charger yet: %s", cart.cart_id, exc)
+                self._charge_backoff[cart.cart_id] = (now + backoff, min(2 * backoff, CHARGE_BACKOFF_S[1]))
+                self._count("charge_retries")
+                log.info("cannot send %s to a charger yet (next try in %.0f s): %s", cart.cart_id, backoff, exc)
                 continue
+            self._charge_backoff.pop(cart.cart_id, None)
             self._charger_use[free[best]] = cart.cart_id
             self._count("charge_orders")
             self._notice(now, "info", f"{cart.cart_id} battery {st.battery:.0%}: sent to {free[best]}")
 
     # --- losses ---------------------------------------------------------------------------------------------
-    def _handle_lost(self, cart: Cart, now: float, why: str = "went offline") -> None:
+    def _handle_lost(self, cart: Cart, now: float, why: str = "went offline", faulted: bool = False) -> None:
+        """A cart's job is taken back: it was lost (its token is gone for a loss window) or it reports a fault.
+
+        Before the pickup the ride goes back to the queue, keeping its place: a lost cart suspends its order and
+        boards nobody until the dispatcher confirms it (docs/protocol.md §8.6), and when it comes back its order
+        is cancelled. With the rider aboard (or possibly boarding: lost within a few metres of the pickup) the
+        ride is ``stranded`` and an incident opened; a rescue goes only after ``rescue_after_s`` (at once for a
+        faulted cart), so that a cart that comes back with the rider keeps the ride.
+        """
         if self.traffic is not None and cart.xy is not None:
-            # A vanished cart is an obstacle where it was last seen; routes passing it are planned around it.
-            self.traffic.stand(cart.cart_id, cart.xy, now)
-            self._clear_way(cart.cart_id, cart.xy, now, f"{cart.cart_id} stands in its way")
+            if faulted:
+                self.traffic.stand(cart.cart_id, cart.xy, now)  # it cannot drive: an obstacle where it stands
+                self.traffic.clear_way(cart.cart_id, cart.xy, now, f"{cart.cart_id} stands in its way")
+            elif not self.traffic.is_lost(cart.cart_id):
+                self.traffic.lost(cart, now)
         ride = self.rides.get(cart.ride_id) if cart.ride_id else None
-        if cart.task == "charge":
+        if cart.task != "ride" or ride is None or not ride.open or ride.cart_id != cart.cart_id:
             self._release_cart(cart.cart_id, now, cancel=False)
             return
-        if ride is None or not ride.open:
-            self._release_cart(cart.cart_id, now, cancel=False)
-            return
-        if ride.state in ("assigned", "to_pickup"):
+        near_pickup = (ride.state in ("assigned", "to_pickup") and cart.xy is not None
+                       and math.dist(cart.xy, self._pickup_xy(ride)) <= NEAR_PICKUP_M)
+        if ride.state in ("assigned", "to_pickup") and not near_pickup:
             self._release_cart(cart.cart_id, now, cancel=False)
             ride.cart_id = None
             ride.eta_s = None
             self._count("rides_requeued")
             self._transition(ride, "queued", now, reason=f"{cart.cart_id} {why} before the pickup")
-        elif ride.state in ABOARD:
-            xy = cart.xy or ride.pickup_xy
-            iid = self._next_id("next_incident", "inc-", width=4)
-            inc = Incident(incident_id=iid, kind="stranded_rider", ts=now, cart_id=cart.cart_id, ride_id=ride.ride_id,
-                           text=f"{cart.cart_id} {why} with the rider of {ride.ride_id} aboard at "
-                                f"({xy[0]:.0f}, {xy[1]:.0f}) m; the nearest free cart is sent there")
-            self.incidents[iid] = inc
-            self._out.append(Persist("incident", iid, inc.to_json()))
-            self._count("incidents")
-            self._notice(now, "error", inc.text)
+            return
+        if ride.state not in (*ABOARD, "assigned", "to_pickup"):
             self._release_cart(cart.cart_id, now, cancel=False)
-            ride.cart_id = None
-            ride.incident_id = iid
-            ride.rescue = True
-            ride.stranded_cart = cart.cart_id
-            ride.pickup_xy = (float(xy[0]), float(xy[1]))  # the rescue picks the rider up there
-            ride.queued_ts = now
-            self._transition(ride, "stranded", now, reason=f"{cart.cart_id} {why} with the rider aboard")
-        else:
-            self._release_cart(cart.cart_id, now, cancel=False)
+            return
+        xy = cart.xy or self._pickup_xy(ride)
+        aboard = "with the rider aboard" if not near_pickup else "at the pickup, perhaps with the rider boarding"
+        iid = self._next_id("next_incident", "inc-", width=4)
+        wait = 0.0 if faulted else self.cfg.rescue_after_s
+        inc = Incident(incident_id=iid, kind="stranded_rider", ts=now, cart_id=cart.cart_id, ride_id=ride.ride_id,
+                       text=f"{cart.cart_id} {why} {aboard} of {ride.ride_id} at ({xy[0]:.0f}, {xy[1]:.0f}) m; "
+                            + (f"the nearest free cart is sent there unless it is back within {wait:.0f} s" if wait
+                               else "the nearest free cart is sent there"))
+        self.incidents[iid] = inc
+        self._out.append(Persist("incident", iid, inc.to_json()))
+        self._count("incidents")
+        self._notice(now, "error", inc.text)
+        self._release_cart(cart.cart_id, now, cancel=False)
+        ride.cart_id = None
+        ride.incident_id = iid
+        ride.rescue = True
+        ride.stranded_cart = cart.cart_id
+        ride.stranded_xy = (float(xy[0]), float(xy[1]))
+        ride.rescue_xy = None
+        ride.rescue_after_ts = now + wait
+        self._transition(ride, "stranded", now, reason=f"{cart.cart_id} {why} {aboard}")
 
     def _resolve_incident(self, iid: str, now: float, text: str) -> None:
         inc = self.incidents.get(iid)
@@ -1117,16 +1142,74 @@ class Dispatcher:
         self._out.append(Persist("incident", iid, inc.to_json()))
         self._notice(now, "info", f"incident {iid} resolved: {text}")
 
+    def _open_incident(self, kind: str, now: float, text: str, cart_id=None, ride_id=None) -> str:
+        iid = self._next_id("next_incident", "inc-", width=4)
+        inc = Incident(incident_id=iid, kind=kind, ts=now, cart_id=cart_id, ride_id=ride_id, text=text[:1000])
+        self.incidents[iid] = inc
+        self._out.append(Persist("incident", iid, inc.to_json()))
+        self._count("incidents")
+        self._notice(now, "error", text)
+        return iid
+
+    # --- deadlines ------------------------------------------------------------------------------------------
+    def _watch_rides(self, now: float) -> None:
+        """Every state of a ride has a time limit the operator sees. Waiting in the queue: the ride fails after
+        ``max_queue_s``. Assigned but the cart never takes the order, or on the way to the pickup and far behind
+        plan: the ride goes to another cart (keeping its place in the queue). Boarding, on the way with the
+        rider, or stranded far longer than planned: an incident (``ride_overdue``), resolved when the state
+        changes."""
+        for ride in list(self.open_rides.values()):
+            since = ride.history[-1][1] if ride.history else ride.updated_ts
+            if ride.overdue_incident and ride.overdue != ride.state:
+                self._resolve_incident(ride.overdue_incident, now, f"{ride.ride_id} is {ride.state}")
+                ride.overdue_incident = ride.overdue = None
+            if ride.state == "queued":
+                if self.sim(now - ride.queued_ts) > self.cfg.max_queue_s:
+                    self._transition(ride, "failed", now, reason="no cart became available in time")
+                continue
+            rec = self.orders.get(ride.order_id) if ride.order_id else None
+            cart = self.carts.get(ride.cart_id) if ride.cart_id else None
+            if ride.state in ("assigned", "to_pickup") and cart is not None and rec is not None:
+                late = None
+                if not rec.acked and now - rec.sent_ts > self.cfg.ack_timeout_s and now - since > self.cfg.ack_timeout_s:
+                    late = f"{cart.cart_id} has not taken its order for {now - since:.0f} s"
+                elif rec.pickup_at_ts is not None and self.sim(now - rec.pickup_at_ts) > self.cfg.pickup_overdue_s:
+                    late = (f"{cart.cart_id} is {self.sim(now - rec.pickup_at_ts):.0f} s late at the pickup "
+                            "(blocked?)")
+                if late:
+                    self._count("rides_overdue")
+                    self._notice(now, "warning", f"{ride.ride_id}: {late}; giving the ride to another cart")
+                    self._release_cart(cart.cart_id, now, cancel=cart.online)
+                    self._fit_backoff[(ride.ride_id, cart.cart_id)] = now + 10 * self.cfg.retry_s  # another cart
+                    ride.cart_id = None
+                    ride.eta_s = None
+                    self._count("rides_requeued")
+                    self._transition(ride, "queued", now, reason=late)
+                continue
+            if ride.overdue == ride.state:
+                continue
+            limit = self.cfg.rescue_overdue_s if ride.state == "stranded" else self.cfg.aboard_overdue_s
+            due = since
+            if ride.state in ABOARD and rec is not None and rec.schedule and rec.schedule_t0 is not None:
+                drop = next((s["index"] for s in rec.stops if s["action"] == "dropoff"), len(rec.schedule) - 1)
+                due = max(since, rec.schedule_t0 + rec.schedule[min(drop, len(rec.schedule) - 1)] / self.cfg.speedup)
+            if ride.state in (*ABOARD, "stranded") and self.sim(now - due) > limit:
+                ride.overdue = ride.state
+                self._count("rides_overdue")
+                ride.overdue_incident = self._open_incident(
+                    "ride_overdue", now, f"{ride.ride_id} has been {ride.state} for {self.sim(now - since):.0f} s, "
+                    f"over {limit:.0f} s longer than planned ({ride.cart_id or ride.stranded_cart or 'no cart'}): "
+                    "look at it", cart_id=ride.cart_id or ride.stranded_cart, ride_id=ride.ride_id)
+
     # --- clock ----------------------------------------------------------------------------------------------
     def tick(self, now: float) -> list:
-        """Time passes: handle losses whose grace is over, resend unacknowledged orders, fail stale rides, assign."""
-        if not self._settled and now >= self.settle_until:
+        """Time passes: catch up after settling, handle losses whose window is over, resend orders the carts have
+        not taken, watch the rides' deadlines, keep traffic, send low carts to charge, assign."""
+        self._work_until = time.perf_counter() + self.cfg.work_budget_s
+        if not self._settled and not self._settling(now):
             self._settled = True
-            for cart in self.carts.values():  # catch up with what the carts reported while settling
-                if cart.online and cart.state is not None:
-                    produced = self.cart_state(cart.state, now)  # takes (and returns) what was pending too
-                    self._out.extend(produced)
-        if now >= self.grace_until:
+            self._catch_up(now)
+        if not self._settling(now):
             for cid, since in list(self._pending_lost.items()):
                 if now - since < self.cfg.loss_window_s:
                     continue  # wait a little: this may be the start of a mass loss
@@ -1141,86 +1224,20 @@ class Dispatcher:
                     self._resend(cart, rec, now)
                 if not cart.online and cart.task is not None and cart.cart_id not in self._pending_lost:
                     self._handle_lost(cart, now)  # e.g. a cart of a journaled ride that never came back
-            for ride in list(self.open_rides.values()):
-                if ride.state == "queued" and self.sim(now - ride.queued_ts) > self.cfg.max_queue_s:
-                    self._transition(ride, "failed", now, reason="no cart became available in time")
-        if self.traffic is not None:
-            self._traffic_tick(now)
-        self._dispatch(now)
+            self._watch_rides(now)
+            if self.traffic is not None:
+                self.traffic.tick(now, self._budget)
+            self._send_to_charge(now)
+            self._dispatch(now)
+        self._work_until = math.inf
         return self._take()
 
-    def _reserve_idle(self, cart: Cart, now: float) -> None:
-        """An idle cart holds the spot it stands on (refreshed when it has moved). A cart still finishing an order
-        (pulling off after a drop-off) keeps the reservation of that order's route."""
-        if cart.xy is None or (cart.state is not None and cart.state.order_status == "active"):
-            return
-        traj = self.traffic.table.get(cart.cart_id)
-        x, y = cart.xy
-        if traj is None or len(traj.xy) != 1 or math.hypot(traj.xy[0, 0] - x, traj.xy[0, 1] - y) > 0.5:
-            self.traffic.stand(cart.cart_id, cart.xy, now)
-
-    def _traffic_tick(self, now: float) -> None:
-        """Keep the reservations of idle carts where they stand, and watch for carts coming too close."""
-        online = [c for c in self.carts.values() if c.online and c.xy is not None]
-        budget = MAKE_WAY_PER_TICK
-        for cart in online:
-            if cart.task is None:
-                self._reserve_idle(cart, now)
-                last = self._make_way_sent.get(cart.cart_id, -1e18)
-                if (now - last > 3 * self.cfg.retry_s and self._can_make_way(cart.cart_id)
-                        and budget > 0  # the rest wait for the next tick
-                        and self.traffic.needed_elsewhere(cart.cart_id, cart.xy, now)):
-                    budget -= 1
-                    self._make_way_sent[cart.cart_id] = now
-                    needers = self.traffic.owners_near(cart.xy, now, exclude=cart.cart_id)
-                    route = np.vstack([self.traffic.table.get(o).xy for o in needers])
-                    if not self._make_way(cart, route, now):
-                        # It cannot move: the carts that need its spot plan around it instead.
-                        for owner in needers:
-                            other = self.carts.get(owner)
-                            rec = self.orders.get(other.order_id) if other and other.order_id else None
-                            if (other and other.online and other.xy and rec is not None and rec.status == "active"
-                                    and owner not in self._held):
-                                self._replan_or_hold(other, rec, now, f"{cart.cart_id} cannot leave its spot")
-        for cid, since in list(self._held.items()):
-            cart = self.carts.get(cid)
-            rec = self.orders.get(cart.order_id) if cart and cart.order_id else None
-            if cart is None or rec is None or rec.status != "active":
-                self._held.pop(cid, None)
-                continue
-            traj = self.traffic.table.get(cid)
-            if (cart.online and cart.pose is not None and cart.pose.speed < 0.05 and traj is not None
-                    and len(traj.xy) > 0 and math.dist(traj.xy[-1], cart.xy) > 0.3
-                    and cart.state is not None and cart.state.mode == "waiting"):
-                # It has stopped at its wait (not at a pickup on the way): reserve where it really stands.
-                self.traffic.hold(cid, np.array([cart.xy]), now)
-            if cart.online and cart.xy is not None and now - since >= 3 * self.cfg.retry_s:
-                self._held[cid] = now
-                if (not self._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since
-                        and self.sim(now - self._held_since[cid]) > STALL_NOTICE_S):
-                    del self._held_since[cid]  # told once per stop short
-                    self._count("traffic_stalls")
-                    self._notice(now, "error", f"{cid} has waited stopped short for over {STALL_NOTICE_S:.0f} s: "
-                                 "its way is blocked (a cart that cannot move, or a lane with no way round); "
-                                 "clear the way or drive it out by hand")
-        for cid in [c for c in self._held_since if c not in self._held]:
-            del self._held_since[cid]
-        if len(online) < 2:
-            return
-        xy = np.array([c.xy for c in online])
-        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
-        limit = self.traffic.separation - 1.0  # centre distance at which two cart bodies are 1 m apart... minus slack
-        close = set()
-        for i, j in zip(*np.nonzero(np.triu(d < limit, 1)), strict=True):
-            pair = (online[i].cart_id, online[j].cart_id)
-            close.add(pair)
-            if pair not in self._close_pairs:
-                self._count("near_misses")
-                mx, my = (xy[i] + xy[j]) / 2
-                self.near_misses.append((now, pair[0], pair[1], float(d[i, j]), float(mx), float(my)))
-                self._notice(now, "warning", f"near miss: {pair[0]} and {pair[1]} {d[i, j]:.1f} m apart "
-                             f"at ({mx:.0f}, {my:.0f}) m")
-        self._close_pairs = close
+    def _catch_up(self, now: float) -> None:
+        """The settle time is over: act on every cart's newest report (resends, cancels, confirmations, replans),
+        all of them before any new job is given (the tick then matches once)."""
+        for cart in sorted(self.carts.values(), key=lambda c: c.cart_id):
+            if cart.online and cart.state is not None:
+                self._act(cart, cart.state, now)
 
     # --- recovery -------------------------------------------------------------------------------------------
     def _recover(self, rec: Recovered, now: float) -> None:
@@ -1252,9 +1269,12 @@ class Dispatcher:
             order.sent_ts = now  # give the cart time to report before resending
             if order.charger:
                 self._charger_use[order.charger] = order.cart_id
-            if order.schedule and max(order.schedule) >= HOLD_S:  # stopped short when the journal was written
-                self._held[order.cart_id] = now
-                self._held_since[order.cart_id] = now
+            if self.traffic is not None:
+                # The traffic picture comes back before any cart is given a new route: recovered orders hold
+                # their reservations (stopped-short ones their whole way), refined as the carts report.
+                self.traffic.reserve_order(cart, order, now)
+                if order.schedule and max(order.schedule) >= HOLD_S:
+                    self.traffic.held[order.cart_id] = now
         for ride in list(self.open_rides.values()):
             if ride.state == "requested":
                 self._transition(ride, "queued", now, reason="recovered after a dispatcher restart")

@@ -20,8 +20,9 @@ from schemas import CartState, Location, Pose
 TRANSITIONS: dict[str, tuple[str, ...]] = {
     "requested": ("queued", "cancelled", "failed"),
     "queued": ("assigned", "cancelled", "failed"),
-    "assigned": ("to_pickup", "queued", "cancelled", "failed"),
-    "to_pickup": ("boarding", "queued", "cancelled", "failed"),
+    # -> stranded from assigned/to_pickup: a rescue called off because the stranded cart came back with the rider.
+    "assigned": ("to_pickup", "queued", "cancelled", "failed", "stranded"),
+    "to_pickup": ("boarding", "queued", "cancelled", "failed", "stranded"),
     "boarding": ("to_dropoff", "stranded", "failed"),
     "to_dropoff": ("completed", "stranded", "failed"),
     "stranded": ("assigned", "to_dropoff", "completed", "failed"),
@@ -73,6 +74,11 @@ class Ride:
     incident_id: str | None = None
     rescue: bool = False  # the next leg picks the rider up from a stranded cart
     stranded_cart: str | None = None
+    stranded_xy: tuple[float, float] | None = None  # where the stranded cart was last seen (course metres)
+    rescue_after_ts: float = 0.0  # no rescue is sent before this (wall): the lost cart may come back with the rider
+    rescue_xy: tuple[float, float] | None = None  # where the rescue picks the rider up: beside the stranded cart
+    overdue_incident: str | None = None  # an open ride_overdue incident
+    overdue: str | None = None  # the state in which the operator was last told the ride is overdue
     secret_hash: str | None = None  # sha256 (hex) of the rider's secret: whoever shows the secret owns the ride
 
     @property
@@ -99,6 +105,9 @@ class Ride:
         d["pickup_xy"] = tuple(d["pickup_xy"])
         d["dropoff_xy"] = tuple(d["dropoff_xy"])
         d["history"] = [tuple(h) for h in d.get("history", [])]
+        for key in ("stranded_xy", "rescue_xy"):
+            if d.get(key) is not None:
+                d[key] = tuple(d[key])
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -193,6 +202,7 @@ class Cart:
     order_id: str | None = None  # the dispatcher's current order for this cart
     ride_id: str | None = None
     task: str | None = None  # ride, charge or None (free)
+    lost_xy: tuple[float, float] | None = None  # where it was last seen when it went offline (course metres)
 
     @property
     def xy(self) -> tuple[float, float] | None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -234,23 +235,35 @@ class PullOffs:
         self.ok = (dist >= clearance_m) & (grid.grid.components == grid.main_component)
         self.course = course
         self.search_cells = int(math.ceil(search_m / course.resolution_m))
-        self._cache: dict[tuple[int, int], tuple[int, int] | None] = {}
+        self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # cell -> spots nearest first
 
-    def near(self, cell: tuple[int, int]) -> tuple[int, int] | None:
-        """The pull-off spot nearest to ``cell`` (row, col), or None when there is none close by."""
-        if cell in self._cache:
-            return self._cache[cell]
-        r, c = cell
-        k = self.search_cells
-        r0, c0 = max(r - k, 0), max(c - k, 0)
-        window = self.ok[r0 : r + k + 1, c0 : c + k + 1]
-        rr, cc = np.nonzero(window)
-        spot = None
-        if len(rr):
-            i = int(np.argmin((rr + r0 - r) ** 2 + (cc + c0 - c) ** 2))
-            spot = (int(rr[i] + r0), int(cc[i] + c0))
-        self._cache[cell] = spot
-        return spot
+    def near(self, cell: tuple[int, int], taken: np.ndarray | None = None, spacing_m: float = 0.0
+             ) -> tuple[int, int] | None:
+        """The pull-off spot nearest to ``cell`` (row, col) that is at least ``spacing_m`` from every ``taken``
+        point ((K, 2) course metres: spots other carts are given or stand on), or None when there is none close
+        by. So two carts are never sent to one spot, even when they finish while the dispatcher is away."""
+        if cell not in self._cache:
+            r, c = cell
+            k = self.search_cells
+            r0, c0 = max(r - k, 0), max(c - k, 0)
+            rr, cc = np.nonzero(self.ok[r0 : r + k + 1, c0 : c + k + 1])
+            rr, cc = rr + r0, cc + c0
+            order = np.argsort((rr - r) ** 2 + (cc - c) ** 2, kind="stable")
+            if len(self._cache) > 1024:
+                self._cache.clear()
+            self._cache[cell] = (rr[order], cc[order])
+        rr, cc = self._cache[cell]
+        if len(rr) == 0:
+            return None
+        if taken is None or len(taken) == 0 or spacing_m <= 0:
+            return int(rr[0]), int(cc[0])
+        xs = (cc + 0.5) * self.course.resolution_m
+        ys = (self.course.terrain.shape[0] - rr - 0.5) * self.course.resolution_m
+        taken = np.asarray(taken, dtype=float).reshape(-1, 2)
+        taken = taken[np.hypot(taken[:, 0] - xs[0], taken[:, 1] - ys[0]) < 3 * self.search_cells * self.course.resolution_m + spacing_m]
+        d = np.hypot(taken[None, :, 0] - xs[:, None], taken[None, :, 1] - ys[:, None])
+        i = np.flatnonzero((d >= spacing_m).all(axis=1))
+        return (int(rr[i[0]]), int(cc[i[0]])) if len(i) else None
 
 
 def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
@@ -309,14 +322,14 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
     k = int(math.ceil(radius_m / res)) + 1
     rows, cols = cost.shape
 
-    def disk(x, y):
+    def disk(x, y, radius=radius_m):
         r, c = course.xy_to_cell(x, y)
         r0, r1 = max(r - k, 0), min(r + k + 1, rows)
         c0, c1 = max(c - k, 0), min(c + k + 1, cols)
         if r0 >= r1 or c0 >= c1:
             return None
         rr, cc = np.ogrid[r0:r1, c0:c1]
-        return (slice(r0, r1), slice(c0, c1)), (rr - r) ** 2 + (cc - c) ** 2 <= (radius_m / res) ** 2
+        return (slice(r0, r1), slice(c0, c1)), (rr - r) ** 2 + (cc - c) ** 2 <= (radius / res) ** 2
 
     kept_xy = np.asarray(kept, dtype=float).reshape(-1, 2)
 
@@ -343,10 +356,13 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
         near = ndimage.distance_transform_edt(seeds) <= radius_m / res
         cost[r0:r1, c0:c1][near] *= corridor_factor
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
-    for (x, y), skip in zip(obstacles.tolist(), near_ends(obstacles).tolist(), strict=True):
-        if skip:
-            continue  # a cart standing at our own start or goal cannot be planned around
-        d = disk(x, y)
+    for (x, y), near in zip(obstacles.tolist(), near_ends(obstacles).tolist(), strict=True):
+        r = radius_m
+        if near:  # beside our own start or goal: block only what leaves that cell (and a metre round it) free
+            r = float(np.min(np.hypot(kept_xy[:, 0] - x, kept_xy[:, 1] - y))) - 1.5
+            if r < 1.0:
+                continue  # a cart standing at our own start or goal cannot be planned around
+        d = disk(x, y, r)
         if d is not None:
             cost[d[0]][d[1]] = np.inf
     grid = CostGrid(cost, res)
@@ -356,3 +372,502 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
         if not grid.passable(cell):
             raise RouteError("no way around the carts standing on the route")
     return grid
+
+
+# --- the dispatcher's traffic policy ----------------------------------------------------------------------------
+HOLD_S = 1.0e6  # (sim) schedule time of a stop-short wait: it ends only when a replan releases the cart
+STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
+TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4 s), plus slowing and pulling away
+MAX_MOVERS = 8  # idle carts asked to make way for one route before it is detoured instead
+MAKE_WAY_PER_TICK = 2  # idle carts sent out of the way unprompted per tick (each may try 8 spots); the rest wait
+MAKE_WAY_COOLDOWN_S = 5.0  # (wall) a cart that could not make way is not asked again for this long
+BRAKE_M = 11.0  # braking distance from 5.5 m/s at 1.5 m/s^2 (10.1 m), rounded up
+
+
+def _signed_turn(heading: float, here, there) -> float | None:
+    """The turn (radians, -pi..pi, positive to the left) from ``heading`` toward ``there``; None if too close."""
+    dx, dy = there[0] - here[0], there[1] - here[1]
+    if math.hypot(dx, dy) < 0.5:
+        return None
+    return (math.atan2(dy, dx) - heading + math.pi) % (2 * math.pi) - math.pi
+
+
+def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]]:
+    """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
+    turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
+    sides = [1.0, -1.0] if abs(turn) > math.radians(160) else [math.copysign(1.0, turn)]
+    return [(float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2),
+             float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2)) for side in sides]
+
+
+class TrafficPolicy:
+    """How the dispatcher keeps carts apart, on top of the reservation table (:class:`TrafficManager`).
+
+    It fits every new or replanned route into the traffic (timed holds, idle carts asked to make way, a detour),
+    stops a cart short when no clear route exists, replans the carts whose way a standing or held cart blocks,
+    turns a lost cart into an obstacle (the stretch of its route where it may have stopped), rebuilds the
+    reservations of recovered orders, allocates pull-off spots, keeps idle carts' reservations where they stand,
+    and watches for near misses. Orders themselves are the dispatcher's (``core``): this class asks it to send,
+    replan or persist them. Times: ``now`` wall seconds; the table runs on simulated fleet seconds.
+    """
+
+    def __init__(self, core, now: float, lost_skew_s: float = 0.5):
+        self.core = core
+        # (wall) how much later than the dispatcher a cut-off cart may notice that it is cut off (both sides drop a
+        # dead link after the same lease; keep-alives every quarter lease make them differ by up to 0.5 s)
+        self.lost_skew_s = lost_skew_s
+        self.manager = TrafficManager(core.cfg.speedup, now, late_margin_s=core.cfg.late_margin_s)
+        # Far enough off the paths that a cart turning round on a path (a sweep of 2 turning radii) passes clear.
+        self.clear_m = self.manager.separation + 1.5 + 2 * TURN_RADIUS_M
+        self.pull_offs = PullOffs(core.planner, self.clear_m)
+        self.near_misses: deque[tuple[float, str, str, float, float, float]] = deque(maxlen=200)
+        self._close_pairs: set[tuple[str, str]] = set()
+        self._make_way_sent: dict[str, float] = {}
+        self._make_way_failed: dict[str, float] = {}  # cart -> when it last could not make way (boxed in)
+        self._moving: set[str] = set()
+        self.held: dict[str, float] = {}  # cart -> when it was last told to stop short (or retried)
+        self.lost_carts: set[str] = set()  # offline carts whose reservation is the stretch where they may stand
+        self._held_since: dict[str, float] = {}  # cart -> when it was first stopped short (for the stall notice)
+
+    # --- the table (also read by the viewer and the benchmarks) ------------------------------------------
+    @property
+    def table(self) -> ReservationTable:
+        return self.manager.table
+
+    @property
+    def separation(self) -> float:
+        return self.manager.separation
+
+    @property
+    def plans(self) -> int:
+        return self.manager.plans
+
+    @property
+    def failures(self) -> int:
+        return self.manager.failures
+
+    def fleet_time(self, wall: float) -> float:
+        return self.manager.fleet_time(wall)
+
+    def plan(self, *args, **kwargs) -> Plan:
+        return self.manager.plan(*args, **kwargs)
+
+    def forget(self, cart_id: str) -> None:
+        self.manager.forget(cart_id)
+
+    def stand(self, cart_id: str, xy, now: float) -> None:
+        self.manager.stand(cart_id, xy, now)
+        self.lost_carts.discard(cart_id)
+
+    def is_lost(self, cart_id: str) -> bool:
+        return cart_id in self.lost_carts
+
+    # --- fitting routes ------------------------------------------------------------------------------------
+    def fit(self, cart, kind: str, start, now: float, ride=None, target=None) -> dict:
+        """Build the order's route (the dispatcher's ``_build``) and fit it into the traffic: holds, or idle carts
+        made to move, or a detour. Raises RouteError when no conflict-free route exists right now."""
+        core = self.core
+        built = core._build(kind, start, ride, target, cart_id=cart.cart_id)
+        built["stops"] = self.with_turn(cart, built["wp"], built["stops"])
+        plan = self.manager.plan(cart.cart_id, built["wp"], built["stops"], now)
+        if not plan.ok and kind != "park":  # a cart making way never asks others to make way (no ping-pong)
+            movers = [m for m in self.manager.standing_near_route(built["wp"], {cart.cart_id})
+                      if self.can_make_way(m, now) and m not in self._moving][:MAX_MOVERS]
+            self._moving.add(cart.cart_id)
+            try:
+                for m in movers:
+                    if not core._budget():
+                        break  # make-way work counts against the tick's budget too
+                    self.make_way(core.carts[m], built["wp"], now)
+            finally:
+                self._moving.discard(cart.cart_id)
+            if movers:
+                plan = self.manager.plan(cart.cart_id, built["wp"], built["stops"], now)
+        if not plan.ok and kind != "park":  # a cart making way tries another spot instead
+            # Detour the leg where the conflict is: around carts standing for good, and off the route of the cart
+            # in the way where there is room (alongside a path, on the rough).
+            ends = [start] + ([target] if target else []) + (
+                [core.planner.cell_of_xy(*core._pickup_xy(ride)), core.planner.cell_of_xy(*ride.dropoff_xy)]
+                if ride else [])
+            blocker = self.table.get(plan.blocker) if plan.blocker else None
+            corridors = [blocker.xy] if blocker is not None and len(blocker.xy) > 1 else []
+            standing = self.manager.standing_points(exclude={cart.cart_id})
+            try:
+                grid = blocked_grid(core.planner, standing, self.separation + 2.0, ends, corridors)
+                j = plan.conflict_index if plan.conflict_index is not None else 0
+                leg = next((i for i, e in enumerate(built["ends"]) if j <= e), len(built["ends"]) - 1)
+                for redo in (leg, None) if len(built["ends"]) > 1 else (leg,):  # that leg, then every leg
+                    built = core._build(kind, start, ride, target, grid=grid, redo=redo,
+                                        previous=built if redo is not None else None, cart_id=cart.cart_id)
+                    built["stops"] = self.with_turn(cart, built["wp"], built["stops"])
+                    plan = self.manager.plan(cart.cart_id, built["wp"], built["stops"], now)
+                    if plan.ok:
+                        core._count("traffic_detours")
+                        break
+            except RouteError:
+                pass
+        if not plan.ok:
+            core._count("traffic_unresolved")
+            raise RouteError(f"no route for {cart.cart_id} clear of the other carts right now"
+                             + (f" ({plan.blocker} is in the way)" if plan.blocker else ""))
+        if plan.holds:
+            core._count("traffic_holds", plan.holds)
+        built["stops"], built["schedule"], built["t0"] = plan.stops, plan.schedule, plan.t0_wall
+        built["delay_s"] = plan.delay_s
+        if built.get("pickup_index") is not None:
+            built["eta_s"] = plan.arrival[built["pickup_index"]] + (plan.t0_wall - now) * core.cfg.speedup
+            built["pickup_at_ts"] = plan.t0_wall + plan.arrival[built["pickup_index"]] / core.cfg.speedup
+        self.lost_carts.discard(cart.cart_id)
+        return built
+
+    def with_turn(self, cart, wp: np.ndarray, stops: list[dict]) -> list[dict]:
+        """Allow in the timing for turning round: at the start when the cart faces away from its route, and at a
+        stop where the route doubles back. At full lock and a crawl a U-turn takes about 10 simulated seconds.
+        Modelled as "turn" dwells, which shape the schedule but are not sent to the cart as stops."""
+        extra = []
+        heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
+        pts = np.asarray(wp, dtype=float)
+        if heading is not None and len(pts) >= 2:
+            turn = _signed_turn(heading, pts[0], pts[min(3, len(pts) - 1)])
+            if turn is not None and abs(turn) > math.radians(45):
+                extra.append({"index": 0, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
+                              "centres": _turn_centres(heading, pts[0], turn)})
+        for s in stops:
+            i = int(s["index"])
+            if 0 < i < len(pts) - 1:
+                back, ahead = pts[max(i - 3, 0)], pts[min(i + 3, len(pts) - 1)]
+                inbound = math.atan2(pts[i][1] - back[1], pts[i][0] - back[0])
+                turn = _signed_turn(inbound, pts[i], ahead)
+                if turn is not None and abs(turn) > math.radians(45):
+                    extra.append({"index": i, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
+                                  "centres": _turn_centres(inbound, pts[i], turn)})
+        return [*extra, *stops] if extra else stops
+
+    # --- making way ----------------------------------------------------------------------------------------
+    def can_make_way(self, cart_id: str, now: float | None = None) -> bool:
+        """An idle (or charging) online cart that was not found boxed in a moment ago."""
+        cart = self.core.carts.get(cart_id)
+        st = cart.state if cart else None
+        if now is not None and now - self._make_way_failed.get(cart_id, -1e18) < MAKE_WAY_COOLDOWN_S:
+            return False
+        return bool(cart and cart.online and st and cart.task in (None, "park") and st.mode in ("idle", "charging")
+                    and not st.needs_update and cart.xy is not None)
+
+    def make_way(self, cart, route: np.ndarray, now: float) -> bool:
+        """Send an idle cart standing in the way of ``route`` to a nearby spot off it; False if it cannot go
+        (then it is left alone for a few seconds: boxed in). Several spots are tried (those it can drive to
+        without turning round first)."""
+        core = self.core
+        avoid = self.manager.standing_points(exclude=cart.cart_id)
+        heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
+        spots = make_way_spots(core.planner, cart.xy, route, avoid, self.clear_m, heading)
+        self._moving.add(cart.cart_id)
+        try:
+            for spot in spots:
+                try:
+                    core._send_order(cart, "park", core.planner.cell_of_xy(*cart.xy), now, target=spot)
+                    break
+                except RouteError as exc:
+                    log.debug("%s cannot make way to cell %s: %s", cart.cart_id, spot, exc)
+            else:
+                self._make_way_failed[cart.cart_id] = now
+                core._count("traffic_boxed_in")
+                return False
+        finally:
+            self._moving.discard(cart.cart_id)
+        self._make_way_failed.pop(cart.cart_id, None)
+        core._count("traffic_make_way")
+        core._notice(now, "info", f"{cart.cart_id} moves out of the way of another cart's route")
+        return True
+
+    # --- stopping short and clearing the way -----------------------------------------------------------------
+    def replan_or_hold(self, cart, rec, now: float, why: str) -> bool:
+        """Replan a cart whose way is no longer clear; if no clear route exists, stop it short (see :meth:`hold`).
+        False only if neither could be sent."""
+        return self.core._replan(cart, rec, now, why) or self.hold(cart, rec, now, why)
+
+    def hold(self, cart, rec, now: float, why: str) -> bool:
+        """The last resort when no route clear of the other carts exists: an order update that keeps the route but
+        stops the cart short, just past its braking distance, with a wait that has no end (the schedule releases
+        it only in ~11 days). The whole way to the stopping point is reserved; the traffic tick tries to replan
+        it every few seconds and the replan releases it. Carts whose routes pass the stopping point are replanned
+        (or held) in turn. A cart never drives on into a cart that could not make way."""
+        core = self.core
+        goal = core._goal_of(rec)
+        if not (cart.online and cart.xy is not None and rec.status == "active") or goal is None:
+            return False
+        ride, target = goal
+        try:
+            built = core._build(rec.kind, core.planner.cell_of_xy(*cart.xy), ride, target, cart_id=cart.cart_id)
+        except RouteError as exc:
+            log.info("cannot hold %s (%s): %s", rec.order_id, why, exc)
+            return False
+        wp = np.asarray(built["wp"], dtype=float)
+        k = self.stop_short_index(cart, rec, wp, now)
+        first_stop = min((int(st["index"]) for st in built["stops"]), default=len(wp))
+        if first_stop <= k:  # a stop comes first: the cart stops there anyway, and waits just after it
+            k = first_stop + 1
+        if k >= len(wp) - 1:
+            log.info("no stop short for %s (%s): its route ends within its braking distance", rec.order_id, why)
+            return False
+        stops = [*built["stops"], {"index": k, "action": "wait", "dwell_s": 0.0}]
+        stops.sort(key=lambda st: (st["index"], st["action"] == "wait"))
+        built["stops"] = stops
+        built["schedule"] = tuple([0.0] * k + [HOLD_S] * (len(wp) - k))
+        built["t0"] = now
+        core._apply_built(rec, built, cart, now)
+        rec.update_id += 1
+        core._persist_order(rec)
+        self.manager.hold(cart.cart_id, wp[: k + 1], now)
+        self.held[cart.cart_id] = now
+        self._held_since.setdefault(cart.cart_id, now)
+        core._count("traffic_hold_short")
+        core._notice(now, "warning", f"{cart.cart_id} stops short and waits: no route clear of the other carts "
+                     f"({why}); retried every {3 * core.cfg.retry_s:.0f} s")
+        core._publish_order(rec)
+        self.clear_way(cart.cart_id, np.vstack([[cart.xy], wp[: k + 1]]), now, f"{cart.cart_id} waits in its way")
+        return True
+
+    def stop_short_index(self, cart, rec, wp: np.ndarray, now: float) -> int:
+        """The waypoint of ``wp`` (a route from where the cart is) where a cart told to stop short can stop: past
+        its braking distance and the way it covers before the update reaches it (the age of its pose, the
+        delivery lead), but not past a timed wait its current order has ahead (a planned passing place)."""
+        core = self.core
+        speed = cart.pose.speed if cart.pose else 0.0
+        if speed <= 0.3 or len(wp) < 2:
+            return 0  # standing: it waits where it is
+        delay_s = core.sim(max(0.0, now - cart.last_seen_ts)) + self.manager.start_lead_s * core.cfg.speedup
+        ahead_m = speed * speed / (2.0 * self.manager.limits.max_decel_mps2) + speed * delay_s + 1.0
+        st = cart.state
+        if st is not None and st.order_id == rec.order_id and rec.waypoints:
+            here = min(st.waypoint_index, len(rec.waypoints) - 1)
+            waits = [int(s["index"]) for s in rec.stops if s["action"] == "wait" and int(s["index"]) >= here]
+            if waits:
+                to_wait = math.dist(cart.xy, rec.waypoints[here]) + core.planner.remaining_m(rec.waypoints, here,
+                                                                                              min(waits))
+                ahead_m = min(ahead_m, to_wait)
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
+        return int(min(max(np.searchsorted(along, ahead_m), 1), len(wp) - 1))
+
+    def clear_way(self, cart_id: str, xy, now: float, why: str) -> None:
+        """Replan (or hold) the carts whose reserved routes pass the point(s) ``xy`` (course metres) where
+        ``cart_id`` now stands or is held."""
+        core = self.core
+        pts = np.asarray(xy, dtype=float).reshape(-1, 2)
+        owners: list[str] = []
+        for p in pts[::2] if len(pts) > 2 else pts:
+            owners += [o for o in self.manager.owners_near(p, now, exclude=cart_id) if o not in owners]
+        for owner in owners:
+            other = core.carts.get(owner)
+            rec = core.orders.get(other.order_id) if other and other.order_id else None
+            if (other is not None and other.online and other.xy is not None and rec is not None
+                    and rec.status == "active" and owner not in self.held):
+                self.replan_or_hold(other, rec, now, why)
+
+    def released(self, cart_id: str) -> bool:
+        """A new order or a replan replaces a stop short: True if the cart was held."""
+        return self.held.pop(cart_id, None) is not None
+
+    # --- lost carts, recovered orders, idle carts ------------------------------------------------------------
+    def lost(self, cart, now: float) -> np.ndarray:
+        """A cart went offline: it is dead where it was last seen, or cut off and braking to a stop (docs/protocol.md
+        §8.6), at most as far along its route as it can have driven since its last report until it noticed (at
+        top speed, and no further than its schedule, ``lost_skew_s`` from now), plus its braking distance. That
+        stretch of its route is reserved from now on, until the cart is back; routes through it are planned
+        again. Returns the points held (course metres)."""
+        traj = self.table.get(cart.cart_id)
+        if cart.cart_id in self.lost_carts and traj is not None:
+            return traj.xy
+        if cart.xy is None:
+            return np.zeros((0, 2))
+        here = np.asarray(cart.xy, dtype=float)
+        pts = here.reshape(1, 2)
+        if traj is not None and len(traj.xy) > 1:
+            d = np.hypot(traj.xy[:, 0] - here[0], traj.xy[:, 1] - here[1])
+            i0 = int(np.argmin(d))
+            i1 = max(int(np.searchsorted(traj.t_in, self.fleet_time(now + self.lost_skew_s), side="right")), i0)
+            along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(traj.xy[i0:], axis=0).T))]
+            blind_s = self.core.sim(max(0.0, now - cart.last_seen_ts) + self.lost_skew_s)
+            reach = min(along[min(i1 - i0, len(along) - 1)], self.manager.limits.max_speed_mps * blind_s) + BRAKE_M
+            i2 = i0 + int(np.searchsorted(along, reach, side="right"))
+            pts = np.vstack([here, traj.xy[i0 : min(i2, len(traj.xy))]])
+        self.manager.hold(cart.cart_id, pts, now)
+        self.held.pop(cart.cart_id, None)
+        self.lost_carts.add(cart.cart_id)
+        self.clear_way(cart.cart_id, pts, now, f"{cart.cart_id} is lost in its way")
+        return pts
+
+    def blocks(self, owner: str | None, xy) -> bool:
+        """Whether the reservation of ``owner`` comes within the separation of the point ``xy`` (course metres)."""
+        traj = self.table.get(owner) if owner else None
+        if traj is None:
+            return False
+        pts = traj._all()[0]
+        return bool(np.min(np.hypot(pts[:, 0] - xy[0], pts[:, 1] - xy[1])) < self.separation + 0.5)
+
+    def spot_beside(self, xy, owner: str | None) -> tuple[float, float] | None:
+        """Where a cart can stop beside a stranded cart near ``xy`` (course metres): the nearest of
+        :meth:`spots_beside`, or None."""
+        spots = self.spots_beside(xy, owner, 1)
+        return spots[0] if spots else None
+
+    def spots_beside(self, xy, owner: str | None, n: int = 4, within_m: float = 30.0,
+                     clearance_m: float | None = None) -> list[tuple[float, float]]:
+        """Up to ``n`` places (course metres) within ``within_m`` of ``xy`` where a cart can stop to take a rider
+        from the stranded cart ``owner``: reachable cells at least ``clearance_m`` (default: the separation as the
+        table checks it, plus 0.3 m) from every point its reservation holds, the nearest first, then the nearest
+        in other directions (45 degrees apart at least), so that one of them can be reached from whichever side a
+        rescue comes."""
+        clearance = self.separation + 1.3 if clearance_m is None else clearance_m
+        core = self.core
+        traj = self.table.get(owner) if owner else None
+        pts = np.asarray(traj._all()[0] if traj is not None else [xy], dtype=float).reshape(-1, 2)
+        grid = core.planner.grid.grid
+        rows, cols = grid.components.shape
+        r0, c0 = core.course.xy_to_cell(*xy)
+        k = int(math.ceil(within_m / core.course.resolution_m))
+        rr, cc = np.mgrid[max(r0 - k, 0) : min(r0 + k + 1, rows), max(c0 - k, 0) : min(c0 + k + 1, cols)]
+        rr, cc = rr.ravel(), cc.ravel()
+        keep = grid.components[rr, cc] == core.planner.grid.main_component
+        x, y = core.course.cell_to_xy(rr[keep], cc[keep])
+        x, y = np.atleast_1d(np.asarray(x, dtype=float)), np.atleast_1d(np.asarray(y, dtype=float))
+        if len(x) == 0:
+            return []
+        # clear of the reservation as the table checks it (the separation plus a metre for the spacing of points)
+        clear = np.hypot(pts[None, :, 0] - x[:, None], pts[None, :, 1] - y[:, None]).min(axis=1) >= clearance
+        d = np.hypot(x - xy[0], y - xy[1])
+        ok = np.flatnonzero(clear & (d <= within_m))
+        out: list[tuple[float, float]] = []
+        angles: list[float] = []
+        for i in ok[np.argsort(d[ok], kind="stable")]:
+            a = math.atan2(y[i] - xy[1], x[i] - xy[0])
+            if all(abs((a - b + math.pi) % (2 * math.pi) - math.pi) >= math.pi / 4 for b in angles):
+                out.append((float(x[i]), float(y[i])))
+                angles.append(a)
+                if len(out) >= n:
+                    break
+        return out
+
+    def reserve_order(self, cart, rec, now: float) -> None:
+        """Reserve what an order already sent has the cart do (after a dispatcher restart, or when a cart thought
+        lost turns out to have gone on): its waypoints from where the cart is, at the times of the order's own
+        schedule (the time buffer covers small delays), its end spot from then on. A cart stopped short holds
+        its whole way; an order without a schedule is held as it stands."""
+        if not rec.waypoints:
+            return
+        self.lost_carts.discard(cart.cart_id)
+        wp = np.asarray(rec.waypoints, dtype=float)
+        st = cart.state
+        i0 = 0
+        if st is not None and st.order_id == rec.order_id:
+            i0 = min(max(st.waypoint_index - 1, 0), len(wp) - 1)
+        if rec.schedule and max(rec.schedule) >= HOLD_S:
+            self.manager.hold(cart.cart_id, wp[i0:][: int(np.argmax(np.asarray(rec.schedule[i0:]) >= HOLD_S)) + 1],
+                              now)
+            return
+        if not rec.schedule or rec.schedule_t0 is None:
+            self.manager.hold(cart.cart_id, wp[i0:], now)
+            return
+        leave = self.fleet_time(rec.schedule_t0) + np.asarray(rec.schedule, dtype=float)
+        arrive = leave.copy()
+        for s in rec.stops:
+            i = int(s["index"])
+            if 0 <= i < len(arrive):
+                arrive[i] = leave[i] - float(s.get("dwell_s", 0.0))
+        arrive = np.minimum(arrive, leave)
+        t_in, t_out = arrive[i0:].copy(), leave[i0:].copy()
+        t_in[0] = min(t_in[0], self.fleet_time(now))
+        t_out[-1] = INF
+        self.table.put(Trajectory(cart.cart_id, wp[i0:], t_in, t_out))
+
+    def taken_spots(self, exclude: str | None = None) -> np.ndarray:
+        """Where carts stand or will end up (course metres): standing reservations and the ends of routes."""
+        out = [t.xy[-1] for o, t in self.table.trajectories.items() if o != exclude and len(t.xy)]
+        return np.asarray(out, dtype=float).reshape(-1, 2)
+
+    def pull_off(self, dropoff: tuple[int, int], cart_id: str) -> tuple[int, int] | None:
+        """A pull-off spot beside ``dropoff`` (row, col) that no other cart stands on or is sent to."""
+        return self.pull_offs.near(dropoff, self.taken_spots(exclude=cart_id), self.separation + 1.0)
+
+    def reserve_idle(self, cart, now: float) -> None:
+        """An idle cart holds the spot it stands on (refreshed when it has moved). A cart still finishing an order
+        (pulling off after a drop-off) keeps the reservation of that order's route."""
+        if cart.xy is None or (cart.state is not None and cart.state.order_status == "active"
+                               and not cart.state.needs_update):
+            return
+        traj = self.table.get(cart.cart_id)
+        x, y = cart.xy
+        if traj is None or len(traj.xy) != 1 or math.hypot(traj.xy[0, 0] - x, traj.xy[0, 1] - y) > 0.5:
+            self.manager.stand(cart.cart_id, cart.xy, now)
+
+    # --- every tick ------------------------------------------------------------------------------------------
+    def tick(self, now: float, budget) -> None:
+        """Keep the reservations of idle carts where they stand, send idle carts out of the way of routes that
+        need their spot, retry carts stopped short, and watch for carts coming too close. Planning work stops
+        when ``budget()`` (the tick's CPU budget) says so; the rest waits for the next tick."""
+        core = self.core
+        online = [c for c in core.carts.values() if c.online and c.xy is not None]
+        quota = MAKE_WAY_PER_TICK
+        for cart in online:
+            if cart.task is not None:
+                continue
+            self.reserve_idle(cart, now)
+            last = self._make_way_sent.get(cart.cart_id, -1e18)
+            if (quota > 0 and now - last > 3 * core.cfg.retry_s and self.can_make_way(cart.cart_id, now)
+                    and budget() and self.manager.needed_elsewhere(cart.cart_id, cart.xy, now)):
+                quota -= 1
+                self._make_way_sent[cart.cart_id] = now
+                needers = self.manager.owners_near(cart.xy, now, exclude=cart.cart_id)
+                route = np.vstack([self.table.get(o).xy for o in needers])
+                if not self.make_way(cart, route, now):
+                    # It cannot move: the carts that need its spot plan around it instead.
+                    for owner in needers:
+                        other = core.carts.get(owner)
+                        rec = core.orders.get(other.order_id) if other and other.order_id else None
+                        if (other and other.online and other.xy and rec is not None and rec.status == "active"
+                                and owner not in self.held):
+                            self.replan_or_hold(other, rec, now, f"{cart.cart_id} cannot leave its spot")
+        for cid, since in list(self.held.items()):
+            cart = core.carts.get(cid)
+            rec = core.orders.get(cart.order_id) if cart and cart.order_id else None
+            if cart is None or rec is None or rec.status != "active":
+                self.held.pop(cid, None)
+                continue
+            traj = self.table.get(cid)
+            if (cart.online and cart.pose is not None and cart.pose.speed < 0.05 and traj is not None
+                    and len(traj.xy) > 0 and math.dist(traj.xy[-1], cart.xy) > 0.3
+                    and cart.state is not None and cart.state.mode == "waiting"):
+                # It has stopped at its wait (not at a pickup on the way): reserve where it really stands.
+                self.manager.hold(cid, np.array([cart.xy]), now)
+            if cart.online and cart.xy is not None and now - since >= 3 * core.cfg.retry_s and budget():
+                self.held[cid] = now
+                if (not core._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since
+                        and core.sim(now - self._held_since[cid]) > STALL_NOTICE_S):
+                    del self._held_since[cid]  # told once per stop short
+                    core._count("traffic_stalls")
+                    core._notice(now, "error", f"{cid} has waited stopped short for over {STALL_NOTICE_S:.0f} s: "
+                                 "its way is blocked (a cart that cannot move, or a lane with no way round); "
+                                 "clear the way or drive it out by hand")
+        for cid in [c for c in self._held_since if c not in self.held]:
+            del self._held_since[cid]
+        self._watch_separation(online, now)
+
+    def _watch_separation(self, online: list, now: float) -> None:
+        core = self.core
+        if len(online) < 2:
+            self._close_pairs = set()
+            return
+        xy = np.array([c.xy for c in online])
+        d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+        limit = self.separation - 1.0  # centre distance at which two cart bodies are 1 m apart... minus slack
+        close = set()
+        for i, j in zip(*np.nonzero(np.triu(d < limit, 1)), strict=True):
+            pair = (online[i].cart_id, online[j].cart_id)
+            close.add(pair)
+            if pair not in self._close_pairs:
+                core._count("near_misses")
+                mx, my = (xy[i] + xy[j]) / 2
+                self.near_misses.append((now, pair[0], pair[1], float(d[i, j]), float(mx), float(my)))
+                core._notice(now, "warning", f"near miss: {pair[0]} and {pair[1]} {d[i, j]:.1f} m apart "
+                             f"at ({mx:.0f}, {my:.0f}) m")
+        self._close_pairs = close

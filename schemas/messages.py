@@ -443,7 +443,9 @@ class CartState(Message):
     stops are completed; ``battery`` the state of charge 0..1; position in course metres, heading in radians,
     speed in m/s. ``errors`` lists current problems (e.g. a stale order update). ``boot_id`` changes every time
     the agent process starts. ``rejected_messages`` counts malformed payloads received since start.
-    ``late_s``: how far behind its order's schedule the cart runs (0 without a schedule).
+    ``late_s``: how far behind its order's schedule the cart runs (0 without a schedule). ``needs_update`` (1.1):
+    the cart holds its order at a standstill until the dispatcher sends an update of it (it was cut off from the
+    site router, or its agent was frozen longer than a lease).
     """
 
     cart_id: str = spec(check_id)
@@ -466,6 +468,7 @@ class CartState(Message):
     errors: tuple[ErrorItem, ...] = spec(array(struct_check(ErrorItem), 50), ())
     rejected_messages: int = spec(integer(), 0)
     odometer_m: float = spec(real(0.0, 1.0e9), 0.0)
+    needs_update: bool = spec(boolean, False)
 
 
 @message("pose")

@@ -65,7 +65,9 @@ class Fleet:
         self.t = t0
         self.speedup = speedup
         self.keys = schemas.Keys("test")
-        self.cfg = cfg or Config(site="test", speedup=speedup, settle_s=0.0, boarding_s=10.0, alighting_s=5.0)
+        # The simulated network is instant: a cart cut off knows it at once (no detection skew).
+        self.cfg = cfg or Config(site="test", speedup=speedup, settle_s=0.0, boarding_s=10.0, alighting_s=5.0,
+                                 lost_skew_s=0.0)
         self.planner = RoutePlanner(self.course)
         self.journal = journal
         self.core = Dispatcher(self.cfg, self.planner, recovered, now=self.t)
@@ -74,6 +76,8 @@ class Fleet:
         self.events: dict[str, list[schemas.RideEvent]] = {}
         self.replies: list[Reply] = []
         self.secrets: dict[str, str] = {}  # ride id -> the secret it was requested with
+        self.frozen: set[str] = set()  # carts whose agents are stopped (SIGSTOP)
+        self.boarded: dict[str, set[str]] = {}  # ride -> carts that really stood at its pickup with doors open
         self.batches: list[list] = []
         self.orders_sent: list[tuple[str, schemas.Order]] = []
         self.tracks: dict[str, list[tuple[float, float, float]]] = {}  # cart -> (sim time, x, y) every step
@@ -107,12 +111,38 @@ class Fleet:
 
     def bring_online(self, cid: str) -> None:
         self.online.add(cid)
+        self.carts[cid].set_connected(True, self.t)
         self.apply(self.core.cart_online(cid, self.t))
         self._report(cid)
 
-    def take_offline(self, cid: str) -> None:
+    def take_offline(self, cid: str, cut_off: bool = True) -> None:
+        """The cart's token disappears. ``cut_off``: its link to the site is gone too (it notices and suspends
+        its order, as a real agent does); otherwise only the dispatcher lost sight of it."""
         self.online.discard(cid)
+        if cut_off:
+            self.carts[cid].set_connected(False, self.t)
         self.apply(self.core.cart_offline(cid, self.t))
+
+    def freeze(self, cid: str) -> None:
+        """SIGSTOP the cart's agent: nothing of it runs until :meth:`thaw` (its token goes after a lease: call
+        ``take_offline(cid, cut_off=False)`` for that)."""
+        self.frozen.add(cid)
+
+    def thaw(self, cid: str) -> None:
+        """SIGCONT: the agent runs again (it notices the gap and suspends its order) and its token is back."""
+        self.frozen.discard(cid)
+        self.bring_online(cid)
+
+    def restart_agent(self, cid: str) -> None:
+        """kill -9 and restart of the cart's agent where the cart stands: a new boot id, no order."""
+        old = self.carts[cid]
+        if cid in self.online:
+            self.take_offline(cid, cut_off=False)
+        v = old.vehicle
+        vehicle = SimulatedVehicle(v.x, v.y, v.heading, battery=v.battery)
+        self.carts[cid] = CartCore(cid, self.keys, vehicle, speedup=self.speedup, mono=self.t)
+        self.frozen.discard(cid)
+        self.bring_online(cid)
 
     def _report(self, cid: str) -> None:
         core = self.carts[cid]
@@ -129,11 +159,17 @@ class Fleet:
 
     def _step(self, dt: float) -> None:
         self.t += dt
+        for cid, core in self.carts.items():  # what the carts really do, whatever anyone was told
+            ex = core.executor
+            if ex.order is not None and ex.order.ride_id and ex.mode == "dwelling" and ex.last_action == "pickup":
+                self.boarded.setdefault(ex.order.ride_id, set()).add(cid)
         if self.record:
             for cid, core in self.carts.items():
                 v = core.vehicle
                 self.tracks.setdefault(cid, []).append(((self.t - 1.0e9) * self.speedup, v.x, v.y))
         for cid, core in self.carts.items():
+            if cid in self.frozen:
+                continue  # a frozen agent (SIGSTOP): its cart does nothing, its clock does not advance
             if cid not in self.online:
                 core.vehicle.step(dt * self.speedup)  # an offline cart still drives (network outage)
                 core._last_mono = self.t

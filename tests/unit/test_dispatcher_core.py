@@ -243,15 +243,20 @@ def test_cart_lost_with_a_rider_aboard_raises_an_incident_and_sends_a_rescue():
     assert incident.kind == "stranded_rider" and incident.cart_id == "cart-01" and not incident.resolved
     status = f.core.fleet_snapshot()
     assert status.incidents and status.incidents[0].cart_id == "cart-01"
+    # cart-01 has rescue_after_s to come back with the rider before a rescue is sent; it does not.
+    f.step(f.core.cfg.rescue_after_s - 3.0)
+    assert f.ride(ride).state == "stranded" and f.ride(ride).cart_id is None
+    assert not f.core._available(f.core.carts["cart-01"])
     assert f.run_until(lambda: f.ride(ride).cart_id == "cart-02", max_s=10)
     assert f.run_until(lambda: f.done(ride), max_s=900)
     states = f.states(ride)
     assert states[-1] == "completed" and "stranded" in states
     assert_lifecycle(states)
     assert f.core.incidents[incident.incident_id].resolved
-    # The rescue went to cart-01's last reported pose (one simulated second of driving at most before the loss).
-    pickup = f.ride(ride).pickup_xy
-    assert np.hypot(pickup[0] - where[0], pickup[1] - where[1]) < 6.0
+    # The rescue stopped beside cart-01's last reported pose, clear of it (the rider walks a few metres).
+    pickup = f.ride(ride).rescue_xy
+    gap = np.hypot(pickup[0] - where[0], pickup[1] - where[1])
+    assert f.core.traffic.separation <= gap < 15.0, gap
 
 
 def test_mass_loss_waits_for_the_grace_period_before_reassigning():
