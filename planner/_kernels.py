@@ -6,9 +6,12 @@ its cost per metre of travel (``inf`` = impassable). A move from a cell to one o
 (multiply by the resolution for metres). A diagonal move is allowed only when both orthogonal cells beside it
 are passable (no corner cutting).
 
-The search kernels take their work arrays from the caller (see :mod:`planner.workspace`) and never allocate
-anything proportional to the grid. A per-call *generation* stamp marks which entries of the work arrays belong
-to the current search, so starting a new search costs O(1) instead of clearing the arrays.
+The search kernel (A* with either heuristic, and Dijkstra) takes its work arrays from the caller (see
+:mod:`planner.workspace`) and never allocates anything proportional to the grid. A per-call *generation* stamp
+marks which entries of the work arrays belong to the current search, so starting a new search costs O(1)
+instead of clearing the arrays. Legal moves come from a per-cell byte (:func:`move_mask`, cached on the
+CostGrid), and the priority queue is a ring of buckets with a heap only for the lowest one (see
+:func:`search_kernel`): profiling showed three quarters of an expansion's time in the heap of the old kernel.
 """
 
 from __future__ import annotations
@@ -23,16 +26,24 @@ INF = np.inf
 DR = np.array([-1, 0, 1, 0, -1, 1, 1, -1], dtype=np.int64)
 DC = np.array([0, 1, 0, -1, 1, 1, -1, -1], dtype=np.int64)
 
-# Status codes returned by the kernels.
+# Status codes returned by the search kernel.
 FOUND = 0
 NO_PATH = -1
-HEAP_FULL = -2
+HEAP_FULL = -2  # the queue's arrays are too small: grow them and search again
+OUT_OF_RANGE = -3  # a key jumped further than the buckets reach: widen the buckets and search again
+
+# Search modes of :func:`search_kernel`.
+OCTILE = 0  # A*, octile distance x the cheapest cost
+LANDMARKS = 1  # A*, landmark (ALT) bound
+DIJKSTRA = 2  # no heuristic, no goal: settle cells until the queue is empty or the targets are settled
 
 
 @njit(cache=True, nogil=True)
 def grid_stats(cost):
-    """Return (smallest finite cost, number of NaN or negative entries, number of finite entries)."""
+    """Return (smallest finite cost, largest finite cost, number of NaN or negative entries, number of finite
+    entries)."""
     best = INF
+    worst = 0.0
     bad = 0
     finite = 0
     for i in range(cost.size):
@@ -43,12 +54,37 @@ def grid_stats(cost):
             finite += 1
             if v < best:
                 best = v
-    return best, bad, finite
+            if v > worst:
+                worst = v
+    return best, worst, bad, finite
+
+
+@njit(cache=True, nogil=True)
+def move_mask(cost, rows, cols):
+    """Per cell, a byte whose bit k says the move in direction k (``DR``/``DC``) is legal: the cell and its
+    neighbour passable and, for a diagonal, both cells beside it passable (no corner cutting). 0 when the cell is
+    impassable. The searches read this instead of checking bounds and side cells on every move."""
+    out = np.zeros(rows * cols, dtype=np.uint8)
+    for r in range(rows):
+        for c in range(cols):
+            if not cost[r * cols + c] < INF:
+                continue
+            bits = 0
+            for k in range(8):
+                nr = r + DR[k]
+                nc = c + DC[k]
+                if nr < 0 or nr >= rows or nc < 0 or nc >= cols or not cost[nr * cols + nc] < INF:
+                    continue
+                if k >= 4 and not (cost[r * cols + nc] < INF and cost[nr * cols + c] < INF):
+                    continue
+                bits |= 1 << k
+            out[r * cols + c] = bits
+    return out
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _before(f1, g1, n1, f2, g2, n2):
-    """Heap order: smaller f first; on equal f, larger g (nearer the goal); then the smaller cell index."""
+    """Queue order: smaller f first; on equal f, larger g (nearer the goal); then the smaller cell index."""
     if f1 != f2:
         return f1 < f2
     if g1 != g2:
@@ -57,7 +93,25 @@ def _before(f1, g1, n1, f2, g2, n2):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _pop(hf, hg, hn, pos, size):
+def _heap_push(hf, hg, hn, size, f, gg, n):
+    """Insert (f, gg, n) into a binary heap of ``size`` items (the caller then counts one more)."""
+    i = size
+    while i > 0:
+        q = (i - 1) >> 1
+        if _before(f, gg, n, hf[q], hg[q], hn[q]):
+            hf[i] = hf[q]
+            hg[i] = hg[q]
+            hn[i] = hn[q]
+            i = q
+        else:
+            break
+    hf[i] = f
+    hg[i] = gg
+    hn[i] = n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _heap_pop(hf, hg, hn, size):
     """Remove the root of a heap of ``size`` items (size already decremented); sift the last item down."""
     f = hf[size]
     gg = hg[size]
@@ -75,33 +129,12 @@ def _pop(hf, hg, hn, pos, size):
             hf[i] = hf[b]
             hg[i] = hg[b]
             hn[i] = hn[b]
-            pos[hn[i]] = i
             i = b
         else:
             break
     hf[i] = f
     hg[i] = gg
     hn[i] = n
-    pos[n] = i
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _rise(hf, hg, hn, pos, i, f, gg, n):
-    """Place item (f, gg, n) at slot ``i`` or above it (insert or decrease-key), moving parents down."""
-    while i > 0:
-        q = (i - 1) >> 1
-        if _before(f, gg, n, hf[q], hg[q], hn[q]):
-            hf[i] = hf[q]
-            hg[i] = hg[q]
-            hn[i] = hn[q]
-            pos[hn[i]] = i
-            i = q
-        else:
-            break
-    hf[i] = f
-    hg[i] = gg
-    hn[i] = n
-    pos[n] = i
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -113,71 +146,184 @@ def _octile(r, c, gr, gc, scale):
     return scale * (dc + (SQRT2 - 1.0) * dr)
 
 
-@njit(cache=True, nogil=True)
-def astar_kernel(cost, rows, cols, start, goal, hscale, g, parent, stamp, pos, hf, hg, hn, gen):
-    """Exact A* from flat cell ``start`` to flat cell ``goal``.
+@njit(cache=True, nogil=True, inline="always")
+def _landmark_h(lm, nb, gvals, act, na, margin):
+    """Differential heuristic: max over active landmarks L of d(L,goal) - d(L,n) and d(n,L) - d(goal,L).
 
-    ``hscale`` is the smallest finite cost in the grid: octile distance times it is a consistent heuristic, so
-    a closed cell is never reopened. Work arrays: ``g`` (float64), ``parent``/``stamp``/``pos`` (int32) of at
-    least ``rows * cols``; ``hf``/``hg`` (float64) and ``hn`` (int32) form an indexed binary heap of f, g and
-    cell. ``pos`` is a cell's heap slot, -1 once closed. Returns ``(status, expanded)``; on ``FOUND`` the path
-    is in ``parent``.
+    ``lm[n, 2l]`` = d(L_l -> n), ``lm[n, 2l + 1]`` = d(n -> L_l) (float32). ``margin`` covers float32 rounding so
+    the estimate stays a lower bound (admissible).
     """
-    cap = hn.size
-    gr = goal // cols
-    gcol = goal - gr * cols
-    sr = start // cols
-    sc = start - sr * cols
+    best = 0.0
+    for j in range(na):
+        l2 = 2 * act[j]
+        a = gvals[2 * j] - lm[nb, l2]
+        b = lm[nb, l2 + 1] - gvals[2 * j + 1]
+        if a > best:
+            best = a
+        if b > best:
+            best = b
+    best -= margin
+    return best if best > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def search_kernel(cost, moves, cols, start, goal, mode, hscale, lm, act, margin, reverse, inv_delta,
+                  targets, stop_at, g, parent, stamp, hcache, mark, hf, hg, hn, ef, eg, en, enext, head, gen):
+    """Exact best-first search from flat cell ``start``: A* to ``goal`` (``mode`` OCTILE or LANDMARKS) or a
+    Dijkstra (``mode`` DIJKSTRA, ``goal`` -1).
+
+    Heuristics: OCTILE is the octile distance times ``hscale`` (the cheapest cost; consistent, so a closed cell
+    is never reopened); LANDMARKS the bound of :func:`_landmark_h` from table ``lm`` over landmarks ``act`` (a
+    hair inconsistent through float32 rounding: a closed cell reached more cheaply is reopened). DIJKSTRA with
+    ``reverse`` charges each move by the cell it leaves (costs *to* ``start``); with ``stop_at > 0`` it stops once
+    that many of ``targets`` (flat cells) are settled (``mark``, int32, is scratch for them).
+
+    The queue is a *bucket queue*: the keys f of the open cells lie within a window above the smallest (a move
+    raises f by at most sqrt 2 x (largest cost + the heuristic's slope)), so they are sorted into buckets of
+    width ``1 / inv_delta`` on a ring of ``head.size`` (a power of two) buckets; only the lowest bucket is kept
+    as a binary heap (``hf``/``hg``/``hn``), the others are linked lists in the pool ``ef``/``eg``/``en``/
+    ``enext``. Cells leave the queue in exactly the order of one heap over all keys: (f, larger g, smaller cell).
+    A cheaper path to a queued cell queues it again; the stale entry is skipped when it comes up.
+
+    Work arrays (at least ``rows * cols``): ``g`` (float64) cost so far, ``parent`` (int32), ``stamp`` (int32:
+    ``gen`` once reached in this search, ``-gen`` once closed), ``hcache`` (float64, LANDMARKS only). Returns
+    ``(status, expanded)``; on FOUND the path is in ``parent``, and for DIJKSTRA a cell's cost is final where
+    ``stamp == -gen``.
+    """
+    nbuckets = head.size
+    off = np.empty(8, dtype=np.int64)
+    for k in range(8):
+        off[k] = DR[k] * cols + DC[k]
+    for b in range(nbuckets):
+        head[b] = -1
+    closed = -gen
+    gr = 0
+    gcol = 0
+    if goal >= 0:
+        gr = goal // cols
+        gcol = goal - gr * cols
+    na = act.size
+    gvals = np.empty(2 * na)
+    if mode == LANDMARKS:
+        for j in range(na):
+            gvals[2 * j] = lm[goal, 2 * act[j]]
+            gvals[2 * j + 1] = lm[goal, 2 * act[j] + 1]
+    remaining = 0
+    if stop_at > 0:
+        for t in targets:
+            if mark[t] != gen:
+                mark[t] = gen
+                remaining += 1
+        if remaining > stop_at:
+            remaining = stop_at
     stamp[start] = gen
     g[start] = 0.0
     parent[start] = -1
-    hf[0] = _octile(sr, sc, gr, gcol, hscale)
+    f0 = 0.0
+    if mode == OCTILE:
+        f0 = _octile(start // cols, start % cols, gr, gcol, hscale)
+    elif mode == LANDMARKS:
+        f0 = _landmark_h(lm, start, gvals, act, na, margin)
+        hcache[start] = f0
+    cb = np.int64(f0 * inv_delta)  # the bucket the heap holds
+    hf[0] = f0
     hg[0] = 0.0
     hn[0] = start
-    pos[start] = 0
-    size = 1
+    size = 1  # entries in the heap
+    free = -1  # pool slots given back (a list through enext)
+    top = 0  # pool slots never used start here
+    listed = 0  # entries in bucket lists
     expanded = 0
-    while size > 0:
+    while True:
+        while size == 0:  # move the next bucket into the heap
+            if listed == 0:
+                return (FOUND if mode == DIJKSTRA else NO_PATH), expanded
+            cb += 1
+            idx = cb & (nbuckets - 1)
+            e = head[idx]
+            head[idx] = -1
+            while e >= 0:
+                nxt = enext[e]
+                if size >= hn.size:
+                    return HEAP_FULL, expanded
+                if np.int64(ef[e] * inv_delta) != cb:  # it came round the ring early: f rose too far in a move
+                    return OUT_OF_RANGE, expanded
+                _heap_push(hf, hg, hn, size, ef[e], eg[e], en[e])
+                size += 1
+                listed -= 1
+                enext[e] = free
+                free = e
+                e = nxt
         cur = hn[0]
+        gcur = hg[0]
         size -= 1
         if size > 0:
-            _pop(hf, hg, hn, pos, size)
-        pos[cur] = -1  # closed
+            _heap_pop(hf, hg, hn, size)
+        if stamp[cur] == closed or gcur > g[cur]:
+            continue  # stale: the cell was closed or queued again more cheaply
+        stamp[cur] = closed
         expanded += 1
         if cur == goal:
             return FOUND, expanded
+        if stop_at > 0 and mark[cur] == gen:
+            remaining -= 1
+            if remaining <= 0:
+                return FOUND, expanded
+        bits = moves[cur]
         r = cur // cols
         c = cur - r * cols
-        gcur = g[cur]
+        wcur = cost[cur]
         for k in range(8):
-            nr = r + DR[k]
-            nc = c + DC[k]
-            if nr < 0 or nr >= rows or nc < 0 or nc >= cols:
+            if not (bits >> k) & 1:
                 continue
-            nb = nr * cols + nc
-            w = cost[nb]
-            if not w < INF:
+            nb = cur + off[k]
+            s = stamp[nb]
+            if s == closed and mode != LANDMARKS:
                 continue
-            if k >= 4:
-                if not (cost[r * cols + nc] < INF and cost[nr * cols + c] < INF):
+            w = wcur if reverse else cost[nb]
+            ng = gcur + (SQRT2 * w if k >= 4 else w)
+            if s == gen:
+                if ng >= g[nb]:
                     continue
-                ng = gcur + SQRT2 * w
-            else:
-                ng = gcur + w
-            if stamp[nb] == gen:
-                p = pos[nb]
-                if p < 0 or ng >= g[nb]:
+                h = hcache[nb] if mode == LANDMARKS else 0.0
+            elif s == closed:  # LANDMARKS only
+                if ng >= g[nb]:
                     continue
+                stamp[nb] = gen  # reopened
+                h = hcache[nb]
             else:
-                if size >= cap:
-                    return HEAP_FULL, expanded
                 stamp[nb] = gen
-                p = size
-                size += 1
+                h = 0.0
+                if mode == LANDMARKS:
+                    h = _landmark_h(lm, nb, gvals, act, na, margin)
+                    hcache[nb] = h
+            if mode == OCTILE:
+                h = _octile(r + DR[k], c + DC[k], gr, gcol, hscale)
             g[nb] = ng
             parent[nb] = cur
-            _rise(hf, hg, hn, pos, p, ng + _octile(nr, nc, gr, gcol, hscale), ng, nb)
-    return NO_PATH, expanded
+            nf = ng + h
+            b = np.int64(nf * inv_delta)
+            if b <= cb:
+                if size >= hn.size:
+                    return HEAP_FULL, expanded
+                _heap_push(hf, hg, hn, size, nf, ng, nb)
+                size += 1
+            else:
+                if free >= 0:
+                    e = free
+                    free = enext[e]
+                else:
+                    if top >= en.size:
+                        return HEAP_FULL, expanded
+                    e = top
+                    top += 1
+                ef[e] = nf
+                eg[e] = ng
+                en[e] = nb
+                idx = b & (nbuckets - 1)
+                enext[e] = head[idx]
+                head[idx] = e
+                listed += 1
 
 
 @njit(cache=True, nogil=True)
@@ -200,95 +346,21 @@ def trace_path(parent, start, goal, cols):
 
 
 @njit(cache=True, nogil=True)
-def dijkstra_kernel(cost, rows, cols, source, reverse, dist, stamp, pos, mark, hf, hg, hn, gen, targets, stop_at):
-    """Exact single-source Dijkstra (no heuristic), stopping early once ``stop_at`` targets are settled.
-
-    With ``reverse=False`` ``dist`` receives the cost from ``source`` to each cell; with ``reverse=True`` the cost
-    *from* each cell *to* ``source`` (each move is charged by the cell it leaves, which is the cell entered by
-    the forward move). A cell's value is final when ``stamp == gen`` and ``pos == -1`` (settled); see
-    :func:`extract_field`. ``targets`` holds flat cells; ``stop_at <= 0`` settles every reachable cell.
-    ``mark`` (int32) is scratch for the target set. Returns ``(status, settled)``.
-    """
-    cap = hn.size
-    remaining = 0
-    if stop_at > 0:
-        for t in targets:
-            if mark[t] != gen:
-                mark[t] = gen
-                remaining += 1
-        if remaining > stop_at:
-            remaining = stop_at
-    stamp[source] = gen
-    dist[source] = 0.0
-    hf[0] = 0.0
-    hg[0] = 0.0
-    hn[0] = source
-    pos[source] = 0
-    size = 1
-    settled = 0
-    while size > 0:
-        cur = hn[0]
-        size -= 1
-        if size > 0:
-            _pop(hf, hg, hn, pos, size)
-        pos[cur] = -1
-        settled += 1
-        if stop_at > 0 and mark[cur] == gen:
-            remaining -= 1
-            if remaining <= 0:
-                return FOUND, settled
-        r = cur // cols
-        c = cur - r * cols
-        dcur = dist[cur]
-        wcur = cost[cur]
-        for k in range(8):
-            nr = r + DR[k]
-            nc = c + DC[k]
-            if nr < 0 or nr >= rows or nc < 0 or nc >= cols:
-                continue
-            nb = nr * cols + nc
-            w = cost[nb]
-            if not w < INF:
-                continue
-            if reverse:
-                w = wcur
-            if k >= 4:
-                if not (cost[r * cols + nc] < INF and cost[nr * cols + c] < INF):
-                    continue
-                nd = dcur + SQRT2 * w
-            else:
-                nd = dcur + w
-            if stamp[nb] == gen:
-                p = pos[nb]
-                if p < 0 or nd >= dist[nb]:
-                    continue
-            else:
-                if size >= cap:
-                    return HEAP_FULL, settled
-                stamp[nb] = gen
-                p = size
-                size += 1
-            dist[nb] = nd
-            _rise(hf, hg, hn, pos, p, nd, 0.0, nb)
-    return FOUND, settled
-
-
-@njit(cache=True, nogil=True)
-def extract_field(dist, stamp, pos, gen, out):
+def extract_field(dist, stamp, gen, out):
     """Copy settled values of a Dijkstra run into ``out`` (float64); every other cell becomes ``inf``."""
     for i in range(out.size):
-        if stamp[i] == gen and pos[i] == -1:
+        if stamp[i] == -gen:
             out[i] = dist[i]
         else:
             out[i] = INF
 
 
 @njit(cache=True, nogil=True)
-def gather_settled(dist, stamp, pos, gen, cells, out):
+def gather_settled(dist, stamp, gen, cells, out):
     """``out[i]`` = settled cost of flat cell ``cells[i]``, or ``inf`` when it was not settled."""
     for i in range(cells.size):
         c = cells[i]
-        if stamp[c] == gen and pos[c] == -1:
+        if stamp[c] == -gen:
             out[i] = dist[c]
         else:
             out[i] = INF
@@ -385,102 +457,6 @@ def shortcut_kernel(cost, rows, cols, cells, step_cost):
         nkeep += 1
         a = best
     return keep[:nkeep].copy()
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _landmark_h(lm, nb, gvals, act, na, margin):
-    """Differential heuristic: max over active landmarks L of d(L,goal) - d(L,n) and d(n,L) - d(goal,L).
-
-    ``lm[n, 2l]`` = d(L_l -> n), ``lm[n, 2l + 1]`` = d(n -> L_l) (float32). ``margin`` covers float32 rounding so
-    the estimate stays a lower bound (admissible).
-    """
-    best = 0.0
-    for j in range(na):
-        l2 = 2 * act[j]
-        a = gvals[2 * j] - lm[nb, l2]
-        b = lm[nb, l2 + 1] - gvals[2 * j + 1]
-        if a > best:
-            best = a
-        if b > best:
-            best = b
-    best -= margin
-    return best if best > 0.0 else 0.0
-
-
-@njit(cache=True, nogil=True)
-def astar_landmark_kernel(cost, rows, cols, start, goal, lm, act, margin, g, parent, stamp, pos, hcache,
-                          hf, hg, hn, gen):
-    """Exact A* with a landmark (ALT) heuristic; same work arrays as :func:`astar_kernel` plus ``hcache``.
-
-    The float32 landmark table makes the heuristic admissible but possibly a hair inconsistent, so a closed
-    cell that is reached more cheaply is reopened (rare); the result is optimal either way.
-    """
-    cap = hn.size
-    na = act.size
-    gvals = np.empty(2 * na)
-    for j in range(na):
-        gvals[2 * j] = lm[goal, 2 * act[j]]
-        gvals[2 * j + 1] = lm[goal, 2 * act[j] + 1]
-    stamp[start] = gen
-    g[start] = 0.0
-    parent[start] = -1
-    h0 = _landmark_h(lm, start, gvals, act, na, margin)
-    hcache[start] = h0
-    hf[0] = h0
-    hg[0] = 0.0
-    hn[0] = start
-    pos[start] = 0
-    size = 1
-    expanded = 0
-    while size > 0:
-        cur = hn[0]
-        size -= 1
-        if size > 0:
-            _pop(hf, hg, hn, pos, size)
-        pos[cur] = -1
-        expanded += 1
-        if cur == goal:
-            return FOUND, expanded
-        r = cur // cols
-        c = cur - r * cols
-        gcur = g[cur]
-        for k in range(8):
-            nr = r + DR[k]
-            nc = c + DC[k]
-            if nr < 0 or nr >= rows or nc < 0 or nc >= cols:
-                continue
-            nb = nr * cols + nc
-            w = cost[nb]
-            if not w < INF:
-                continue
-            if k >= 4:
-                if not (cost[r * cols + nc] < INF and cost[nr * cols + c] < INF):
-                    continue
-                ng = gcur + SQRT2 * w
-            else:
-                ng = gcur + w
-            if stamp[nb] == gen:
-                if ng >= g[nb]:
-                    continue
-                p = pos[nb]
-                if p < 0:  # reopen
-                    if size >= cap:
-                        return HEAP_FULL, expanded
-                    p = size
-                    size += 1
-                h = hcache[nb]
-            else:
-                if size >= cap:
-                    return HEAP_FULL, expanded
-                stamp[nb] = gen
-                h = _landmark_h(lm, nb, gvals, act, na, margin)
-                hcache[nb] = h
-                p = size
-                size += 1
-            g[nb] = ng
-            parent[nb] = cur
-            _rise(hf, hg, hn, pos, p, ng + h, ng, nb)
-    return NO_PATH, expanded
 
 
 # --- safe-interval scheduling along a route (see planner.traffic) -----------------------------------------------

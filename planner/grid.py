@@ -17,6 +17,7 @@ from . import _kernels
 from .errors import CostGridError, ImpassableError, OutsideGridError
 
 Cell = tuple[int, int]
+SQRT2 = float(np.sqrt(2.0))
 
 
 class CostGrid:
@@ -37,11 +38,13 @@ class CostGrid:
         self.flat = arr.reshape(-1)
         self.rows, self.cols = arr.shape
         self.resolution_m = float(resolution_m)
-        min_cost, bad, finite = _kernels.grid_stats(self.flat)
+        min_cost, max_cost, bad, finite = _kernels.grid_stats(self.flat)
         if bad:
             raise CostGridError(f"cost grid has {bad} NaN or negative entries; use np.inf for impassable cells")
         self.min_cost = float(min_cost) if finite else 0.0
+        self.max_cost = float(max_cost)
         self.passable_cells = int(finite)
+        self._moves: np.ndarray | None = None
         self._labels: np.ndarray | None = None
         self._coarse: dict[int, CostGrid] = {}
         self.landmarks = None  # a planner.landmarks.Landmarks once prepare_landmarks() ran
@@ -66,6 +69,27 @@ class CostGrid:
         if self.landmarks is None or self.landmarks.count != count:
             self.landmarks = Landmarks(self, count)
         return self.landmarks
+
+    @property
+    def moves(self) -> np.ndarray:
+        """Per cell, the byte of legal moves (see :func:`planner._kernels.move_mask`), built on first use."""
+        if self._moves is None:
+            self._moves = _kernels.move_mask(self.flat, self.rows, self.cols)
+        return self._moves
+
+    def bucket_scale(self, mode: int) -> float:
+        """Buckets per cost unit for the search queue in ``mode`` (see :func:`planner._kernels.search_kernel`):
+        the ring of buckets must span the largest rise of f in one move, sqrt 2 x the largest cost, plus the
+        heuristic's largest change (sqrt 2 x the cheapest cost for the octile distance; up to the cost of the
+        move back, plus float32 slack, for landmarks)."""
+        from .workspace import BUCKETS
+
+        rise = SQRT2 * self.max_cost
+        if mode == _kernels.OCTILE:
+            rise += SQRT2 * self.min_cost
+        elif mode == _kernels.LANDMARKS:
+            rise = 2.0 * rise + 1.0
+        return (BUCKETS - 2) / max(rise, 1e-9)
 
     @classmethod
     def of(cls, cost: Any) -> CostGrid:

@@ -81,10 +81,36 @@ def step_costs(grid: CostGrid, cells: np.ndarray) -> np.ndarray:
 
 
 HEURISTICS = ("auto", "octile", "landmarks")
+_NO_LANDMARKS = np.zeros((1, 2), dtype=np.float32)
+_NONE = np.zeros(0, dtype=np.int64)
+
+
+def _search(grid: CostGrid, s: int, t: int, mode: int, lm=None, act=_NONE, reverse: bool = False,
+            targets: np.ndarray = _NONE, stop_at: int = 0) -> tuple[workspace.Workspace, int, int]:
+    """Run :func:`planner._kernels.search_kernel` in this thread's workspace, growing the queue (or widening its
+    buckets) and rerunning when a search needs it. Returns (workspace, status, expanded)."""
+    ws = workspace.get(grid.rows * grid.cols)
+    hcache = ws.ensure_hcache() if mode == _kernels.LANDMARKS else ws.g
+    table = lm.table if lm is not None else _NO_LANDMARKS
+    inv_delta = grid.bucket_scale(mode)
+    expanded = 0
+    while True:
+        gen = ws.next_gen()
+        status, n = _kernels.search_kernel(
+            grid.flat, grid.moves, grid.cols, s, t, mode, grid.min_cost, table, act, _LM_MARGIN, reverse, inv_delta,
+            targets, stop_at, ws.g, ws.parent, ws.stamp, hcache, ws.mark, *ws.queue, gen,
+        )
+        expanded += n
+        if status == _kernels.HEAP_FULL:
+            ws.grow_heap()
+        elif status == _kernels.OUT_OF_RANGE:
+            inv_delta /= 2.0
+        else:
+            return ws, status, n
 
 
 def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto") -> tuple[np.ndarray, int]:
-    """Run the A* kernel between flat cells; return (cells, expanded) or raise NoPathError.
+    """Run A* between flat cells; return (cells, expanded) or raise NoPathError.
 
     ``heuristic``: "octile" (octile distance x cheapest cost), "landmarks" (needs grid.prepare_landmarks()), or
     "auto" (landmarks when prepared, else octile).
@@ -94,32 +120,15 @@ def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto") -> tuple
     lm = grid.landmarks if heuristic != "octile" else None
     if heuristic == "landmarks" and lm is None:
         raise PlanningError("heuristic='landmarks' needs grid.prepare_landmarks() first")
-    ws = workspace.get(grid.rows * grid.cols)
-    total_expanded = 0
     if lm is not None:
-        act = lm.active(s, t)
-        hcache = ws.ensure_hcache()
-    while True:
-        gen = ws.next_gen()
-        if lm is not None:
-            status, expanded = _kernels.astar_landmark_kernel(
-                grid.flat, grid.rows, grid.cols, s, t, lm.table, act, _LM_MARGIN,
-                ws.g, ws.parent, ws.stamp, ws.pos, hcache, ws.heap_f, ws.heap_g, ws.heap_n, gen,
-            )
-        else:
-            status, expanded = _kernels.astar_kernel(
-                grid.flat, grid.rows, grid.cols, s, t, grid.min_cost,
-                ws.g, ws.parent, ws.stamp, ws.pos, ws.heap_f, ws.heap_g, ws.heap_n, gen,
-            )
-        total_expanded += expanded
-        if status == _kernels.HEAP_FULL:
-            ws.grow_heap()
-            continue
-        if status == _kernels.NO_PATH:
-            sr, sc = divmod(s, grid.cols)
-            tr, tc = divmod(t, grid.cols)
-            raise NoPathError(f"no path from cell ({sr}, {sc}) to cell ({tr}, {tc}) ({expanded} cells searched)")
-        return _kernels.trace_path(ws.parent, s, t, grid.cols), expanded
+        ws, status, expanded = _search(grid, s, t, _kernels.LANDMARKS, lm, lm.active(s, t))
+    else:
+        ws, status, expanded = _search(grid, s, t, _kernels.OCTILE)
+    if status == _kernels.NO_PATH:
+        sr, sc = divmod(s, grid.cols)
+        tr, tc = divmod(t, grid.cols)
+        raise NoPathError(f"no path from cell ({sr}, {sc}) to cell ({tr}, {tc}) ({expanded} cells searched)")
+    return _kernels.trace_path(ws.parent, s, t, grid.cols), expanded
 
 
 def astar(cost: Any, start: Any, goal: Any, heuristic: str = "auto") -> Path:
@@ -157,9 +166,9 @@ def distance_field(cost: Any, source: Any, reverse: bool = False) -> np.ndarray:
     """
     grid, source, _ = _resolve(cost, source, None)
     s = grid.check(source, "source")
-    ws = _dijkstra(grid, s, reverse, np.empty(0, dtype=np.int64), 0)
+    ws, _, _ = _search(grid, s, -1, _kernels.DIJKSTRA, reverse=reverse)
     out = np.empty(grid.rows * grid.cols, dtype=np.float64)
-    _kernels.extract_field(ws.g, ws.stamp, ws.pos, ws.gen, out)
+    _kernels.extract_field(ws.g, ws.stamp, ws.gen, out)
     return out.reshape(grid.rows, grid.cols)
 
 
@@ -178,22 +187,8 @@ def costs_to(cost: Any, cells: Any, goal: Any) -> np.ndarray:
     if not valid:
         return out
     flat = np.array([arr[i, 0] * grid.cols + arr[i, 1] for i in valid], dtype=np.int64)
-    ws = _dijkstra(grid, t, True, flat, len(set(flat.tolist())))
+    ws, _, _ = _search(grid, t, -1, _kernels.DIJKSTRA, reverse=True, targets=flat, stop_at=len(set(flat.tolist())))
     got = np.empty(flat.size, dtype=np.float64)
-    _kernels.gather_settled(ws.g, ws.stamp, ws.pos, ws.gen, flat, got)
+    _kernels.gather_settled(ws.g, ws.stamp, ws.gen, flat, got)
     out[valid] = got
     return out
-
-
-def _dijkstra(grid: CostGrid, s: int, reverse: bool, targets: np.ndarray, stop_at: int) -> workspace.Workspace:
-    ws = workspace.get(grid.rows * grid.cols)
-    while True:
-        gen = ws.next_gen()
-        status, _ = _kernels.dijkstra_kernel(
-            grid.flat, grid.rows, grid.cols, s, reverse, ws.g, ws.stamp, ws.pos, ws.mark,
-            ws.heap_f, ws.heap_g, ws.heap_n, gen, targets, stop_at,
-        )
-        if status == _kernels.HEAP_FULL:
-            ws.grow_heap()
-            continue
-        return ws

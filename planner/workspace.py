@@ -1,12 +1,16 @@
 """Reusable work arrays for the search kernels.
 
-A search over a grid of N cells needs per-cell scratch (cost-so-far, parent, a generation stamp, a heap
-position and a target mark) plus a binary heap. Allocating and clearing those on every call would cost more
-than a short search itself, so one :class:`Workspace` per thread is kept and grown when a larger grid arrives.
-A generation counter makes the per-cell arrays valid for the current search only, so no clearing is needed.
+A search over a grid of N cells needs per-cell scratch (cost-so-far, parent, a generation stamp and a target
+mark) plus a priority queue. Allocating and clearing those on every call would cost more than a short search
+itself, so one :class:`Workspace` per thread is kept and grown when a larger grid arrives. A generation counter
+makes the per-cell arrays valid for the current search only, so no clearing is needed.
 
-Memory: 24 bytes per cell (float64 + 4 x int32), 8 more for landmark searches, plus 20 bytes per heap slot;
-the heap starts at a quarter of the grid and doubles only when a search needs it.
+The queue (see :func:`planner._kernels.search_kernel`) is a ring of ``BUCKETS`` bucket heads, a binary heap for
+the lowest bucket and a pool of list entries for the others; both start at an eighth of the grid's cells and
+double only when a search needs more.
+
+Memory: 20 bytes per cell (float64 + 3 x int32), 8 more for landmark searches, plus 44 bytes per queue slot
+(20 in the heap, 24 in the pool) and 32 KiB of bucket heads.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import threading
 import numpy as np
 
 _INT32_MAX = np.iinfo(np.int32).max
+BUCKETS = 8192  # ring of bucket heads (a power of two); finer buckets keep the heap of the lowest one small
 
 
 class Workspace:
@@ -27,12 +32,10 @@ class Workspace:
         self.g = np.empty(0, dtype=np.float64)
         self.parent = np.empty(0, dtype=np.int32)
         self.stamp = np.empty(0, dtype=np.int32)
-        self.pos = np.empty(0, dtype=np.int32)
         self.mark = np.empty(0, dtype=np.int32)
         self.hcache = np.empty(0, dtype=np.float64)
-        self.heap_f = np.empty(0, dtype=np.float64)
-        self.heap_g = np.empty(0, dtype=np.float64)
-        self.heap_n = np.empty(0, dtype=np.int32)
+        self.head = np.empty(BUCKETS, dtype=np.int32)
+        self.resize_queue(0)
         if capacity:
             self.ensure(capacity)
 
@@ -44,15 +47,21 @@ class Workspace:
         self.g = np.empty(cells, dtype=np.float64)
         self.parent = np.empty(cells, dtype=np.int32)
         self.stamp = np.zeros(cells, dtype=np.int32)
-        self.pos = np.empty(cells, dtype=np.int32)
         self.mark = np.zeros(cells, dtype=np.int32)
         self.hcache = np.empty(0, dtype=np.float64)  # allocated on the first landmark search
         self.gen = 0
-        heap = max(1024, cells // 4)
-        if self.heap_n.size < heap:
-            self.heap_f = np.empty(heap, dtype=np.float64)
-            self.heap_g = np.empty(heap, dtype=np.float64)
-            self.heap_n = np.empty(heap, dtype=np.int32)
+        if self.heap_n.size < max(1024, cells // 8):
+            self.resize_queue(max(1024, cells // 8))
+
+    def resize_queue(self, slots: int) -> None:
+        """Give the queue ``slots`` heap slots and as many pool entries."""
+        self.heap_f = np.empty(slots, dtype=np.float64)
+        self.heap_g = np.empty(slots, dtype=np.float64)
+        self.heap_n = np.empty(slots, dtype=np.int32)
+        self.pool_f = np.empty(slots, dtype=np.float64)
+        self.pool_g = np.empty(slots, dtype=np.float64)
+        self.pool_n = np.empty(slots, dtype=np.int32)
+        self.pool_next = np.empty(slots, dtype=np.int32)
 
     def ensure_hcache(self) -> np.ndarray:
         """Per-cell heuristic cache for landmark searches (8 bytes per cell, allocated on first use)."""
@@ -70,17 +79,19 @@ class Workspace:
         return self.gen
 
     def grow_heap(self) -> None:
-        """Double the heap (called when a search reports HEAP_FULL; the search is then rerun)."""
-        size = min(max(2 * self.heap_n.size, 1024), max(self.capacity, 1024))
-        self.heap_f = np.empty(size, dtype=np.float64)
-        self.heap_g = np.empty(size, dtype=np.float64)
-        self.heap_n = np.empty(size, dtype=np.int32)
+        """Double the queue (called when a search reports HEAP_FULL; the search is then rerun)."""
+        self.resize_queue(max(2 * self.heap_n.size, 1024))
+
+    @property
+    def queue(self) -> tuple[np.ndarray, ...]:
+        """The queue's arrays in the order :func:`planner._kernels.search_kernel` takes them."""
+        return (self.heap_f, self.heap_g, self.heap_n, self.pool_f, self.pool_g, self.pool_n, self.pool_next,
+                self.head)
 
     @property
     def nbytes(self) -> int:
         """Bytes held by all work arrays."""
-        return sum(a.nbytes for a in (self.g, self.parent, self.stamp, self.pos, self.mark, self.hcache, self.heap_f,
-                                       self.heap_g, self.heap_n))
+        return sum(a.nbytes for a in (self.g, self.parent, self.stamp, self.mark, self.hcache, *self.queue))
 
 
 _local = threading.local()

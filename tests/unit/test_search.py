@@ -16,6 +16,7 @@ from planner import (
     NoPathError,
     OutsideGridError,
     PlanningError,
+    _kernels,
     astar,
     costs_to,
     distance_field,
@@ -174,9 +175,7 @@ def test_workspace_is_reused_and_heap_grows_on_demand(monkeypatch):
     result = {}
 
     def run():  # a fresh thread has a fresh, minimal workspace
-        workspace.get(cost.size).heap_n = np.empty(16, dtype=np.int32)
-        workspace.get(cost.size).heap_f = np.empty(16)
-        workspace.get(cost.size).heap_g = np.empty(16)
+        workspace.get(cost.size).resize_queue(16)
         result["path"] = astar(CostGrid(cost), (0, 0), (119, 119))
 
     t = threading.Thread(target=run)
@@ -222,3 +221,23 @@ def test_landmark_heuristic_must_be_prepared():
         astar(np.ones((3, 3)), (0, 0), (2, 2), heuristic="landmarks")
     with pytest.raises(PlanningError, match="heuristic must be one of"):
         astar(np.ones((3, 3)), (0, 0), (2, 2), heuristic="magic")
+
+
+def test_search_queue_widens_its_buckets_when_a_move_jumps_past_the_ring(monkeypatch):
+    rng = np.random.default_rng(5)
+    cost = rng.choice([1.0, 7.0, np.inf], size=(40, 50), p=[0.6, 0.3, 0.1])
+    cost[0, 0] = cost[39, 49] = 1.0
+    grid = CostGrid(cost)
+    # Buckets far too fine: one move jumps past the whole ring, so the kernel must report it and be rerun with
+    # wider buckets, and still give the exact answer.
+    monkeypatch.setattr(CostGrid, "bucket_scale", lambda self, mode: 1.0e6)
+    scales = []
+    original = _kernels.search_kernel
+    monkeypatch.setattr(_kernels, "search_kernel", lambda *a: (scales.append(a[11]), original(*a))[1])
+    field = distance_field(grid, (0, 0))
+    assert len(set(scales)) > 2  # widened (halved) several times
+    ref = reference_field(cost, (0, 0))
+    assert np.array_equal(np.isfinite(field), np.isfinite(ref))
+    assert np.allclose(field[np.isfinite(ref)], ref[np.isfinite(ref)], rtol=1e-9)
+    if np.isfinite(ref[39, 49]):
+        assert astar(grid, (0, 0), (39, 49), heuristic="octile").cost == pytest.approx(ref[39, 49], rel=1e-9)
