@@ -138,6 +138,27 @@ def _heap_pop(hf, hg, hn, size):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _lowest_bit(x):
+    """Index of the lowest set bit of ``x`` (0 < x < 2**32)."""
+    b = 0
+    if x & 0xFFFF == 0:
+        x >>= 16
+        b += 16
+    if x & 0xFF == 0:
+        x >>= 8
+        b += 8
+    if x & 0xF == 0:
+        x >>= 4
+        b += 4
+    if x & 0x3 == 0:
+        x >>= 2
+        b += 2
+    if x & 0x1 == 0:
+        b += 1
+    return b
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _octile(r, c, gr, gc, scale):
     dr = abs(r - gr)
     dc = abs(c - gc)
@@ -168,7 +189,7 @@ def _landmark_h(lm, nb, gvals, act, na, margin):
 
 @njit(cache=True, nogil=True)
 def search_kernel(cost, moves, cols, start, goal, mode, hscale, lm, act, margin, reverse, inv_delta,
-                  targets, stop_at, g, parent, stamp, hcache, mark, hf, hg, hn, ef, eg, en, enext, head, gen):
+                  targets, stop_at, g, parent, stamp, hcache, mark, hf, hg, hn, ef, eg, en, enext, head, occ, gen):
     """Exact best-first search from flat cell ``start``: A* to ``goal`` (``mode`` OCTILE or LANDMARKS) or a
     Dijkstra (``mode`` DIJKSTRA, ``goal`` -1).
 
@@ -182,7 +203,8 @@ def search_kernel(cost, moves, cols, start, goal, mode, hscale, lm, act, margin,
     raises f by at most sqrt 2 x (largest cost + the heuristic's slope)), so they are sorted into buckets of
     width ``1 / inv_delta`` on a ring of ``head.size`` (a power of two) buckets; only the lowest bucket is kept
     as a binary heap (``hf``/``hg``/``hn``), the others are linked lists in the pool ``ef``/``eg``/``en``/
-    ``enext``. Cells leave the queue in exactly the order of one heap over all keys: (f, larger g, smaller cell).
+    ``enext``; a bitmap (``occ``, 32 buckets per int64) finds the next non-empty bucket without stepping through
+    empty ones (f may climb thousands of bucket widths between expansions in a maze). Cells leave the queue in exactly the order of one heap over all keys: (f, larger g, smaller cell).
     A cheaper path to a queued cell queues it again; the stale entry is skipped when it comes up.
 
     Work arrays (at least ``rows * cols``): ``g`` (float64) cost so far, ``parent`` (int32), ``stamp`` (int32:
@@ -196,6 +218,8 @@ def search_kernel(cost, moves, cols, start, goal, mode, hscale, lm, act, margin,
         off[k] = DR[k] * cols + DC[k]
     for b in range(nbuckets):
         head[b] = -1
+    for b in range(occ.size):
+        occ[b] = 0
     closed = -gen
     gr = 0
     gcol = 0
@@ -235,11 +259,20 @@ def search_kernel(cost, moves, cols, start, goal, mode, hscale, lm, act, margin,
     listed = 0  # entries in bucket lists
     expanded = 0
     while True:
-        while size == 0:  # move the next bucket into the heap
+        if size == 0:  # move the next non-empty bucket into the heap
             if listed == 0:
                 return (FOUND if mode == DIJKSTRA else NO_PATH), expanded
-            cb += 1
-            idx = cb & (nbuckets - 1)
+            # The bitmap says which buckets hold entries: find the first after cb around the ring (the bucket cb
+            # itself is empty: what reaches it now goes to the heap).
+            idx = (cb + 1) & (nbuckets - 1)
+            w = idx >> 5
+            word = occ[w] & (-(1 << (idx & 31)))
+            while word == 0:
+                w = (w + 1) & (occ.size - 1)
+                word = occ[w]
+            idx = (w << 5) + _lowest_bit(word)
+            cb += (idx - cb) & (nbuckets - 1)
+            occ[w] &= ~(1 << (idx & 31))
             e = head[idx]
             head[idx] = -1
             while e >= 0:
@@ -323,6 +356,7 @@ def search_kernel(cost, moves, cols, start, goal, mode, hscale, lm, act, margin,
                 idx = b & (nbuckets - 1)
                 enext[e] = head[idx]
                 head[idx] = e
+                occ[idx >> 5] |= 1 << (idx & 31)
                 listed += 1
 
 
@@ -343,6 +377,54 @@ def trace_path(parent, start, goal, cols):
         if i > 0:
             cur = parent[cur]
     return out
+
+
+@njit(cache=True, nogil=True)
+def step_costs_kernel(cost, rows, cols, cells, out):
+    """``out[i]`` = cost of the move from ``cells[i - 1]`` into ``cells[i]`` (a (K, 2) array of (row, col)):
+    its length times the cost of the cell entered; inf for a move that is not to a passable 8-neighbour inside
+    the grid or that cuts a corner; ``out[0]`` = 0."""
+    out[0] = 0.0
+    for i in range(1, cells.shape[0]):
+        r0 = cells[i - 1, 0]
+        c0 = cells[i - 1, 1]
+        r = cells[i, 0]
+        c = cells[i, 1]
+        dr = abs(r - r0)
+        dc = abs(c - c0)
+        if max(dr, dc) != 1 or r < 0 or r >= rows or c < 0 or c >= cols or r0 < 0 or r0 >= rows or c0 < 0 \
+                or c0 >= cols:
+            out[i] = INF
+            continue
+        w = cost[r * cols + c]
+        if dr + dc == 2:
+            if not (cost[r0 * cols + c] < INF and cost[r * cols + c0] < INF):
+                out[i] = INF
+                continue
+            w = SQRT2 * w
+        out[i] = w
+
+
+@njit(cache=True, nogil=True)
+def erase_loops(keys, nkeys):
+    """Indices into ``keys`` (cell ids below ``nkeys``) of the walk with its loops cut out: when the walk returns
+    to a cell, everything since that cell's first visit is dropped. Uses a sparse set (``pos`` is never cleared:
+    an entry counts only if it points back at its own key), so nothing proportional to ``nkeys`` is touched."""
+    pos = np.empty(nkeys, dtype=np.int64)
+    out = np.empty(keys.size, dtype=np.int64)  # kept keys
+    idx = np.empty(keys.size, dtype=np.int64)  # their indices into keys
+    n = 0
+    for i in range(keys.size):
+        k = keys[i]
+        p = pos[k]
+        if 0 <= p < n and out[p] == k:
+            n = p + 1  # back at a cell already on the walk: cut the loop
+            continue
+        pos[k] = n
+        out[n] = k
+        idx[n] = i
+        n += 1
+    return idx[:n].copy()
 
 
 @njit(cache=True, nogil=True)

@@ -1,22 +1,28 @@
-"""A coarse graph that guides segmented search: blocks of cells joined by their exact local costs.
+"""A coarse graph that guides segmented search: entrances on block borders joined by exact local costs (HPA*).
 
-The simplest guide, A* on a grid coarsened by taking each block's cheapest cell, can be fooled: a block that
-holds a scrap of cart path looks cheap even when no route runs through it, so the coarse plan may follow the
-wrong corridor. Here each block of ``factor x factor`` cells gets a representative cell (its cheapest passable
-cell nearest the block centre, in the largest connected region), and each pair of neighbouring blocks is joined
-by the exact cost between their representatives within the rectangle of blocks they span (2 blocks, or 2 x 2
-for a diagonal pair: a small Dijkstra inside it). A route
-on this graph is made of real local paths, so its cost tracks the fine optimum closely, and its nodes are good
-split points: they lie on the route a cart would drive (in the spirit of HPA*).
+The grid is cut into blocks of ``factor x factor`` cells. Wherever passable cells face each other across a
+block border, a maximal run of such facing pairs is an *entrance*; it gets one or more *transitions*: the
+middle of a short run, the two ends of a longer one and points at most ``factor // 2`` apart in between. Each
+transition is a pair of nodes (the cell on either side) joined by the move across; a block corner whose
+diagonal move is legal is a transition too. Inside each block every node is joined to every other node it can
+reach without leaving the block, by the exact cost of that local path (one small Dijkstra per node).
 
-Building it is one tiny search per pair of neighbouring blocks (about 4 per block), done once per grid.
+Every edge is a real move or a real path, so the cost of any route on the graph is the cost of a path a cart
+can drive: the coarse optimum is never below the fine one. It is rarely much above it: a route is bent only
+where it crosses a border (to the nearest transition of the same entrance, at most ``factor // 4`` cells
+along the border), and, unlike one representative cell per block, a corridor that passes through a block's
+corner or two corridors that share a block keep their own nodes and are never joined where the grid does not
+join them. A query joins its start and goal to the nodes of their blocks by the same local search and runs A*
+on the graph; the nodes on the route are the split points of guided segmented A*, and the segments between
+them can only be cheaper than the coarse route between them (each segment is an exact A*), so the joined
+path costs at most what the coarse route does.
+
+Building is one local search per node (about 0.1 s for a 1000 x 720 grid), done once per grid.
 Frame: cells (row, col); costs in grid units as everywhere in the planner.
 """
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import logging
 import math
 import time
@@ -29,204 +35,562 @@ from .grid import Cell, CostGrid
 log = logging.getLogger(__name__)
 
 SQRT2 = math.sqrt(2.0)
+INF = math.inf
+SENTINEL = 1.0e15  # stands for "unreachable" in the landmark tables (differences of two sentinels are 0)
 _DR = np.array([-1, 0, 1, 0, -1, 1, 1, -1], dtype=np.int64)
 _DC = np.array([0, 1, 0, -1, 1, 1, -1, -1], dtype=np.int64)
 
 
 @njit(cache=True, nogil=True)
-def _local_cost(cost, cols, r_lo, r_hi, c_lo, c_hi, sr, sc, tr, tc):
-    """Exact cost from (sr, sc) to (tr, tc) moving only inside rows [r_lo, r_hi) x cols [c_lo, c_hi)."""
-    h = r_hi - r_lo
+def _run_points(lo, hi, spacing, out, m):
+    """Append to ``out`` (from index m) the transition positions of a run of facing pairs ``lo..hi``: its
+    middle when it is short, else both ends and points at most ``spacing`` apart between. Returns the count."""
+    n = hi - lo + 1
+    if n <= 3:
+        out[m] = lo + (n - 1) // 2
+        return m + 1
+    parts = -(-(n - 1) // spacing)  # ceil
+    for k in range(parts + 1):
+        out[m] = lo + (k * (n - 1)) // parts
+        m += 1
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _transitions(cost, rows, cols, f, spacing):
+    """Transitions across block borders: arrays (a, b, step) of flat cells on either side and the move's length
+    (1 across an edge, sqrt 2 across a corner). An entrance is a run of facing pairs of the same two costs, so
+    a cart path that crosses a border through rough gets a transition of its own."""
+    cap = 4 * rows * cols // max(f, 1) + 16
+    a = np.empty(cap, dtype=np.int64)
+    b = np.empty(cap, dtype=np.int64)
+    step = np.empty(cap, dtype=np.float64)
+    pts = np.empty(rows + cols + 8, dtype=np.int64)
+    m = 0
+    # Vertical borders (between columns c - 1 and c) and horizontal ones (rows r - 1 and r), one block at a time.
+    for c in range(f, cols, f):
+        for r0 in range(0, rows, f):
+            r1 = min(r0 + f, rows)
+            r = r0
+            while r < r1:
+                wa = cost[r * cols + c - 1]
+                wb = cost[r * cols + c]
+                if wa < INF and wb < INF:
+                    lo = r
+                    while r + 1 < r1 and cost[(r + 1) * cols + c - 1] == wa and cost[(r + 1) * cols + c] == wb:
+                        r += 1
+                    k = _run_points(lo, r, spacing, pts, 0)
+                    for i in range(k):
+                        a[m] = pts[i] * cols + c - 1
+                        b[m] = pts[i] * cols + c
+                        step[m] = 1.0
+                        m += 1
+                r += 1
+    for r in range(f, rows, f):
+        for c0 in range(0, cols, f):
+            c1 = min(c0 + f, cols)
+            c = c0
+            while c < c1:
+                wa = cost[(r - 1) * cols + c]
+                wb = cost[r * cols + c]
+                if wa < INF and wb < INF:
+                    lo = c
+                    while c + 1 < c1 and cost[(r - 1) * cols + c + 1] == wa and cost[r * cols + c + 1] == wb:
+                        c += 1
+                    k = _run_points(lo, c, spacing, pts, 0)
+                    for i in range(k):
+                        a[m] = (r - 1) * cols + pts[i]
+                        b[m] = r * cols + pts[i]
+                        step[m] = 1.0
+                        m += 1
+                c += 1
+    # Block corners: a legal diagonal move between the two diagonal blocks (all four cells passable).
+    for r in range(f, rows, f):
+        for c in range(f, cols, f):
+            nw = (r - 1) * cols + c - 1
+            ne = (r - 1) * cols + c
+            sw = r * cols + c - 1
+            se = r * cols + c
+            if cost[nw] < INF and cost[ne] < INF and cost[sw] < INF and cost[se] < INF:
+                a[m] = nw
+                b[m] = se
+                step[m] = SQRT2
+                m += 1
+                a[m] = ne
+                b[m] = sw
+                step[m] = SQRT2
+                m += 1
+    return a[:m], b[:m], step[:m]
+
+
+@njit(cache=True, nogil=True)
+def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, stamp, gen, heap_d, heap_n):
+    """Exact costs from flat cell ``source`` to the cells of rows [r_lo, r_hi) x cols [c_lo, c_hi), moving only
+    inside that window (``reverse``: costs from each cell *to* ``source``, each move charged by the cell it
+    leaves). ``dist``/``stamp`` are window-sized scratch (index (r - r_lo) * w + c - c_lo), valid where
+    ``stamp == gen``; the heap arrays need room for 8 entries per window cell."""
     w = c_hi - c_lo
-    n = h * w
-    dist = np.full(n, np.inf)
-    done = np.zeros(n, dtype=np.bool_)
-    start = (sr - r_lo) * w + (sc - c_lo)
-    goal = (tr - r_lo) * w + (tc - c_lo)
-    dist[start] = 0.0
-    heap = [(0.0, start)]
-    while heap:
-        d, cur = heapq.heappop(heap)
-        if done[cur]:
+    s = (source // cols - r_lo) * w + (source % cols - c_lo)
+    dist[s] = 0.0
+    stamp[s] = gen
+    heap_d[0] = 0.0
+    heap_n[0] = s
+    size = 1
+    while size > 0:
+        d = heap_d[0]
+        cur = heap_n[0]
+        size -= 1
+        if size > 0:  # sift the last entry down from the root
+            ld = heap_d[size]
+            ln = heap_n[size]
+            i = 0
+            while True:
+                left = 2 * i + 1
+                if left >= size:
+                    break
+                k = left
+                if left + 1 < size and heap_d[left + 1] < heap_d[left]:
+                    k = left + 1
+                if heap_d[k] < ld:
+                    heap_d[i] = heap_d[k]
+                    heap_n[i] = heap_n[k]
+                    i = k
+                else:
+                    break
+            heap_d[i] = ld
+            heap_n[i] = ln
+        if d > dist[cur]:
             continue
-        done[cur] = True
-        if cur == goal:
-            return d
-        r = cur // w
-        c = cur - r * w
+        lr = cur // w
+        lc = cur - lr * w
+        r = lr + r_lo
+        c = lc + c_lo
+        wcur = cost[r * cols + c]
         for k in range(8):
             nr = r + _DR[k]
             nc = c + _DC[k]
-            if nr < 0 or nr >= h or nc < 0 or nc >= w:
+            if nr < r_lo or nr >= r_hi or nc < c_lo or nc >= c_hi:
                 continue
-            wv = cost[(nr + r_lo) * cols + nc + c_lo]
-            if not wv < np.inf:
+            wv = cost[nr * cols + nc]
+            if not wv < INF:
                 continue
-            if k >= 4:
-                if not (cost[(r + r_lo) * cols + nc + c_lo] < np.inf and cost[(nr + r_lo) * cols + c + c_lo] < np.inf):
-                    continue
-                nd = d + SQRT2 * wv
-            else:
-                nd = d + wv
-            nb = nr * w + nc
-            if nd < dist[nb]:
-                dist[nb] = nd
-                heapq.heappush(heap, (nd, nb))
-    return np.inf
+            if k >= 4 and not (cost[r * cols + nc] < INF and cost[nr * cols + c] < INF):
+                continue
+            if reverse:
+                wv = wcur
+            nd = d + (SQRT2 * wv if k >= 4 else wv)
+            nb = (nr - r_lo) * w + nc - c_lo
+            if stamp[nb] == gen and nd >= dist[nb]:
+                continue
+            dist[nb] = nd
+            stamp[nb] = gen
+            i = size
+            size += 1
+            while i > 0:
+                q = (i - 1) >> 1
+                if nd < heap_d[q]:
+                    heap_d[i] = heap_d[q]
+                    heap_n[i] = heap_n[q]
+                    i = q
+                else:
+                    break
+            heap_d[i] = nd
+            heap_n[i] = nb
 
 
 @njit(cache=True, nogil=True)
-def _graph_astar(indptr, indices, weights, rep, s, t, hscale):
-    """A* over the block graph (CSR) with octile distance between representatives x ``hscale``.
-    Returns (parent array, cost to t) with parent[s] = -1; cost inf when t is not reached."""
+def _intra_edges(cost, rows, cols, f, block_ptr, block_cells):
+    """Edges between the nodes of each block: the exact cost of the cheapest path inside the block, in both
+    directions. ``block_cells[block_ptr[k]:block_ptr[k + 1]]`` are the flat cells of block k's nodes."""
+    bcols = -(-cols // f)
+    nblocks = block_ptr.size - 1
+    total = 0
+    for k in range(nblocks):
+        n = block_ptr[k + 1] - block_ptr[k]
+        total += n * (n - 1)
+    src = np.empty(total, dtype=np.int64)
+    dst = np.empty(total, dtype=np.int64)
+    wt = np.empty(total, dtype=np.float64)
+    dist = np.empty(f * f)
+    stamp = np.zeros(f * f, dtype=np.int64)
+    heap_d = np.empty(8 * f * f + 8)
+    heap_n = np.empty(8 * f * f + 8, dtype=np.int64)
+    gen = 0
+    m = 0
+    for k in range(nblocks):
+        lo = block_ptr[k]
+        hi = block_ptr[k + 1]
+        if hi - lo < 2:
+            continue
+        r_lo = (k // bcols) * f
+        c_lo = (k % bcols) * f
+        r_hi = min(r_lo + f, rows)
+        c_hi = min(c_lo + f, cols)
+        w = c_hi - c_lo
+        for i in range(lo, hi):
+            gen += 1
+            _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, block_cells[i], False, dist, stamp, gen, heap_d,
+                            heap_n)
+            for j in range(lo, hi):
+                if j == i:
+                    continue
+                t = block_cells[j]
+                lt = (t // cols - r_lo) * w + (t % cols - c_lo)
+                if stamp[lt] == gen:
+                    src[m] = i
+                    dst[m] = j
+                    wt[m] = dist[lt]
+                    m += 1
+    return src[:m], dst[:m], wt[:m]
+
+
+@njit(cache=True, nogil=True)
+def _block_costs(cost, rows, cols, f, cell, reverse, block_ptr, block_cells):
+    """Exact costs inside the block of flat ``cell`` from it to each node of that block (``reverse``: from each
+    node to it); inf where the node cannot be reached without leaving the block."""
+    bcols = -(-cols // f)
+    k = (cell // cols // f) * bcols + (cell % cols) // f
+    lo = block_ptr[k]
+    hi = block_ptr[k + 1]
+    out = np.full(hi - lo, INF)
+    r_lo = (k // bcols) * f
+    c_lo = (k % bcols) * f
+    r_hi = min(r_lo + f, rows)
+    c_hi = min(c_lo + f, cols)
+    w = c_hi - c_lo
+    dist = np.empty(f * f)
+    stamp = np.zeros(f * f, dtype=np.int64)
+    heap_d = np.empty(8 * f * f + 8)
+    heap_n = np.empty(8 * f * f + 8, dtype=np.int64)
+    _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, cell, reverse, dist, stamp, 1, heap_d, heap_n)
+    for j in range(lo, hi):
+        t = block_cells[j]
+        lt = (t // cols - r_lo) * w + (t % cols - c_lo)
+        if stamp[lt] == 1:
+            out[j - lo] = dist[lt]
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _push(hf, hn, size, f, n):
+    i = size
+    while i > 0:
+        q = (i - 1) >> 1
+        if f < hf[q] or (f == hf[q] and n < hn[q]):
+            hf[i] = hf[q]
+            hn[i] = hn[q]
+            i = q
+        else:
+            break
+    hf[i] = f
+    hn[i] = n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pop(hf, hn, size):
+    """Remove the root of a heap of ``size`` items (size already decremented)."""
+    f = hf[size]
+    n = hn[size]
+    i = 0
+    while True:
+        left = 2 * i + 1
+        if left >= size:
+            break
+        k = left
+        if left + 1 < size and (hf[left + 1] < hf[left] or (hf[left + 1] == hf[left] and hn[left + 1] < hn[left])):
+            k = left + 1
+        if hf[k] < f or (hf[k] == f and hn[k] < n):
+            hf[i] = hf[k]
+            hn[i] = hn[k]
+            i = k
+        else:
+            break
+    hf[i] = f
+    hn[i] = n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _graph_h(v, node_cells, cols, hscale, tr, tc, lm_from, lm_to, goal_from, goal_to, nl):
+    """Lower bound on the cost from node ``v`` to the goal (see :func:`_graph_search`)."""
+    dr = abs(node_cells[v] // cols - tr)
+    dc = abs(node_cells[v] % cols - tc)
+    h = hscale * (max(dr, dc) + (SQRT2 - 1.0) * min(dr, dc))
+    for k in range(nl):
+        a = goal_from[k] - lm_from[v, k]
+        if a > h:
+            h = a
+        b = lm_to[v, k] - goal_to[k]
+        if b > h:
+            h = b
+    return h
+
+
+@njit(cache=True, nogil=True)
+def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_from, lm_to, goal_from, goal_to,
+                  src_nodes, src_cost, dst_nodes, dst_cost):
+    """Best-first search over the graph (CSR) from several sources (``src_cost[i]`` to reach ``src_nodes[i]``).
+
+    With exits (``dst_cost[i]`` from node ``dst_nodes[i]`` to flat cell ``goal``) it is A* to the goal; its
+    heuristic is the larger of the octile distance to ``goal`` times ``hscale`` (the cheapest cost) and the
+    landmark bound max over landmarks L of d(L, goal) - d(L, n) and d(n, L) - d(goal, L) (``lm_from[n, l]`` =
+    d(L_l, n), ``lm_to[n, l]`` = d(n, L_l); ``goal_from``/``goal_to`` the same for the goal): both consistent,
+    since every edge is a real path. Without exits it is a Dijkstra from the sources over the whole graph.
+    Returns (parent, g, exit node used or -1, total cost or inf, nodes expanded); sources have parent -1.
+    """
     n = indptr.size - 1
+    nl = lm_from.shape[1]
     g = np.full(n, np.inf)
     parent = np.full(n, -1, dtype=np.int64)
     closed = np.zeros(n, dtype=np.bool_)
-    tr = rep[t, 0]
-    tc = rep[t, 1]
-    g[s] = 0.0
-    heap = [(0.0, s)]
-    while heap:
-        _f, u = heapq.heappop(heap)
+    exit_cost = np.full(n, np.inf)
+    for i in range(dst_nodes.size):
+        if dst_cost[i] < exit_cost[dst_nodes[i]]:
+            exit_cost[dst_nodes[i]] = dst_cost[i]
+    astar = dst_nodes.size > 0
+    tr = goal // cols
+    tc = goal % cols
+    cap = indices.size + src_nodes.size + 1
+    hf = np.empty(cap)
+    hn = np.empty(cap, dtype=np.int64)
+    size = 0
+    for i in range(src_nodes.size):
+        u = src_nodes[i]
+        if src_cost[i] < g[u]:
+            g[u] = src_cost[i]
+            h = 0.0
+            if astar:
+                h = _graph_h(u, node_cells, cols, hscale, tr, tc, lm_from, lm_to, goal_from, goal_to, nl)
+            _push(hf, hn, size, g[u] + h, u)
+            size += 1
+    best = np.inf
+    best_exit = -1
+    expanded = 0
+    while size > 0:
+        fu = hf[0]
+        u = hn[0]
+        size -= 1
+        if size > 0:
+            _pop(hf, hn, size)
+        if fu >= best:
+            break
         if closed[u]:
             continue
         closed[u] = True
-        if u == t:
-            return parent, g[t]
+        expanded += 1
         gu = g[u]
+        if gu + exit_cost[u] < best:
+            best = gu + exit_cost[u]
+            best_exit = u
         for e in range(indptr[u], indptr[u + 1]):
             v = indices[e]
             nd = gu + weights[e]
-            if nd < g[v]:
+            if nd < g[v] and not closed[v]:
                 g[v] = nd
                 parent[v] = u
-                dr = abs(rep[v, 0] - tr)
-                dc = abs(rep[v, 1] - tc)
-                h = hscale * (max(dr, dc) + (SQRT2 - 1.0) * min(dr, dc))
-                heapq.heappush(heap, (nd + h, v))
-    return parent, np.inf
+                h = 0.0
+                if astar:
+                    h = _graph_h(v, node_cells, cols, hscale, tr, tc, lm_from, lm_to, goal_from, goal_to, nl)
+                _push(hf, hn, size, nd + h, v)
+                size += 1
+    return parent, g, best_exit, best, expanded
 
 
 @njit(cache=True, nogil=True)
-def _representatives(cost, main, f, brows, bcols):
-    """Per block: the cheapest passable cell of the main region, nearest the block centre; (-1, -1) if none."""
-    rows, cols = cost.shape
-    rep = np.full((brows, bcols, 2), -1, dtype=np.int64)
-    centre = (f - 1) / 2.0
-    for br in range(brows):
-        for bc in range(bcols):
-            best_c = np.inf
-            best_d = np.inf
-            for r in range(br * f, min((br + 1) * f, rows)):
-                for c in range(bc * f, min((bc + 1) * f, cols)):
-                    v = cost[r, c]
-                    if not (v < np.inf and main[r, c]):
-                        continue
-                    d = (r - br * f - centre) ** 2 + (c - bc * f - centre) ** 2
-                    if v < best_c or (v == best_c and d < best_d):
-                        best_c = v
-                        best_d = d
-                        rep[br, bc, 0] = r
-                        rep[br, bc, 1] = c
-    return rep
+def _route_of(parent, last, indptr, indices, weights):
+    """The nodes from a source to ``last`` along ``parent`` and the cost of the edges up to each (0 first)."""
+    n = 1
+    u = last
+    while parent[u] >= 0:
+        u = parent[u]
+        n += 1
+    nodes = np.empty(n, dtype=np.int64)
+    u = last
+    for i in range(n - 1, -1, -1):
+        nodes[i] = u
+        u = parent[u]
+    cum = np.zeros(n)
+    for i in range(1, n):
+        a = nodes[i - 1]
+        best = np.inf
+        for e in range(indptr[a], indptr[a + 1]):
+            if indices[e] == nodes[i] and weights[e] < best:
+                best = weights[e]
+        cum[i] = cum[i - 1] + best
+    return nodes, cum
 
 
 @njit(cache=True, nogil=True)
-def _edges(flat, rows, cols, f, rep, node):
-    """Directed edges between neighbouring blocks: exact cost between representatives inside the rectangle of
-    blocks the pair spans."""
-    brows, bcols = node.shape
-    n = brows * bcols * 8
-    src = np.empty(n, dtype=np.int64)
-    dst = np.empty(n, dtype=np.int64)
-    w = np.empty(n, dtype=np.float64)
+def _fence_cells(route, rows, cols, f, margin):
+    """The fence of the blocks holding the flat cells ``route``, widened by ``margin`` blocks: every cell
+    8-adjacent to one of those blocks that lies in none of them. A search that treats the fence as closed
+    cannot leave those blocks (every move goes to an 8-neighbour)."""
+    brows = -(-rows // f)
+    bcols = -(-cols // f)
+    inside = np.zeros((brows, bcols), dtype=np.bool_)
+    count = 0
+    for i in range(route.size):
+        br = route[i] // cols // f
+        bc = (route[i] % cols) // f
+        for r in range(max(br - margin, 0), min(br + margin + 1, brows)):
+            for c in range(max(bc - margin, 0), min(bc + margin + 1, bcols)):
+                if not inside[r, c]:
+                    inside[r, c] = True
+                    count += 1
+    out = np.empty(count * (4 * f + 4) + 1, dtype=np.int64)
     m = 0
-    offsets = ((0, 1), (1, -1), (1, 0), (1, 1))
     for br in range(brows):
         for bc in range(bcols):
-            a = node[br, bc]
-            if a < 0:
+            if not inside[br, bc]:
                 continue
-            for dr, dc in offsets:
-                nr = br + dr
-                nc = bc + dc
-                if nr < 0 or nr >= brows or nc < 0 or nc >= bcols or node[nr, nc] < 0:
-                    continue
-                b = node[nr, nc]
-                r_lo = min(br, nr) * f
-                r_hi = min((max(br, nr) + 1) * f, rows)
-                c_lo = min(bc, nc) * f
-                c_hi = min((max(bc, nc) + 1) * f, cols)
-                there = _local_cost(flat, cols, r_lo, r_hi, c_lo, c_hi, rep[br, bc, 0], rep[br, bc, 1],
-                                    rep[nr, nc, 0], rep[nr, nc, 1])
-                if there < np.inf:
-                    # The cost is charged on the cell entered, so the way back differs slightly.
-                    back = _local_cost(flat, cols, r_lo, r_hi, c_lo, c_hi, rep[nr, nc, 0], rep[nr, nc, 1],
-                                       rep[br, bc, 0], rep[br, bc, 1])
-                    src[m] = a
-                    dst[m] = b
-                    w[m] = there
+            r0 = br * f - 1
+            r1 = min((br + 1) * f, rows)
+            c0 = bc * f - 1
+            c1 = min((bc + 1) * f, cols)
+            for r in range(r0, r1 + 1):
+                for c in range(c0, c1 + 1):
+                    if r != r0 and r != r1 and c != c0 and c != c1:
+                        continue  # only the ring around the block
+                    if r < 0 or r >= rows or c < 0 or c >= cols or inside[r // f, c // f]:
+                        continue
+                    out[m] = r * cols + c
                     m += 1
-                    src[m] = b
-                    dst[m] = a
-                    w[m] = back
-                    m += 1
-    return src[:m], dst[:m], w[:m]
+    return out[:m]
 
 
 class BlockGraph:
-    """Blocks of ``factor`` cells with representatives and exact local costs between neighbouring blocks."""
+    """Entrances on the borders of ``factor x factor`` blocks, joined by exact local costs (see module doc).
 
-    def __init__(self, grid: CostGrid, factor: int):
+    ``cells``: flat cell of each node; ``indptr``/``indices``/``weights``: the directed edges (CSR);
+    ``block_ptr``: the nodes of block k (row-major index of the block) are ``block_ptr[k]:block_ptr[k + 1]``;
+    ``lm_from``/``lm_to``: (nodes, LANDMARKS) graph distances from and to a few landmark nodes (farthest-point
+    picks), which make the coarse A* a landmark (ALT) search (unreachable: ``SENTINEL``).
+    """
+
+    TABLES = ("cells", "indptr", "indices", "weights", "block_ptr", "lm_from", "lm_to")
+    LANDMARKS = 8
+
+    def __init__(self, grid: CostGrid, factor: int, tables: dict[str, np.ndarray] | None = None):
         t0 = time.perf_counter()
         self.grid = grid
         self.factor = f = int(factor)
+        if f < 2:
+            raise ValueError(f"block size must be at least 2 cells, got {factor}")
         self.brows = -(-grid.rows // f)
         self.bcols = -(-grid.cols // f)
-        labels = grid.components
-        sizes = np.bincount(labels.ravel())
-        sizes[0] = 0
-        main = labels == int(np.argmax(sizes))
-        rep = _representatives(grid.cost, main, f, self.brows, self.bcols)
-        node = -np.ones((self.brows, self.bcols), dtype=np.int64)
-        valid = rep[:, :, 0] >= 0
-        node[valid] = np.arange(int(valid.sum()))
-        self.rep = rep
-        self.node = node
-        self.cells = rep[valid]  # node -> representative cell
-        src, dst, w = _edges(grid.flat, grid.rows, grid.cols, f, rep, node)
-        order = np.argsort(src, kind="stable")
-        src, dst, w = src[order], dst[order], w[order]
-        self.indptr = np.searchsorted(src, np.arange(len(self.cells) + 1)).astype(np.int64)
-        self.indices = dst
-        self.weights = w
+        if tables is not None:  # from a cache (see planner.tables): already checked against this grid
+            for name in self.TABLES:
+                setattr(self, name, tables[name])
+        else:
+            self._build()
         self.seconds = time.perf_counter() - t0
-        log.info("block graph: %d blocks of %d x %d cells, %d edges, in %.1f s", len(self.cells), f, f, len(w),
-                 self.seconds)
+        log.info("block graph: %d entrance nodes on %d blocks of %d x %d cells, %d edges, in %.2f s",
+                 len(self.cells), self.brows * self.bcols, f, f, len(self.weights), self.seconds)
 
-    def node_of(self, cell: Cell) -> int:
-        return int(self.node[cell[0] // self.factor, cell[1] // self.factor])
+    def _build(self) -> None:
+        grid, f = self.grid, self.factor
+        a, b, step = _transitions(grid.flat, grid.rows, grid.cols, f, max(1, f // 2))
+        cells, inverse = np.unique(np.concatenate((a, b)), return_inverse=True)
+        na, nb = inverse[: a.size], inverse[a.size :]
+        # Number the nodes block by block, so that each block's nodes are contiguous.
+        block = (cells // grid.cols // f) * self.bcols + (cells % grid.cols) // f
+        order = np.argsort(block, kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(order.size)
+        cells, block = cells[order], block[order]
+        na, nb = rank[na], rank[nb]
+        self.cells = cells
+        self.block_ptr = np.searchsorted(block, np.arange(self.brows * self.bcols + 1)).astype(np.int64)
+        isrc, idst, iw = _intra_edges(grid.flat, grid.rows, grid.cols, f, self.block_ptr, cells)
+        # The move across a border costs its length times the cost of the cell entered.
+        src = np.concatenate((isrc, na, nb))
+        dst = np.concatenate((idst, nb, na))
+        w = np.concatenate((iw, step * grid.flat[cells[nb]], step * grid.flat[cells[na]]))
+        order = np.lexsort((w, dst, src))
+        src, dst, w = src[order], dst[order], w[order]
+        keep = np.ones(src.size, dtype=bool)  # one edge per (src, dst): the cheapest
+        keep[1:] = (src[1:] != src[:-1]) | (dst[1:] != dst[:-1])
+        src, dst, w = src[keep], dst[keep], w[keep]
+        self.indptr = np.searchsorted(src, np.arange(len(cells) + 1)).astype(np.int64)
+        self.indices = dst.astype(np.int64)
+        self.weights = w.astype(np.float64)
+        self._landmarks(src, dst, w)
 
-    def route(self, start: Cell, goal: Cell) -> tuple[list[Cell], list[float]] | None:
-        """Representative cells of the coarse route between the blocks of ``start`` and ``goal`` with their
-        cumulative costs (Dijkstra on the block graph), or None when the blocks are not joined."""
-        s, t = self.node_of(start), self.node_of(goal)
-        if s < 0 or t < 0:
+    def _landmarks(self, src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> None:
+        """Distances from and to ``LANDMARKS`` nodes picked farthest-first in the largest part of the graph."""
+        n = len(self.cells)
+        k = min(self.LANDMARKS, n)
+        order = np.argsort(dst, kind="stable")  # the reversed graph, for distances *to* a landmark
+        r_indptr = np.searchsorted(dst[order], np.arange(n + 1)).astype(np.int64)
+        r_indices, r_weights = src[order].astype(np.int64), w[order].astype(np.float64)
+        self.lm_from = np.full((n, k), SENTINEL)
+        self.lm_to = np.full((n, k), SENTINEL)
+        if n == 0:
+            return
+        none = np.zeros((n, 0))
+        empty_i, empty_f = np.zeros(0, dtype=np.int64), np.zeros(0)
+
+        def dijkstra(indptr, indices, weights, node):
+            return _graph_search(indptr, indices, weights, self.cells, self.grid.cols, 0.0, 0, none, none, empty_f,
+                                 empty_f, np.array([node], dtype=np.int64), np.zeros(1), empty_i, empty_f)[1]
+
+        labels = self.grid.components[np.divmod(self.cells, self.grid.cols)]
+        main = np.flatnonzero(labels == np.bincount(labels).argmax())
+        nearest = dijkstra(self.indptr, self.indices, self.weights, int(main[len(main) // 2]))
+        for i in range(k):
+            node = int(np.argmax(np.where(np.isfinite(nearest), nearest, -1.0)))
+            fwd = dijkstra(self.indptr, self.indices, self.weights, node)
+            self.lm_from[:, i] = np.where(np.isfinite(fwd), fwd, SENTINEL)
+            rev = dijkstra(r_indptr, r_indices, r_weights, node)
+            self.lm_to[:, i] = np.where(np.isfinite(rev), rev, SENTINEL)
+            nearest = fwd if i == 0 else np.minimum(nearest, fwd)
+
+    def tables(self) -> dict[str, np.ndarray]:
+        """The arrays that make up the graph (for a cache; :class:`BlockGraph` takes them back as ``tables``)."""
+        return {name: getattr(self, name) for name in self.TABLES}
+
+    def block_of(self, cell: Cell) -> int:
+        return (cell[0] // self.factor) * self.bcols + cell[1] // self.factor
+
+    def route(self, start: Cell, goal: Cell) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The coarse route from ``start`` to ``goal``: the flat cells of the nodes it passes (start and goal
+        excluded), the cost from ``start`` to each, and the route's whole cost (the cost of a real path, at least
+        the optimum); None when the two share a block (no guide needed) or no route exists."""
+        g = self.grid
+        if self.block_of(start) == self.block_of(goal):
             return None
-        if s == t:
-            return [], []
-        parent, total = _graph_astar(self.indptr, self.indices, self.weights, self.cells, s, t, self.grid.min_cost)
-        if not math.isfinite(total):
+        s = start[0] * g.cols + start[1]
+        t = goal[0] * g.cols + goal[1]
+        ks, kt = self.block_of(start), self.block_of(goal)
+        src_nodes = np.arange(self.block_ptr[ks], self.block_ptr[ks + 1], dtype=np.int64)
+        dst_nodes = np.arange(self.block_ptr[kt], self.block_ptr[kt + 1], dtype=np.int64)
+        if src_nodes.size == 0 or dst_nodes.size == 0:
             return None
-        nodes = [t]
-        while nodes[-1] != s:
-            nodes.append(int(parent[nodes[-1]]))
-        nodes.reverse()
-        cum = [0.0]
-        for u, v in itertools.pairwise(nodes):
-            lo, hi = self.indptr[u], self.indptr[u + 1]
-            k = lo + int(np.flatnonzero(self.indices[lo:hi] == v)[0])
-            cum.append(cum[-1] + float(self.weights[k]))
-        cells = [tuple(int(x) for x in self.cells[n]) for n in nodes]
-        return cells, cum
+        src_cost = _block_costs(g.flat, g.rows, g.cols, self.factor, s, False, self.block_ptr, self.cells)
+        dst_cost = _block_costs(g.flat, g.rows, g.cols, self.factor, t, True, self.block_ptr, self.cells)
+        ok_s, ok_t = np.isfinite(src_cost), np.isfinite(dst_cost)
+        if not ok_s.any() or not ok_t.any():
+            return None
+        # The goal's own landmark distances, through the nodes of its block (as if it were a node of the graph).
+        fwd_t = _block_costs(g.flat, g.rows, g.cols, self.factor, t, False, self.block_ptr, self.cells)
+        goal_from = np.min(self.lm_from[dst_nodes] + dst_cost[:, None], axis=0)
+        goal_to = np.min(self.lm_to[dst_nodes] + fwd_t[:, None], axis=0)
+        goal_from = np.where(goal_from < SENTINEL, goal_from, SENTINEL)
+        goal_to = np.where(goal_to < SENTINEL, goal_to, SENTINEL)
+        parent, _, exit_node, total, self.last_expanded = _graph_search(
+            self.indptr, self.indices, self.weights, self.cells, g.cols, g.min_cost, t, self.lm_from, self.lm_to,
+            goal_from, goal_to, src_nodes[ok_s], src_cost[ok_s], dst_nodes[ok_t], dst_cost[ok_t])
+        if exit_node < 0:
+            return None
+        nodes, cum = _route_of(parent, exit_node, self.indptr, self.indices, self.weights)
+        first = int(np.flatnonzero(src_nodes[ok_s] == nodes[0])[0])
+        cum = cum + src_cost[ok_s][first]
+        return self.cells[nodes], cum, float(total)
+
+    def fence(self, cells: np.ndarray, margin: int = 1) -> np.ndarray:
+        """Flat cells around the blocks of the flat ``cells`` widened by ``margin`` blocks: closed to a search,
+        they keep it inside those blocks (see :func:`_fence_cells`)."""
+        return _fence_cells(np.asarray(cells, dtype=np.int64), self.grid.rows, self.grid.cols, self.factor, margin)
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in self.tables().values()))

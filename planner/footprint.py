@@ -53,7 +53,6 @@ class PlanningGrid:
         self.margin_m = float(margin_m)
         self.clearance_m = self.half_width_m + self.margin_m
         self.grid = CostGrid(inflate(course.cost, self.clearance_m, course.resolution_m), course.resolution_m)
-        self.grid.auto_block_graph = True  # a course grid lives long: its guide graph is worth building once
         labels = self.grid.components
         if self.grid.passable_cells == 0:
             raise CourseError(f"{course.source}: no cell has {self.clearance_m} m of clearance for the cart")

@@ -46,20 +46,22 @@ class CostGrid:
         self.passable_cells = int(finite)
         self._moves: np.ndarray | None = None
         self._labels: np.ndarray | None = None
-        self._coarse: dict[int, CostGrid] = {}
         self.landmarks = None  # a planner.landmarks.Landmarks once prepare_landmarks() ran
         self._block_graphs: dict[int, object] = {}
-        self.auto_block_graph = False  # build the guide graph on first use (set for long-lived course grids)
 
-    def block_graph(self, factor: int, build: bool | None = None):
+    def block_graph(self, factor: int, build: bool = True):
         """The block graph that guides segmented search at this block size (see planner.blockgraph), built on
-        first use when ``build`` (default: ``auto_block_graph``), else None if not built yet."""
+        first use (or None if not built yet and not ``build``)."""
         graph = self._block_graphs.get(factor)
-        if graph is None and (self.auto_block_graph if build is None else build):
+        if graph is None and build:
             from .blockgraph import BlockGraph
 
             graph = self._block_graphs[factor] = BlockGraph(self, factor)
         return graph
+
+    def set_block_graph(self, graph) -> None:
+        """Install a block graph built elsewhere (another thread, or from a cache) for its block size."""
+        self._block_graphs[graph.factor] = graph
 
     def prepare_landmarks(self, count: int = 8):
         """Precompute the landmark heuristic (one forward and one reverse Dijkstra per landmark); exact A* on
@@ -145,23 +147,6 @@ class CostGrid:
         """True when a path joins the two (passable) cells."""
         lab = self.components
         return bool(lab[a[0], a[1]] != 0 and lab[a[0], a[1]] == lab[b[0], b[1]])
-
-    def coarse(self, factor: int) -> CostGrid:
-        """A grid coarsened by ``factor`` (cached): each block costs its cheapest passable cell.
-
-        A block is passable when any of its cells is; the block cost is the minimum so that a route along a
-        narrow cheap cart path shows up at the coarse level. Used only to *guide* segmented search.
-        """
-        grid = self._coarse.get(factor)
-        if grid is None:
-            rows = -(-self.rows // factor)
-            cols = -(-self.cols // factor)
-            padded = np.full((rows * factor, cols * factor), np.inf)
-            padded[: self.rows, : self.cols] = self.cost
-            blocks = padded.reshape(rows, factor, cols, factor).min(axis=(1, 3))
-            grid = CostGrid(blocks, self.resolution_m * factor)
-            self._coarse[factor] = grid
-        return grid
 
     def nearest_passable(self, cell: Cell, toward: Cell | None = None, component_of: Cell | None = None) -> Cell:
         """The passable cell nearest (Euclidean, in cells) to ``cell``, which may lie outside the grid.

@@ -58,25 +58,10 @@ def path_cost(grid: Any, cells: np.ndarray) -> float:
 
 def step_costs(grid: CostGrid, cells: np.ndarray) -> np.ndarray:
     """Per-cell cost of entering ``cells[i]`` from ``cells[i-1]`` (0 for the first cell; inf for illegal moves)."""
-    cells = np.asarray(cells, dtype=np.int64)
+    cells = np.ascontiguousarray(cells, dtype=np.int64).reshape(-1, 2)
     out = np.zeros(cells.shape[0], dtype=np.float64)
-    if cells.shape[0] < 2:
-        return out
-    d = np.diff(cells, axis=0)
-    ad = np.abs(d)
-    ok = (ad.max(axis=1) == 1)
-    r, c = cells[1:, 0], cells[1:, 1]
-    inside = (r >= 0) & (r < grid.rows) & (c >= 0) & (c < grid.cols)
-    ok &= inside
-    rr = np.clip(r, 0, grid.rows - 1)
-    cc = np.clip(c, 0, grid.cols - 1)
-    w = grid.cost[rr, cc]
-    diag = ad.sum(axis=1) == 2
-    pr, pc = cells[:-1, 0], cells[:-1, 1]
-    side1 = grid.cost[np.clip(pr, 0, grid.rows - 1), cc]
-    side2 = grid.cost[rr, np.clip(pc, 0, grid.cols - 1)]
-    ok &= ~diag | ((side1 < np.inf) & (side2 < np.inf))
-    out[1:] = np.where(ok, np.where(diag, SQRT2, 1.0) * w, np.inf)
+    if cells.shape[0] >= 2:
+        _kernels.step_costs_kernel(grid.flat, grid.rows, grid.cols, cells, out)
     return out
 
 
@@ -86,9 +71,11 @@ _NONE = np.zeros(0, dtype=np.int64)
 
 
 def _search(grid: CostGrid, s: int, t: int, mode: int, lm=None, act=_NONE, reverse: bool = False,
-            targets: np.ndarray = _NONE, stop_at: int = 0) -> tuple[workspace.Workspace, int, int]:
+            targets: np.ndarray = _NONE, stop_at: int = 0, fence: np.ndarray | None = None
+            ) -> tuple[workspace.Workspace, int, int]:
     """Run :func:`planner._kernels.search_kernel` in this thread's workspace, growing the queue (or widening its
-    buckets) and rerunning when a search needs it. Returns (workspace, status, expanded)."""
+    buckets) and rerunning when a search needs it. ``fence``: flat cells the search treats as closed (it never
+    enters them). Returns (workspace, status, expanded)."""
     ws = workspace.get(grid.rows * grid.cols)
     hcache = ws.ensure_hcache() if mode == _kernels.LANDMARKS else ws.g
     table = lm.table if lm is not None else _NO_LANDMARKS
@@ -96,6 +83,9 @@ def _search(grid: CostGrid, s: int, t: int, mode: int, lm=None, act=_NONE, rever
     expanded = 0
     while True:
         gen = ws.next_gen()
+        if fence is not None:
+            ws.stamp[fence] = -gen
+            ws.g[fence] = -np.inf  # never "reached more cheaply" (landmark searches may reopen closed cells)
         status, n = _kernels.search_kernel(
             grid.flat, grid.moves, grid.cols, s, t, mode, grid.min_cost, table, act, _LM_MARGIN, reverse, inv_delta,
             targets, stop_at, ws.g, ws.parent, ws.stamp, hcache, ws.mark, *ws.queue, gen,
@@ -109,11 +99,12 @@ def _search(grid: CostGrid, s: int, t: int, mode: int, lm=None, act=_NONE, rever
             return ws, status, n
 
 
-def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto") -> tuple[np.ndarray, int]:
+def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto", fence: np.ndarray | None = None
+               ) -> tuple[np.ndarray, int]:
     """Run A* between flat cells; return (cells, expanded) or raise NoPathError.
 
     ``heuristic``: "octile" (octile distance x cheapest cost), "landmarks" (needs grid.prepare_landmarks()), or
-    "auto" (landmarks when prepared, else octile).
+    "auto" (landmarks when prepared, else octile). ``fence``: flat cells not to enter (see :func:`_search`).
     """
     if heuristic not in HEURISTICS:
         raise PlanningError(f"heuristic must be one of {', '.join(HEURISTICS)}, got {heuristic!r}")
@@ -121,9 +112,9 @@ def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto") -> tuple
     if heuristic == "landmarks" and lm is None:
         raise PlanningError("heuristic='landmarks' needs grid.prepare_landmarks() first")
     if lm is not None:
-        ws, status, expanded = _search(grid, s, t, _kernels.LANDMARKS, lm, lm.active(s, t))
+        ws, status, expanded = _search(grid, s, t, _kernels.LANDMARKS, lm, lm.active(s, t), fence=fence)
     else:
-        ws, status, expanded = _search(grid, s, t, _kernels.OCTILE)
+        ws, status, expanded = _search(grid, s, t, _kernels.OCTILE, fence=fence)
     if status == _kernels.NO_PATH:
         sr, sc = divmod(s, grid.cols)
         tr, tc = divmod(t, grid.cols)

@@ -5,9 +5,9 @@ point is moved to the nearest passable cell), plans each segment with A*, and jo
 short, so the searches are small; but the join is optimal only if the split points lie on an optimal route,
 which a straight line across a lake does not.
 
-``split="guided"`` takes the split points from an exact plan on a coarsened grid instead (see
-:meth:`planner.grid.CostGrid.coarse`): they lie along the route a cart would really take, so the joined path
-stays close to optimal while keeping the speed-up.
+``split="guided"`` takes the split points from a route on the grid's block graph instead (entrances on block
+borders joined by exact local costs, see :mod:`planner.blockgraph`): they lie on a real path at most a little
+dearer than the optimum, and the joined path costs no more than that path.
 
 Frame: cells ``(row, col)``.
 """
@@ -19,11 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from . import _kernels
 from .errors import NoPathError, PlanningError
 from .grid import Cell, CostGrid
-from .search import Path, _resolve, _run_astar, astar, step_costs
+from .search import Path, _resolve, _run_astar, step_costs
 
 SPLITS = ("line", "guided")
+FENCE_MARGIN = 0  # blocks around the coarse route that a guided segment's A* may use
 
 
 def line_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int) -> list[Cell]:
@@ -43,64 +45,47 @@ def line_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int) ->
     return points
 
 
-def default_coarse_factor(grid: CostGrid) -> int:
-    """Block size for the guiding plan: the coarse grid holds about 20,000 cells (at least 2 x 2 blocks)."""
-    return max(2, math.ceil(math.sqrt(grid.rows * grid.cols / 20000.0)))
+def default_block_size(grid: CostGrid) -> int:
+    """Block size of the guiding graph: about 5,000 blocks (at least 4 x 4 cells), 12 on a 1000 x 720 grid."""
+    return max(4, round(math.sqrt(grid.rows * grid.cols / 5000.0)))
 
 
 def guided_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int,
                         factor: int | None = None) -> tuple[list[Cell], int]:
-    """N - 1 split points along a coarse plan of the route; returns (points, coarse nodes expanded).
-
-    With the grid's block graph (exact local costs between block representatives, see planner.blockgraph) the
-    split points are representatives on the coarse route, cut at equal fractions of its cost. Without it the
-    grid coarsened by block minimum is planned with A* and each cut's block is mapped to its cheapest cell
-    nearest the block centre that is reachable from ``start``.
+    """N - 1 split points on the coarse route of the grid's block graph (see planner.blockgraph), cut at equal
+    fractions of its cost; returns (points, nodes on the coarse route). None are needed (an empty list) when
+    start and goal share a block.
     """
-    f = factor or default_coarse_factor(grid)
-    graph = grid.block_graph(f)
-    if graph is not None:
-        found = graph.route(start, goal)
-        if found is not None:
-            cells, cum = found
-            if len(cells) <= 2:
-                return [], len(cells)
-            total = cum[-1]
-            points: list[Cell] = []
-            for k in range(1, segments):
-                i = int(np.searchsorted(cum, total * k / segments))
-                i = min(max(i, 1), len(cells) - 2)
-                if cells[i] not in points and cells[i] != start and cells[i] != goal:
-                    points.append(cells[i])
-            return points, len(cells)
-    coarse = grid.coarse(f)
-    cs = (start[0] // f, start[1] // f)
-    cg = (goal[0] // f, goal[1] // f)
-    if cs == cg:
-        return [], 0
-    route = astar(coarse, cs, cg)
-    cum = np.cumsum(step_costs(coarse, route.cells))
-    total = cum[-1]
-    points = []
-    labels = grid.components
-    want = labels[start[0], start[1]]
+    points, _, nodes = _guided_plan(grid, start, goal, segments, factor)
+    return points, nodes
+
+
+def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor: int | None
+                 ) -> tuple[list[Cell], list[np.ndarray], int]:
+    """Split points on the coarse route, the fence of each segment (the cells around the blocks its part of the
+    route passes, widened by one block: its A* stays inside them, where the coarse route itself runs, so the
+    segment costs at most that part of the route) and the number of route nodes."""
+    graph = grid.block_graph(factor or default_block_size(grid))
+    found = graph.route(start, goal)
+    if found is None:
+        return [], [], 0
+    flat, cum, total = found
+    s, t = start[0] * grid.cols + start[1], goal[0] * grid.cols + goal[1]
+    cut = [0]
     for k in range(1, segments):
-        i = int(np.searchsorted(cum, total * k / segments))
-        i = min(max(i, 1), len(route) - 2) if len(route) > 2 else min(i, len(route) - 1)
-        br, bc = int(route.cells[i, 0]), int(route.cells[i, 1])
-        r0, c0 = br * f, bc * f
-        block = grid.cost[r0 : r0 + f, c0 : c0 + f]
-        ok = (block < np.inf) & (labels[r0 : r0 + f, c0 : c0 + f] == want)
-        if ok.any():
-            rr, cc = np.nonzero(ok)
-            centre = (f - 1) / 2.0
-            key = np.lexsort((np.hypot(rr - centre, cc - centre), block[rr, cc]))
-            cell = (r0 + int(rr[key[0]]), c0 + int(cc[key[0]]))
-        else:
-            cell = grid.nearest_passable((r0 + f // 2, c0 + f // 2), toward=goal, component_of=start)
-        if cell not in points and cell != start and cell != goal:
-            points.append(cell)
-    return points, route.expanded
+        i = int(np.argmin(np.abs(cum - total * k / segments)))
+        if i > cut[-1] and flat[i] != s and flat[i] != t:
+            cut.append(i)
+    cut.append(len(flat) - 1)
+    points = [divmod(int(flat[i]), grid.cols) for i in cut[1:-1]]
+    fences = []
+    for k in range(len(cut) - 1):
+        part = flat[cut[k] : cut[k + 1] + 1]
+        ends = [s] if k == 0 else []
+        if k == len(cut) - 2:
+            ends.append(t)
+        fences.append(graph.fence(np.concatenate((part, ends)) if ends else part, FENCE_MARGIN))
+    return points, fences, len(flat)
 
 
 def join_cells(pieces: list[np.ndarray]) -> np.ndarray:
@@ -109,28 +94,20 @@ def join_cells(pieces: list[np.ndarray]) -> np.ndarray:
     The result visits no cell twice: when the walk returns to a cell it already visited, the loop between the
     two visits is cut out (both ends are the same cell, so every remaining step is still an 8-neighbour move).
     """
-    seq = [pieces[0]] + [p[1:] for p in pieces[1:]]
-    cells = np.concatenate(seq, axis=0)
-    out: list[tuple[int, int]] = []
-    index: dict[tuple[int, int], int] = {}
-    for r, c in cells.tolist():
-        key = (r, c)
-        seen = index.get(key)
-        if seen is not None:
-            for dropped in out[seen + 1 :]:
-                index.pop(dropped, None)
-            del out[seen + 1 :]
-            continue
-        index[key] = len(out)
-        out.append(key)
-    return np.array(out, dtype=np.int64).reshape(-1, 2)
+    cells = np.concatenate([pieces[0]] + [p[1:] for p in pieces[1:]], axis=0).astype(np.int64).reshape(-1, 2)
+    lo = cells.min(axis=0)
+    span = cells.max(axis=0) - lo + 1
+    keys = (cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])
+    return cells[_kernels.erase_loops(keys, int(span[0] * span[1]))]
 
 
 def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: str = "line",
                     coarse_factor: int | None = None, heuristic: str = "auto") -> Path:
     """A* in ``segments`` pieces joined at split points; feasible, near-optimal, and faster on long queries.
 
-    ``split="line"`` is the paper's method; ``split="guided"`` places the split points on a coarse exact plan.
+    ``split="line"`` is the paper's method; ``split="guided"`` places the split points on the coarse route of
+    the grid's block graph (built on first use and kept on the CostGrid: pass a CostGrid, not an array, to reuse
+    it). ``coarse_factor`` is its block size (default :func:`default_block_size`).
     ``cost``, ``start`` and ``goal`` are as for :func:`planner.astar`. If a segment has no path (a split point
     landed in a pocket cut off from the route), that split point is dropped and the segment extended to the next
     one, so the result exists whenever start and goal are connected. ``heuristic`` is passed to each segment's
@@ -146,6 +123,7 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
     start = divmod(s, grid.cols)
     goal = divmod(t, grid.cols)
     expanded = 0
+    fences: list[np.ndarray] = []
     if segments == 1 or start == goal:
         points: list[Cell] = []
     elif split == "line":
@@ -153,21 +131,27 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
     else:
         if not grid.connected(start, goal):
             raise NoPathError(f"no path from cell {start} to cell {goal} (not connected)")
-        points, expanded = guided_split_points(grid, start, goal, segments, coarse_factor)
+        points, fences, expanded = _guided_plan(grid, start, goal, segments, coarse_factor)
     waypoints = [start, *[p for p in points if p != start and p != goal], goal]
+    if len(fences) != len(waypoints) - 1:
+        fences = []
     pieces: list[np.ndarray] = []
     used: list[Cell] = []
     i = 0
     while i < len(waypoints) - 1:
         a = waypoints[i]
         j = i + 1
+        fence = fences[i] if fences else None
         while True:
             b = waypoints[j]
             try:
-                cells, n = _run_astar(grid, a[0] * grid.cols + a[1], b[0] * grid.cols + b[1], heuristic)
+                cells, n = _run_astar(grid, a[0] * grid.cols + a[1], b[0] * grid.cols + b[1], heuristic, fence)
                 expanded += n
                 break
             except NoPathError:
+                if fence is not None:
+                    fence = None  # (cannot happen: the coarse route runs inside the fence) search unfenced
+                    continue
                 if j == len(waypoints) - 1:
                     raise NoPathError(f"no path from cell {start} to cell {goal}") from None
                 j += 1  # drop an unreachable split point

@@ -10,7 +10,7 @@ the lowest bucket and a pool of list entries for the others; both start at an ei
 double only when a search needs more.
 
 Memory: 20 bytes per cell (float64 + 3 x int32), 8 more for landmark searches, plus 44 bytes per queue slot
-(20 in the heap, 24 in the pool) and 32 KiB of bucket heads.
+(20 in the heap, 24 in the pool) and 34 KiB of bucket heads and their bitmap.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ class Workspace:
         self.mark = np.empty(0, dtype=np.int32)
         self.hcache = np.empty(0, dtype=np.float64)
         self.head = np.empty(BUCKETS, dtype=np.int32)
+        self.occupied = np.zeros(BUCKETS // 32, dtype=np.int64)
         self.resize_queue(0)
         if capacity:
             self.ensure(capacity)
@@ -86,7 +87,7 @@ class Workspace:
     def queue(self) -> tuple[np.ndarray, ...]:
         """The queue's arrays in the order :func:`planner._kernels.search_kernel` takes them."""
         return (self.heap_f, self.heap_g, self.heap_n, self.pool_f, self.pool_g, self.pool_n, self.pool_next,
-                self.head)
+                self.head, self.occupied)
 
     @property
     def nbytes(self) -> int:

@@ -241,3 +241,27 @@ def test_search_queue_widens_its_buckets_when_a_move_jumps_past_the_ring(monkeyp
     assert np.allclose(field[np.isfinite(ref)], ref[np.isfinite(ref)], rtol=1e-9)
     if np.isfinite(ref[39, 49]):
         assert astar(grid, (0, 0), (39, 49), heuristic="octile").cost == pytest.approx(ref[39, 49], rel=1e-9)
+
+
+@pytest.mark.parametrize("heuristic", ["octile", "landmarks"])
+def test_a_fenced_search_never_enters_the_fence_and_is_optimal_inside_it(heuristic):
+    from planner.search import _run_astar
+
+    rng = np.random.default_rng(9)
+    cost = rng.choice([1.0, 3.0, np.inf], size=(30, 40), p=[0.7, 0.2, 0.1])
+    cost[0, 0] = cost[29, 39] = 1.0
+    fence = np.array([r * 40 + 20 for r in range(0, 25)] + [25 * 40 + c for c in range(5, 21)], dtype=np.int64)
+    walled = cost.copy()
+    walled.flat[fence] = np.inf
+    ref = reference_cost(walled, (0, 0), (29, 39))
+    grid = CostGrid(cost)
+    if heuristic == "landmarks":
+        grid.prepare_landmarks(count=4)
+    if not np.isfinite(ref):
+        with pytest.raises(NoPathError):
+            _run_astar(grid, 0, 29 * 40 + 39, heuristic, fence)
+        return
+    cells, _ = _run_astar(grid, 0, 29 * 40 + 39, heuristic, fence)
+    assert not set((cells[:, 0] * 40 + cells[:, 1]).tolist()) & set(fence.tolist())
+    assert path_cost(walled, cells) == pytest.approx(ref, rel=1e-9)
+    assert astar(grid, (0, 0), (29, 39)).cost < ref  # the fence made it go round

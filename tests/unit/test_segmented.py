@@ -13,11 +13,13 @@ from planner import (
     PlanningError,
     astar,
     load_course,
+    mapgen,
+    path_cost,
     segmented_astar,
     shortcut,
     to_waypoints,
 )
-from planner.segmented import guided_split_points, join_cells, line_split_points
+from planner.segmented import default_block_size, guided_split_points, join_cells, line_split_points
 from planner.smoothing import polyline_cost
 
 from .planner_reference import assert_valid_path
@@ -136,7 +138,7 @@ def test_waypoints_are_in_course_metres_with_headings():
     assert steps.max() <= 2.0 + 1e-9 and len(dense) == 11
 
 
-def test_block_graph_edges_are_exact_local_costs():
+def test_block_graph_edges_are_real_moves_and_exact_local_costs():
     from planner.blockgraph import BlockGraph
 
     from .planner_reference import reference_cost
@@ -145,20 +147,90 @@ def test_block_graph_edges_are_exact_local_costs():
     cost = rng.choice([1.0, 3.0, np.inf], size=(24, 30), p=[0.6, 0.3, 0.1])
     grid = CostGrid(cost)
     graph = BlockGraph(grid, 6)
-    checked = 0
+    inside = across = 0
     for u in range(len(graph.cells)):
         for e in range(graph.indptr[u], graph.indptr[u + 1]):
-            v = graph.indices[e]
-            (ra, ca), (rb, cb) = graph.cells[u], graph.cells[v]
-            # The local search may use the rectangle of blocks spanned by the pair (2 blocks, or 2 x 2 for a
-            # diagonal pair) and nothing outside it.
-            r_lo, c_lo = min(ra // 6, rb // 6) * 6, min(ca // 6, cb // 6) * 6
-            r_hi, c_hi = (max(ra // 6, rb // 6) + 1) * 6, (max(ca // 6, cb // 6) + 1) * 6
-            window = cost[r_lo:r_hi, c_lo:c_hi]
-            ref = reference_cost(window, (ra - r_lo, ca - c_lo), (rb - r_lo, cb - c_lo))
-            assert graph.weights[e] == pytest.approx(ref, rel=1e-9)
-            checked += 1
-    assert checked > 20
+            (ra, ca), (rb, cb) = divmod(int(graph.cells[u]), 30), divmod(int(graph.cells[graph.indices[e]]), 30)
+            if (ra // 6, ca // 6) == (rb // 6, cb // 6):
+                # Two nodes of one block: the exact cost of the cheapest path that stays inside the block.
+                r0, c0 = ra // 6 * 6, ca // 6 * 6
+                window = cost[r0 : r0 + 6, c0 : c0 + 6]
+                assert graph.weights[e] == pytest.approx(reference_cost(window, (ra - r0, ca - c0), (rb - r0, cb - c0)))
+                inside += 1
+            else:
+                # Across a border: one legal move, costing its length times the cell entered.
+                assert max(abs(ra - rb), abs(ca - cb)) == 1
+                assert graph.weights[e] == pytest.approx(path_cost(cost, np.array([[ra, ca], [rb, cb]])))
+                across += 1
+    assert inside > 50 and across > 50
+
+
+@given(grids(max_side=24), st.integers(2, 6))
+def test_coarse_route_costs_a_real_path_and_guided_costs_no_more(case, factor):
+    from planner.blockgraph import BlockGraph
+
+    cost, start, goal = case
+    grid = CostGrid(cost)
+    if not grid.connected(start, goal):
+        return
+    found = BlockGraph(grid, factor).route(start, goal)
+    best = astar(grid, start, goal)
+    if found is None:  # same block: no guide needed
+        assert (start[0] // factor, start[1] // factor) == (goal[0] // factor, goal[1] // factor)
+        return
+    _, cum, total = found
+    assert total >= best.cost - 1e-9  # the coarse route is a path a cart can drive...
+    assert np.all(np.diff(cum) >= 0) and cum[-1] <= total + 1e-9
+    guided = segmented_astar(grid, start, goal, segments=4, split="guided", coarse_factor=factor)
+    assert guided.cost <= total + 1e-9  # ...and the joined segments cost no more than it
+
+
+def corridor_map() -> np.ndarray:
+    """Two one-cell corridors through the same row of 6 x 6 blocks, A on each block's row 1 and B on its row 3
+    (nearer the block centre), joined only at the west end; A then turns south-east and runs as a staircase two
+    cells wide through the corners of blocks."""
+    cost = np.full((36, 72), np.inf)
+    cost[1, 1:60] = 1.0  # corridor A
+    cost[3, 1:60] = 1.0  # corridor B, in the same blocks
+    cost[1:4, 1] = 1.0  # joined only at the west end
+    for k in range(30):  # A turns and runs diagonally, through block corners
+        cost[1 + k, 59 + k // 3 : 61 + k // 3] = 1.0
+    return cost
+
+
+@pytest.mark.parametrize("segments", [2, 4, 6])
+def test_guided_follows_a_corridor_beside_another_and_through_block_corners(segments):
+    # With one representative cell per block (the graph before entrances), every block's cell was on corridor B
+    # and guided N = 4 and 6 were 17-18% over the optimum here; entrances keep the two corridors apart.
+    grid = CostGrid(corridor_map())
+    start, goal = (1, 8), (30, 68)
+    best = astar(grid, start, goal)
+    guided = segmented_astar(grid, start, goal, segments=segments, split="guided", coarse_factor=6)
+    line = segmented_astar(grid, start, goal, segments=segments, split="line")
+    assert_valid_path(grid.cost, guided.cells, start, goal)
+    assert guided.cost <= best.cost * 1.02
+    assert guided.cost <= line.cost
+    assert all(r == 1 for r, c in guided.split_points if c < 59)  # on corridor A, never on B
+
+
+@pytest.mark.parametrize("family", mapgen.FAMILIES)
+def test_guided_stays_within_two_percent_on_every_map_family(family):
+    cost = mapgen.make(family, 150, 210, seed=3)
+    grid = CostGrid(cost)
+    cells = np.argwhere(mapgen.main_region(cost))
+    rng = np.random.default_rng(11)
+    guided_over, line_over = [], []
+    while len(guided_over) < 8:
+        a, b = (tuple(int(v) for v in cells[i]) for i in rng.integers(len(cells), size=2))
+        if np.hypot(a[0] - b[0], a[1] - b[1]) < 100:
+            continue
+        best = astar(grid, a, b).cost
+        guided = segmented_astar(grid, a, b, segments=6, split="guided", coarse_factor=8)
+        assert_valid_path(cost, guided.cells, a, b)
+        guided_over.append(guided.cost / best - 1)
+        line_over.append(segmented_astar(grid, a, b, segments=6, split="line").cost / best - 1)
+    assert max(guided_over) <= 0.02
+    assert np.median(guided_over) <= np.median(line_over) + 1e-12
 
 
 def test_guided_with_the_block_graph_stays_within_two_percent():
@@ -173,4 +245,4 @@ def test_guided_with_the_block_graph_stays_within_two_percent():
         assert_valid_path(grid.cost, path.cells, a, b)
         worst = max(worst, path.cost / best.cost - 1)
     assert worst <= 0.02
-    assert grid.grid.block_graph(6) is not None  # built on first use for a course grid, then cached
+    assert grid.grid.block_graph(default_block_size(grid.grid), build=False) is not None  # built once, kept
