@@ -7,15 +7,19 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-bench
-# Keep rerun's analytics off and its config inside the venv; no test reaches outside the machine.
+# The planner's numba kernels compiled into their on-disk cache:
+KERNELS_STAMP := $(VENV)/.kernels
+# Keep rerun's analytics off and its config inside the venv; no test reaches outside the machine. The planner's
+# table cache of what make runs (tests, demo, benchmarks) lives in the venv too, not in ~/.cache.
 export RERUN_ANALYTICS := false
 export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
+export FAIRWAY_CACHE ?= $(CURDIR)/$(VENV)/cache
 
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
 .PHONY: demo test unit integration bench lint courses clean venv
 
-venv: $(STAMP)
+venv: $(STAMP) $(KERNELS_STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
@@ -24,26 +28,31 @@ $(STAMP): pyproject.toml
 	@mkdir -p $(VENV)/xdg
 	@touch $(STAMP)
 
+# Compile the numba kernels once (a process then loads them in milliseconds); again whenever the planner changes.
+$(KERNELS_STAMP): $(STAMP) $(wildcard planner/*.py)
+	$(PY) -m planner.warm
+	@touch $(KERNELS_STAMP)
+
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,bench]'
 	@touch $(BENCH_STAMP)
 
-demo: $(STAMP)
+demo: $(STAMP) $(KERNELS_STAMP)
 	$(VENV)/bin/fleet-demo $(DEMO_ARGS)
 	@echo
 	@echo "Open the recording with:  $(VENV)/bin/rerun demo.rrd"
 
-test: $(STAMP)
+test: $(STAMP) $(KERNELS_STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest tests/unit tests/integration
 
-unit: $(STAMP)
+unit: $(STAMP) $(KERNELS_STAMP)
 	$(PY) -m pytest tests/unit
 
-integration: $(STAMP)
+integration: $(STAMP) $(KERNELS_STAMP)
 	$(PY) -m pytest tests/integration
 
-bench: $(BENCH_STAMP)
+bench: $(BENCH_STAMP) $(KERNELS_STAMP)
 	$(PY) -m bench.run
 
 lint: $(STAMP)

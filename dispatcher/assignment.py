@@ -9,7 +9,6 @@ fair: a tiny bias makes the older ride win between equal costs, and a ride that 
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 UNREACHABLE = 1.0e9
 PRIORITY_BONUS = 1.0e6
@@ -35,5 +34,7 @@ def match(times: np.ndarray, ages_s: np.ndarray, starve_after_s: float = 600.0,
     if priority is not None:
         starving = starving | np.asarray(priority, dtype=bool)
     cost = cost - PRIORITY_BONUS * starving[:, None] * np.isfinite(times)
+    from scipy.optimize import linear_sum_assignment  # (imported on first use: it costs a start-up 0.2 s)
+
     rows, cols = linear_sum_assignment(cost)
     return sorted((int(r), int(c)) for r, c in zip(rows, cols, strict=True) if np.isfinite(times[r, c]))

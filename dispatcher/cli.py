@@ -1,10 +1,14 @@
 """``fleet-dispatcher``: the site's dispatcher (and, by default, its Zenoh router).
 
     fleet-dispatcher --site demo --course default --listen tcp/127.0.0.1:7447 --db rides.sqlite \
-                     [--rrd fleet.rrd] [--rerun-grpc 127.0.0.1:9876] [--connect tcp/HOST:PORT] [--speedup K]
+                     [--rrd fleet.rrd] [--rerun-grpc 127.0.0.1:9876] [--connect tcp/HOST:PORT] [--speedup K] \
+                     [--cache-dir DIR | --no-cache]
 
 With ``--listen`` (the default) the dispatcher is the site's router; with ``--connect`` it is a client of
-existing routers (``fleet-router``). Exit status: 0 after a clean stop, 2 bad settings, 3 Zenoh endpoint
+existing routers (``fleet-router``). Start-up: the Zenoh session is opened first (carts reconnect at once), the
+planning grid is read from the table cache (or built), and the dispatcher answers queries while the planner's
+other tables (landmarks, block graph) are read or built on a thread; rides are accepted and journaled meanwhile
+and assigned once the planner is ready. Exit status: 0 after a clean stop, 2 bad settings, 3 Zenoh endpoint
 unusable, 4 the ride journal cannot be used.
 """
 
@@ -21,6 +25,7 @@ import time
 import schemas
 from cart_agent.zenoh_session import SessionError, open_session
 from planner import CourseError, load_course
+from planner.tables import TableCache
 from schemas.transport import DEFAULT_LEASE_MS, TransportConfigError, session_settings
 
 from .core import Config, Dispatcher
@@ -55,7 +60,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--boarding-s", type=float, default=20.0, help="dwell at a pickup (simulated seconds)")
     p.add_argument("--alighting-s", type=float, default=15.0, help="dwell at a drop-off (simulated seconds)")
     p.add_argument("--battery-reserve", type=float, default=0.25, help="below this charge a cart goes to charge")
-    p.add_argument("--no-warmup", action="store_true", help="skip precomputing distance fields of named places")
+    p.add_argument("--no-warmup", action="store_true", help="skip preparing the landmark heuristic and the travel "
+                   "times to named places (the block graph of the guided planner is still prepared)")
+    p.add_argument("--cache-dir", help="where the planner's precomputed tables are kept (default $FAIRWAY_CACHE, "
+                   "else ~/.cache/fairway)")
+    p.add_argument("--no-cache", action="store_true", help="build the planner's tables in memory only")
     p.add_argument("--no-traffic", action="store_true", help="plan every cart alone (no space-time reservations: "
                    "carts may meet head-on; for comparison only)")
     p.add_argument("--log-level", default="info")
@@ -66,33 +75,9 @@ def build_core(args, course, now: float, journal: Journal) -> Dispatcher:
     cfg = Config(site=args.site, dispatcher_id=args.id, speedup=args.speedup, battery_reserve=args.battery_reserve,
                  boarding_s=args.boarding_s, alighting_s=args.alighting_s, grace_s=args.grace_s,
                  settle_s=args.settle_s, traffic=not args.no_traffic)
-    planner = RoutePlanner(course, method=args.planner, segments=args.segments)
+    cache = None if args.no_cache else TableCache(args.cache_dir)
+    planner = RoutePlanner(course, method=args.planner, segments=args.segments, cache=cache)
     return Dispatcher(cfg, planner, journal.load(), now=now)
-
-
-def warm_up(core: Dispatcher, enabled: bool) -> None:
-    """Compile the planner's kernels, prepare the landmark heuristic and the distance field of every named place
-    (progress logged)."""
-    t0 = time.perf_counter()
-    grid = core.grid
-    names = sorted(core.course.places)
-    if enabled:
-        grid.grid.prepare_landmarks(8)  # exact A* (and each segment of segmented A*) then expands far fewer cells
-        log.info("landmark heuristic ready (%.1f s)", time.perf_counter() - t0)
-    try:
-        route = core.planner.plan(grid.cell_of(names[0]), grid.cell_of(names[-1]))
-        if core.traffic is not None:  # compile the reservation kernels too; the trial reservation is removed
-            core.traffic.plan("warm-up", route.waypoints, [], time.time())
-            core.traffic.forget("warm-up")
-    except RouteError as exc:
-        log.warning("warm-up route failed: %s", exc)
-    if enabled:
-        for i, name in enumerate(names, 1):
-            core.planner.travel_times_to(grid.cell_of(name), [])
-            if i % 8 == 0 or i == len(names):
-                log.info("precomputed travel times to %d/%d places", i, len(names))
-    core.planner.planning_ms.clear()  # the warm-up route (and its compile time) is not a planning time
-    log.info("planner ready in %.1f s", time.perf_counter() - t0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,7 +113,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fleet-dispatcher: {exc}", file=sys.stderr)
         return 4
     viz = None
+    session = None
     try:
+        try:  # first of all, so that carts and riders are connected again while the planner gets ready
+            session = open_session(zsettings, args.zenoh_config, what="the Zenoh endpoint")
+        except SessionError as exc:
+            print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+            return 3
+        t0 = time.perf_counter()
         try:
             core = build_core(args, course, time.time(), journal)
         except JournalError as exc:
@@ -137,31 +129,28 @@ def main(argv: list[str] | None = None) -> int:
         except RouteError as exc:
             print(f"fleet-dispatcher: {exc}", file=sys.stderr)
             return 2
-        warm_up(core, not args.no_warmup)
+        log.info("planning grid and ride book ready in %.2f s; preparing the planner's tables in the background "
+                 "(cache: %s)", time.perf_counter() - t0, core.planner.cache.directory if core.planner.cache
+                 else "off")
+        core.planner.prepare_in_background(landmarks=0 if args.no_warmup else 8, places=not args.no_warmup)
         if args.rrd or args.rerun_grpc:
             from .viz import FleetViz
 
             viz = FleetViz(course, rrd_path=args.rrd, grpc=args.rerun_grpc)
-        try:
-            session = open_session(zsettings, args.zenoh_config, what="the Zenoh endpoint")
-        except SessionError as exc:
-            print(f"fleet-dispatcher: {exc}", file=sys.stderr)
-            return 3
         core.settle_until = time.time() + args.settle_s  # the carts are counted from when we can hear them
         stop = threading.Event()
-        try:
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, lambda signum, _f: (log.info("received %s: stopping", signal.Signals(signum).name),
-                                                       stop.set()))
-            node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz)
-            node.run(stop)
-        finally:
-            session.close()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda signum, _f: (log.info("received %s: stopping", signal.Signals(signum).name),
+                                                   stop.set()))
+        node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz)
+        node.run(stop)
         if node.fatal:
             print(f"fleet-dispatcher: {node.fatal}", file=sys.stderr)
             return 4
         return 0
     finally:
+        if session is not None:
+            session.close()
         if viz is not None:
             viz.close()
         journal.close()

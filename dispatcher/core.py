@@ -810,7 +810,7 @@ class Dispatcher:
 
     def _dispatch(self, now: float) -> None:
         """Match waiting rides to free carts by travel time (one matching round) and send the orders."""
-        if self._settling(now):
+        if self._settling(now) or not self.planner.ready:  # rides wait (queued) until the planner has its tables
             return
         waiting = self._waiting(now)
         if not waiting:

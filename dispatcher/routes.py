@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner import PlanningError, astar, distance_field, segmented_astar, shortcut, to_waypoints
+from planner.segmented import default_block_size
 from planner.smoothing import drop_jogs
 
 from .errors import RouteError
@@ -41,21 +43,80 @@ class Route:
 
 
 class RoutePlanner:
-    """Plans cart routes on one course's planning grid (``method``: guided, exact or line)."""
+    """Plans cart routes on one course's planning grid (``method``: guided, exact or line).
+
+    ``cache`` (a planner.tables.TableCache) keeps the planning grid, landmark heuristic and block graph on disk.
+    :meth:`prepare_in_background` builds (or reads) those on a thread while the dispatcher already serves:
+    until :attr:`ready`, routes are planned by exact A* (correct, only slower) and nothing builds a table on
+    the caller's thread.
+    """
 
     def __init__(self, course, method: str = "guided", segments: int = 6, spacing_m: float = 2.0,
-                 corner_radius_m: float = 3.0, cruise_mps: float = CRUISE_MPS):
+                 corner_radius_m: float = 3.0, cruise_mps: float = CRUISE_MPS, cache=None):
         if method not in METHODS:
             raise RouteError(f"planner method must be one of {', '.join(METHODS)}, got {method!r}")
         self.course = course
-        self.grid = course.planning_grid()
+        self.cache = cache
+        self.grid = course.planning_grid(cache=cache)
         self.method = method
         self.segments = segments
         self.spacing_m = spacing_m
         self.corner_radius_m = corner_radius_m
         self.cruise_mps = cruise_mps
         self._fields: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self._fields_lock = threading.Lock()  # the warm-up thread fills the field cache too
         self.planning_ms: list[float] = []  # recent planning times, for metrics
+        self.ready = True  # False while prepare_in_background() runs
+        self.ready_s: float | None = None  # seconds the preparation took
+
+    # --- start-up ------------------------------------------------------------------------------------------
+    def prepare(self, landmarks: int = 8, places: bool = True) -> None:
+        """Load or build the tables (the landmark heuristic when ``landmarks`` > 0, the block graph of the guided
+        split), load the search kernels with one trial route, then (``places``) the travel-time field of every
+        named place. Progress goes to the log; :attr:`ready` is set once routes can be planned at full speed."""
+        t0 = time.perf_counter()
+        grid = self.grid.grid
+        try:
+            if landmarks:
+                grid.prepare_landmarks(landmarks, cache=self.cache)
+                log.info("planner: landmark heuristic ready (%.1f s)", time.perf_counter() - t0)
+            if self.method == "guided":
+                grid.block_graph(default_block_size(grid), cache=self.cache)
+                log.info("planner: block graph ready (%.1f s)", time.perf_counter() - t0)
+            names = sorted(self.course.places)
+            if names:  # loads (or compiles) the search, smoothing and traffic kernels
+                self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]))
+            # What assignment, pull-offs and traffic import on first use, loaded here rather than on a ride.
+            import scipy.ndimage
+            import scipy.optimize
+            import scipy.spatial  # noqa: F401
+
+        except Exception:  # never leave the dispatcher without planning: it falls back to exact A*
+            log.exception("planner: preparing the tables failed; routes are planned by exact A*")
+            self.method = "exact"
+        self.ready_s = time.perf_counter() - t0
+        self.ready = True
+        log.info("planner ready in %.1f s (cache: %s)", self.ready_s,
+                 f"{self.cache.hits} tables read, {self.cache.misses} built" if self.cache else "off")
+        if places:
+            names = sorted(self.course.places)
+            for i, name in enumerate(names, 1):
+                self.travel_times_to(self.grid.cell_of(name), [])
+                if i % 8 == 0 or i == len(names):
+                    log.info("planner: travel times to %d/%d places precomputed", i, len(names))
+
+    def prepare_in_background(self, landmarks: int = 8, places: bool = True) -> threading.Thread:
+        """Run :meth:`prepare` on a daemon thread; :attr:`ready` is False until its tables are in place."""
+        self.ready = False
+        thread = threading.Thread(target=self.prepare, args=(landmarks, places), name="planner-warm-up", daemon=True)
+        thread.start()
+        return thread
+
+    def _trial_route(self, a: tuple[int, int], b: tuple[int, int]) -> None:
+        from .traffic import TrafficManager  # (a trial manager of its own: the core's is not touched here)
+
+        route = self._plan(a, b, None, self.method)  # (with the tables, though ready is not set yet)
+        TrafficManager(1.0, 0.0).plan("warm-up", route.waypoints, [], 0.0)
 
     # --- locations -----------------------------------------------------------------------------------------
     def cell_of_xy(self, x: float, y: float) -> tuple[int, int]:
@@ -69,8 +130,15 @@ class RoutePlanner:
     def plan(self, start: tuple[int, int], goal: tuple[int, int], grid=None) -> Route:
         """A smoothed, drivable route between two reachable cells (on ``grid``, a CostGrid, when given: e.g. with
         standing carts blocked out). Raises RouteError when there is none."""
+        # A one-off grid has no block graph to guide with; before the tables are ready, plan exactly.
+        method = self.method if grid is None and self.ready else "exact"
+        route = self._plan(start, goal, grid, method)
+        self.planning_ms.append(route.planning_ms)
+        del self.planning_ms[:-200]
+        return route
+
+    def _plan(self, start, goal, grid, method: str) -> Route:
         t0 = time.perf_counter()
-        method = self.method if grid is None else "exact"  # a one-off grid: no coarse grid to guide with
         grid = self.grid if grid is None else grid
         try:
             if start == goal:
@@ -90,8 +158,6 @@ class RoutePlanner:
                           cost=grid)[:, :2]
         length = float(np.sum(np.hypot(*np.diff(wp, axis=0).T))) if len(wp) > 1 else 0.0
         ms = (time.perf_counter() - t0) * 1000.0
-        self.planning_ms.append(ms)
-        del self.planning_ms[:-200]
         return Route(wp, length, float(cost) * self.course.resolution_m, ms)
 
     def travel_times_to(self, goal: tuple[int, int], starts: list[tuple[int, int]]) -> np.ndarray:
@@ -99,14 +165,16 @@ class RoutePlanner:
 
         Fields are cached per goal cell (most pickups are named places), so a busy tee costs one Dijkstra.
         """
-        field = self._fields.get(goal)
+        with self._fields_lock:
+            field = self._fields.get(goal)
+            if field is not None:
+                self._fields.move_to_end(goal)
         if field is None:
             field = distance_field(self.grid, goal, reverse=True).astype(np.float32)
-            self._fields[goal] = field
-            while len(self._fields) > FIELD_CACHE:
-                self._fields.popitem(last=False)
-        else:
-            self._fields.move_to_end(goal)
+            with self._fields_lock:
+                self._fields[goal] = field
+                while len(self._fields) > FIELD_CACHE:
+                    self._fields.popitem(last=False)
         if not starts:
             return np.zeros(0)
         idx = np.asarray(starts, dtype=np.int64)

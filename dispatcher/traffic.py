@@ -20,7 +20,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from planner.kinematics import Limits
 from planner.traffic import (
@@ -225,17 +224,27 @@ class PullOffs:
     """
 
     def __init__(self, planner, clearance_m: float, search_m: float = 40.0):
-        course = planner.course
-        grid = planner.grid
-        cheap = np.zeros(course.terrain.shape, dtype=bool)
-        for t in course.terrains:
-            if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
-                cheap |= course.terrain == t.id
-        dist = ndimage.distance_transform_edt(~cheap, sampling=course.resolution_m)
-        self.ok = (dist >= clearance_m) & (grid.grid.components == grid.main_component)
-        self.course = course
-        self.search_cells = int(math.ceil(search_m / course.resolution_m))
+        self.planner = planner
+        self.clearance_m = clearance_m
+        self.course = planner.course
+        self.search_cells = int(math.ceil(search_m / self.course.resolution_m))
+        self._ok: np.ndarray | None = None
         self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # cell -> spots nearest first
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Cells far enough off the paths and reachable (computed on first use, not while the dispatcher starts)."""
+        if self._ok is None:
+            from scipy import ndimage
+
+            course, grid = self.course, self.planner.grid
+            cheap = np.zeros(course.terrain.shape, dtype=bool)
+            for t in course.terrains:
+                if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
+                    cheap |= course.terrain == t.id
+            dist = ndimage.distance_transform_edt(~cheap, sampling=course.resolution_m)
+            self._ok = (dist >= self.clearance_m) & (grid.grid.components == grid.main_component)
+        return self._ok
 
     def near(self, cell: tuple[int, int], taken: np.ndarray | None = None, spacing_m: float = 0.0
              ) -> tuple[int, int] | None:
@@ -353,6 +362,8 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
         seeds = np.ones((r1 - r0, c1 - c0), dtype=bool)
         inside = (rows_c >= r0) & (rows_c < r1) & (cols_c >= c0) & (cols_c < c1)
         seeds[rows_c[inside] - r0, cols_c[inside] - c0] = False
+        from scipy import ndimage
+
         near = ndimage.distance_transform_edt(seeds) <= radius_m / res
         cost[r0:r1, c0:c1][near] *= corridor_factor
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)

@@ -39,27 +39,6 @@ DIJKSTRA = 2  # no heuristic, no goal: settle cells until the queue is empty or 
 
 
 @njit(cache=True, nogil=True)
-def grid_stats(cost):
-    """Return (smallest finite cost, largest finite cost, number of NaN or negative entries, number of finite
-    entries)."""
-    best = INF
-    worst = 0.0
-    bad = 0
-    finite = 0
-    for i in range(cost.size):
-        v = cost[i]
-        if v != v or v < 0.0:
-            bad += 1
-        elif v < INF:
-            finite += 1
-            if v < best:
-                best = v
-            if v > worst:
-                worst = v
-    return best, worst, bad, finite
-
-
-@njit(cache=True, nogil=True)
 def move_mask(cost, rows, cols):
     """Per cell, a byte whose bit k says the move in direction k (``DR``/``DC``) is legal: the cell and its
     neighbour passable and, for a diagonal, both cells beside it passable (no corner cutting). 0 when the cell is

@@ -477,14 +477,15 @@ class BlockGraph:
             raise ValueError(f"block size must be at least 2 cells, got {factor}")
         self.brows = -(-grid.rows // f)
         self.bcols = -(-grid.cols // f)
-        if tables is not None:  # from a cache (see planner.tables): already checked against this grid
+        if tables is not None:  # from a cache (see planner.tables): keyed by this grid's digest
             for name in self.TABLES:
                 setattr(self, name, tables[name])
         else:
             self._build()
         self.seconds = time.perf_counter() - t0
-        log.info("block graph: %d entrance nodes on %d blocks of %d x %d cells, %d edges, in %.2f s",
-                 len(self.cells), self.brows * self.bcols, f, f, len(self.weights), self.seconds)
+        log.info("block graph: %d entrance nodes on %d blocks of %d x %d cells, %d edges, %s in %.2f s",
+                 len(self.cells), self.brows * self.bcols, f, f, len(self.weights),
+                 "read from the cache" if tables is not None else "built", self.seconds)
 
     def _build(self) -> None:
         grid, f = self.grid, self.factor
@@ -543,6 +544,17 @@ class BlockGraph:
             rev = dijkstra(r_indptr, r_indices, r_weights, node)
             self.lm_to[:, i] = np.where(np.isfinite(rev), rev, SENTINEL)
             nearest = fwd if i == 0 else np.minimum(nearest, fwd)
+
+    @classmethod
+    def cached(cls, grid: CostGrid, factor: int, cache) -> BlockGraph:
+        """The block graph of ``grid`` from ``cache`` (a planner.tables.TableCache), or built and stored there."""
+        key = f"{grid.digest}-{int(factor)}"
+        tables = cache.load("blockgraph", key)
+        if tables is not None:
+            return cls(grid, factor, tables)
+        graph = cls(grid, factor)
+        cache.store("blockgraph", key, graph.tables())
+        return graph
 
     def tables(self) -> dict[str, np.ndarray]:
         """The arrays that make up the graph (for a cache; :class:`BlockGraph` takes them back as ``tables``)."""

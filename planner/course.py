@@ -202,14 +202,15 @@ class Course:
         return [p for p in self.places.values() if p.kind == kind]
 
     # --- planning ------------------------------------------------------------------------------------------
-    def planning_grid(self, half_width_m: float = 0.6, margin_m: float = 0.3):
-        """The footprint-inflated planning grid for a cart of this half-width plus a safety margin (cached)."""
+    def planning_grid(self, half_width_m: float = 0.6, margin_m: float = 0.3, cache=None):
+        """The footprint-inflated planning grid for a cart of this half-width plus a safety margin (kept on the
+        course; with ``cache``, a planner.tables.TableCache, read from disk or built and written there)."""
         from .footprint import PlanningGrid
 
         key = (float(half_width_m), float(margin_m))
         grid = self._planning.get(key)
         if grid is None:
-            grid = PlanningGrid(self, *key)
+            grid = PlanningGrid(self, *key, cache=cache)
             self._planning[key] = grid
         return grid
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy import ndimage
 
+from . import tables
 from .errors import CourseError
 from .grid import Cell, CostGrid
 
@@ -29,6 +29,8 @@ def inflate(cost: np.ndarray, radius_m: float, resolution_m: float = 1.0) -> np.
     Clearance of a cell = distance from its centre to the nearest impassable cell centre (or map edge) minus
     half a cell diagonal, a lower bound on the true distance to impassable ground. The map edge is impassable.
     """
+    from scipy import ndimage  # (imported on first use: a planning grid read from the cache needs none of it)
+
     blocked = ~(np.asarray(cost) < np.inf)
     padded = np.pad(blocked, 1, constant_values=True)
     dist = ndimage.distance_transform_edt(~padded, sampling=resolution_m)[1:-1, 1:-1]
@@ -45,13 +47,22 @@ class PlanningGrid:
     (row, col) to plan to. ``snapped``: name -> (drawn cell, snapped cell, distance in metres) for places moved.
     """
 
-    def __init__(self, course, half_width_m: float = 0.6, margin_m: float = 0.3):
+    def __init__(self, course, half_width_m: float = 0.6, margin_m: float = 0.3, cache=None):
         if half_width_m < 0 or margin_m < 0:
             raise CourseError("cart half-width and margin must be >= 0 metres")
         self.course = course
         self.half_width_m = float(half_width_m)
         self.margin_m = float(margin_m)
         self.clearance_m = self.half_width_m + self.margin_m
+        self.place_cells: dict[str, Cell] = {}
+        self.snapped: dict[str, tuple[Cell, Cell, float]] = {}
+        key = f"{tables.course_digest(course)}-{self.half_width_m!r}-{self.margin_m!r}"
+        cached = cache.load("planning-grid", key) if cache is not None else None
+        if cached is not None and cached["cost"].shape == course.terrain.shape \
+                and cached["cells"].shape == (len(course.places), 2):
+            self._from_tables(cached)
+            log.info("planning grid read from the cache")
+            return
         self.grid = CostGrid(inflate(course.cost, self.clearance_m, course.resolution_m), course.resolution_m)
         labels = self.grid.components
         if self.grid.passable_cells == 0:
@@ -59,8 +70,6 @@ class PlanningGrid:
         sizes = np.bincount(labels.ravel())
         sizes[0] = 0
         self.main_component = int(np.argmax(sizes))
-        self.place_cells: dict[str, Cell] = {}
-        self.snapped: dict[str, tuple[Cell, Cell, float]] = {}
         for name, place in course.places.items():
             r, c = place.cell
             cell = place.cell
@@ -69,6 +78,26 @@ class PlanningGrid:
                 dist = float(np.hypot(cell[0] - r, cell[1] - c)) * course.resolution_m
                 self.snapped[name] = (place.cell, cell, dist)
                 log.debug("place %s snapped from %s to %s (%.1f m)", name, place.cell, cell, dist)
+            self.place_cells[name] = cell
+        if cache is not None:
+            cache.store("planning-grid", key, self._tables())
+
+    def _tables(self) -> dict[str, np.ndarray]:
+        names = sorted(self.course.places)
+        return {"cost": self.grid.cost, "labels": self.grid.components.astype(np.int32),
+                "main": np.array([self.main_component]), "cells": np.array([self.place_cells[n] for n in names],
+                                                                           dtype=np.int64).reshape(-1, 2)}
+
+    def _from_tables(self, t: dict[str, np.ndarray]) -> None:
+        self.grid = CostGrid(t["cost"], self.course.resolution_m)
+        self.grid.set_components(t["labels"])
+        self.main_component = int(t["main"][0])
+        for name, cell in zip(sorted(self.course.places), t["cells"].tolist(), strict=True):
+            cell = (int(cell[0]), int(cell[1]))
+            drawn = self.course.places[name].cell
+            if cell != drawn:
+                self.snapped[name] = (drawn, cell, float(np.hypot(cell[0] - drawn[0], cell[1] - drawn[1]))
+                                      * self.course.resolution_m)
             self.place_cells[name] = cell
 
     def _main_cell(self) -> Cell:

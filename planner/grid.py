@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
 
 from . import _kernels
 from .errors import CostGridError, ImpassableError, OutsideGridError
@@ -38,38 +37,52 @@ class CostGrid:
         self.flat = arr.reshape(-1)
         self.rows, self.cols = arr.shape
         self.resolution_m = float(resolution_m)
-        min_cost, max_cost, bad, finite = _kernels.grid_stats(self.flat)
+        bad = int(np.count_nonzero(~(arr >= 0.0)))  # NaN or negative (numpy, so no kernel is loaded yet)
         if bad:
             raise CostGridError(f"cost grid has {bad} NaN or negative entries; use np.inf for impassable cells")
-        self.min_cost = float(min_cost) if finite else 0.0
-        self.max_cost = float(max_cost)
-        self.passable_cells = int(finite)
+        passable = arr[arr < np.inf]
+        self.min_cost = float(passable.min()) if passable.size else 0.0
+        self.max_cost = float(passable.max()) if passable.size else 0.0
+        self.passable_cells = int(passable.size)
         self._moves: np.ndarray | None = None
+        self._digest: str | None = None
         self._labels: np.ndarray | None = None
         self.landmarks = None  # a planner.landmarks.Landmarks once prepare_landmarks() ran
         self._block_graphs: dict[int, object] = {}
 
-    def block_graph(self, factor: int, build: bool = True):
+    @property
+    def digest(self) -> str:
+        """Digest of the grid's shape and costs (keys its tables in a :class:`planner.tables.TableCache`)."""
+        if self._digest is None:
+            from .tables import grid_digest
+
+            self._digest = grid_digest(self.cost)
+        return self._digest
+
+    def block_graph(self, factor: int, build: bool = True, cache=None):
         """The block graph that guides segmented search at this block size (see planner.blockgraph), built on
-        first use (or None if not built yet and not ``build``)."""
+        first use (or None if not built yet and not ``build``); with ``cache`` (a TableCache) read from it or
+        built and written to it."""
         graph = self._block_graphs.get(factor)
         if graph is None and build:
             from .blockgraph import BlockGraph
 
-            graph = self._block_graphs[factor] = BlockGraph(self, factor)
+            graph = BlockGraph.cached(self, factor, cache) if cache is not None else BlockGraph(self, factor)
+            self._block_graphs[factor] = graph
         return graph
 
     def set_block_graph(self, graph) -> None:
         """Install a block graph built elsewhere (another thread, or from a cache) for its block size."""
         self._block_graphs[graph.factor] = graph
 
-    def prepare_landmarks(self, count: int = 8):
-        """Precompute the landmark heuristic (one forward and one reverse Dijkstra per landmark); exact A* on
-        this grid then uses it by default. Returns the Landmarks."""
+    def prepare_landmarks(self, count: int = 8, cache=None):
+        """Precompute the landmark heuristic (one forward and one reverse Dijkstra per landmark), or read it from
+        ``cache`` (a TableCache; written there when built); exact A* on this grid then uses it by default.
+        Returns the Landmarks."""
         from .landmarks import Landmarks
 
         if self.landmarks is None or self.landmarks.count != count:
-            self.landmarks = Landmarks(self, count)
+            self.landmarks = Landmarks.cached(self, count, cache) if cache is not None else Landmarks(self, count)
         return self.landmarks
 
     @property
@@ -140,8 +153,16 @@ class CostGrid:
         8-neighbour reachability equals 4-connectivity of the passable cells.
         """
         if self._labels is None:
+            from scipy import ndimage
+
             self._labels, _ = ndimage.label(self.cost < np.inf)
         return self._labels
+
+    def set_components(self, labels: np.ndarray) -> None:
+        """Install component labels computed before (from a cache): they must be those of this grid."""
+        if labels.shape != self.cost.shape:
+            raise CostGridError(f"component labels of shape {labels.shape} do not fit the {self.shape} grid")
+        self._labels = labels
 
     def connected(self, a: Cell, b: Cell) -> bool:
         """True when a path joins the two (passable) cells."""

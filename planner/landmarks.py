@@ -28,10 +28,16 @@ class Landmarks:
     """Distance tables for ``count`` landmarks of a CostGrid: ``table[n, 2l]`` = d(L_l -> n), ``[n, 2l+1]`` =
     d(n -> L_l), in the grid's cost units, float32."""
 
-    def __init__(self, grid, count: int = 8):
+    def __init__(self, grid, count: int = 8, tables: dict[str, np.ndarray] | None = None):
         if count < 1:
             raise ValueError("count must be >= 1")
         t0 = time.perf_counter()
+        self.count = count
+        if tables is not None:  # from a cache: checked there against the grid's digest
+            self.table = tables["table"]
+            self.cells = [tuple(int(v) for v in c) for c in tables["cells"]]
+            self.seconds = time.perf_counter() - t0
+            return
         labels = grid.components
         sizes = np.bincount(labels.ravel())
         sizes[0] = 0
@@ -40,7 +46,6 @@ class Landmarks:
         if cells.size == 0:
             raise ValueError("the grid has no passable cell")
         n = grid.rows * grid.cols
-        self.count = count
         self.table = np.empty((n, 2 * count), dtype=np.float32)
         self.cells: list[tuple[int, int]] = []
         seed = tuple(int(v) for v in cells[len(cells) // 2])
@@ -58,6 +63,19 @@ class Landmarks:
             nearest = reach if i == 0 else np.minimum(nearest, reach)
         self.seconds = time.perf_counter() - t0
         log.info("prepared %d landmarks in %.1f s (%.0f MB)", count, self.seconds, self.table.nbytes / 1e6)
+
+    @classmethod
+    def cached(cls, grid, count: int, cache) -> Landmarks:
+        """The landmarks of ``grid`` from ``cache`` (a planner.tables.TableCache), or built and stored there."""
+        key = f"{grid.digest}-{count}"
+        tables = cache.load("landmarks", key)
+        if tables is not None and tables["table"].shape == (grid.rows * grid.cols, 2 * count):
+            lm = cls(grid, count, tables)
+            log.info("landmark heuristic read from the cache in %.2f s", lm.seconds)
+            return lm
+        lm = cls(grid, count)
+        cache.store("landmarks", key, {"table": lm.table, "cells": np.array(lm.cells, dtype=np.int64)})
+        return lm
 
     def active(self, start: int, goal: int, k: int = 4) -> np.ndarray:
         """The ``k`` landmarks that give the largest bound for this query (flat cells)."""

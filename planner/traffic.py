@@ -20,12 +20,15 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._kernels import safe_intervals_kernel, sipp_kernel
 from .kinematics import Limits, pass_times
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 CART_RADIUS_M = math.hypot(1.2, 0.6)  # half length 1.2 m, half width 0.6 m
 SAFETY_MARGIN_M = 1.0
@@ -72,6 +75,8 @@ class Trajectory:
     @property
     def tree(self) -> cKDTree:
         if self._tree is None:
+            from scipy.spatial import cKDTree  # (imported on first use: it costs a start-up 0.2 s)
+
             self._tree = cKDTree(self._all()[0])
         return self._tree
 
@@ -198,6 +203,8 @@ class ReservationTable:
                 if (box_hi[0] < lo_xy[0] or box_lo[0] > hi_xy[0] or box_hi[1] < lo_xy[1] or box_lo[1] > hi_xy[1]):
                     continue  # nowhere near
                 if route_tree is None:
+                    from scipy.spatial import cKDTree
+
                     route_tree = cKDTree(pts)
                 pairs = route_tree.sparse_distance_matrix(traj.tree, rmax, output_type="ndarray")
                 if len(pairs) == 0:
