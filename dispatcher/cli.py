@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         return 4
     viz = None
     session = None
+    core = None
     try:
         try:  # first of all, so that carts and riders are connected again while the planner gets ready
             session = open_session(zsettings, args.zenoh_config, what="the Zenoh endpoint")
@@ -149,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
             return 4
         return 0
     finally:
+        if core is not None:
+            core.planner.stop_preparing()
         if session is not None:
             session.close()
         if viz is not None:

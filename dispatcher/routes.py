@@ -68,6 +68,8 @@ class RoutePlanner:
         self.planning_ms: list[float] = []  # recent planning times, for metrics
         self.ready = True  # False while prepare_in_background() runs
         self.ready_s: float | None = None  # seconds the preparation took
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
 
     # --- start-up ------------------------------------------------------------------------------------------
     def prepare(self, landmarks: int = 8, places: bool = True) -> None:
@@ -77,14 +79,14 @@ class RoutePlanner:
         t0 = time.perf_counter()
         grid = self.grid.grid
         try:
-            if landmarks:
+            if landmarks and not self._stopping.is_set():
                 grid.prepare_landmarks(landmarks, cache=self.cache)
                 log.info("planner: landmark heuristic ready (%.1f s)", time.perf_counter() - t0)
-            if self.method == "guided":
+            if self.method == "guided" and not self._stopping.is_set():
                 grid.block_graph(default_block_size(grid), cache=self.cache)
                 log.info("planner: block graph ready (%.1f s)", time.perf_counter() - t0)
             names = sorted(self.course.places)
-            if names:  # loads (or compiles) the search, smoothing and traffic kernels
+            if names and not self._stopping.is_set():  # loads (or compiles) the search, smoothing, traffic kernels
                 self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]))
             # What assignment, pull-offs and traffic import on first use, loaded here rather than on a ride.
             import scipy.ndimage
@@ -101,6 +103,8 @@ class RoutePlanner:
         if places:
             names = sorted(self.course.places)
             for i, name in enumerate(names, 1):
+                if self._stopping.is_set():
+                    return
                 self.travel_times_to(self.grid.cell_of(name), [])
                 if i % 8 == 0 or i == len(names):
                     log.info("planner: travel times to %d/%d places precomputed", i, len(names))
@@ -108,9 +112,18 @@ class RoutePlanner:
     def prepare_in_background(self, landmarks: int = 8, places: bool = True) -> threading.Thread:
         """Run :meth:`prepare` on a daemon thread; :attr:`ready` is False until its tables are in place."""
         self.ready = False
-        thread = threading.Thread(target=self.prepare, args=(landmarks, places), name="planner-warm-up", daemon=True)
-        thread.start()
-        return thread
+        self._thread = threading.Thread(target=self.prepare, args=(landmarks, places), name="planner-warm-up",
+                                        daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def stop_preparing(self, timeout: float = 10.0) -> None:
+        """Ask a background preparation to stop after its current step and wait for it (at shutdown: a thread
+        left inside a compiled kernel while the interpreter exits may crash it)."""
+        self._stopping.set()
+        if self._thread is not None and self._thread.is_alive():
+            log.info("waiting for the planner's warm-up to stop")
+            self._thread.join(timeout)
 
     def _trial_route(self, a: tuple[int, int], b: tuple[int, int]) -> None:
         from .traffic import TrafficManager  # (a trial manager of its own: the core's is not touched here)

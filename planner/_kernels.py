@@ -385,11 +385,11 @@ def step_costs_kernel(cost, rows, cols, cells, out):
 
 
 @njit(cache=True, nogil=True)
-def erase_loops(keys, nkeys):
-    """Indices into ``keys`` (cell ids below ``nkeys``) of the walk with its loops cut out: when the walk returns
-    to a cell, everything since that cell's first visit is dropped. Uses a sparse set (``pos`` is never cleared:
-    an entry counts only if it points back at its own key), so nothing proportional to ``nkeys`` is touched."""
-    pos = np.empty(nkeys, dtype=np.int64)
+def erase_loops(keys, pos):
+    """Indices into ``keys`` (cell ids below ``pos.size``) of the walk with its loops cut out: when the walk
+    returns to a cell, everything since that cell's first visit is dropped. ``pos`` (int32) is scratch used as a
+    sparse set: never cleared, an entry counts only if it points back at its own key, so nothing proportional to
+    the grid is touched."""
     out = np.empty(keys.size, dtype=np.int64)  # kept keys
     idx = np.empty(keys.size, dtype=np.int64)  # their indices into keys
     n = 0

@@ -30,6 +30,7 @@ import time
 import numpy as np
 from numba import njit
 
+from . import workspace
 from .grid import Cell, CostGrid
 
 log = logging.getLogger(__name__)
@@ -420,41 +421,190 @@ def _route_of(parent, last, indptr, indices, weights):
 
 
 @njit(cache=True, nogil=True)
-def _fence_cells(route, rows, cols, f, margin):
-    """The fence of the blocks holding the flat cells ``route``, widened by ``margin`` blocks: every cell
-    8-adjacent to one of those blocks that lies in none of them. A search that treats the fence as closed
-    cannot leave those blocks (every move goes to an 8-neighbour)."""
-    brows = -(-rows // f)
-    bcols = -(-cols // f)
-    inside = np.zeros((brows, bcols), dtype=np.bool_)
-    count = 0
-    for i in range(route.size):
-        br = route[i] // cols // f
-        bc = (route[i] % cols) // f
-        for r in range(max(br - margin, 0), min(br + margin + 1, brows)):
-            for c in range(max(bc - margin, 0), min(bc + margin + 1, bcols)):
-                if not inside[r, c]:
-                    inside[r, c] = True
-                    count += 1
-    out = np.empty(count * (4 * f + 4) + 1, dtype=np.int64)
+def _fences(cost, rows, cols, f, seeds, seed_ptr, stamp, gen0):
+    """One fence per group of seed cells (group k: flat cells ``seeds[seed_ptr[k]:seed_ptr[k + 1]]``), as flat
+    cells (concatenated) and offsets. A group's *allowed* region is, in the block of each seed, the cells joined
+    to it inside that block; its fence is every passable cell of another block 8-adjacent to an allowed cell and
+    not allowed itself. A search that treats the fence as closed stays in the allowed region: no legal move joins
+    two parts of one block that the block itself does not join (a diagonal move needs both cells beside it, and
+    they would join them), so every way out crosses a block border into a fence cell.
+
+    ``stamp`` (int32 per cell) is scratch, never cleared: ``gen0 + 2k`` marks group k's allowed cells, ``gen0 + 2k +
+    1`` its fence (the caller reserves those numbers, see :meth:`planner.workspace.Workspace.reserve_gens`)."""
+    groups = seed_ptr.size - 1
+    stack = np.empty(f * f + 1, dtype=np.int64)
+    border = np.empty(f * f, dtype=np.int64)
+    cap = 1024
+    out = np.empty(cap, dtype=np.int64)
+    ptr = np.zeros(groups + 1, dtype=np.int64)
     m = 0
-    for br in range(brows):
-        for bc in range(bcols):
-            if not inside[br, bc]:
+    for k in range(groups):
+        allowed = gen0 + 2 * k
+        fenced = gen0 + 2 * k + 1
+        for i in range(seed_ptr[k], seed_ptr[k + 1]):
+            u0 = seeds[i]
+            if stamp[u0] == allowed or not cost[u0] < INF:
                 continue
-            r0 = br * f - 1
-            r1 = min((br + 1) * f, rows)
-            c0 = bc * f - 1
-            c1 = min((bc + 1) * f, cols)
-            for r in range(r0, r1 + 1):
-                for c in range(c0, c1 + 1):
-                    if r != r0 and r != r1 and c != c0 and c != c1:
-                        continue  # only the ring around the block
-                    if r < 0 or r >= rows or c < 0 or c >= cols or inside[r // f, c // f]:
+            br = (u0 // cols) // f * f
+            bc = (u0 % cols) // f * f
+            r1 = min(br + f, rows)
+            c1 = min(bc + f, cols)
+            stamp[u0] = allowed
+            top = 1
+            stack[0] = u0
+            nb = 0
+            while top > 0:  # the cells joined to the seed inside its block
+                top -= 1
+                u = stack[top]
+                ur = u // cols
+                uc = u - ur * cols
+                if ur == br or ur == r1 - 1 or uc == bc or uc == c1 - 1:
+                    border[nb] = u
+                    nb += 1
+                for d in range(4):
+                    vr = ur + _DR[d]
+                    vc = uc + _DC[d]
+                    if vr < br or vr >= r1 or vc < bc or vc >= c1:
                         continue
-                    out[m] = r * cols + c
-                    m += 1
+                    v = vr * cols + vc
+                    if stamp[v] != allowed and cost[v] < INF:
+                        stamp[v] = allowed
+                        stack[top] = v
+                        top += 1
+            for j in range(nb):  # their neighbours across the block's border
+                u = border[j]
+                ur = u // cols
+                uc = u - ur * cols
+                for d in range(8):
+                    vr = ur + _DR[d]
+                    vc = uc + _DC[d]
+                    outside = vr < br or vr >= r1 or vc < bc or vc >= c1
+                    if not (outside and 0 <= vr < rows and 0 <= vc < cols):
+                        continue
+                    v = vr * cols + vc
+                    if stamp[v] != allowed and stamp[v] != fenced and cost[v] < INF:
+                        stamp[v] = fenced
+                        if m >= cap:
+                            cap *= 2
+                            grown = np.empty(cap, dtype=np.int64)
+                            grown[:m] = out[:m]
+                            out = grown
+                        out[m] = v
+                        m += 1
+        # A cell fenced before a later seed of the group made it allowed is not a fence cell after all.
+        w = ptr[k]
+        for i in range(ptr[k], m):
+            if stamp[out[i]] == fenced:
+                out[w] = out[i]
+                w += 1
+        m = w
+        ptr[k + 1] = m
+    return out[:m], ptr
+
+
+@njit(cache=True, nogil=True)
+def _route_of(parent, last, indptr, indices, weights):
+    """The nodes from a source to ``last`` along ``parent`` and the cost of the edges up to each (0 first)."""
+    n = 1
+    u = last
+    while parent[u] >= 0:
+        u = parent[u]
+        n += 1
+    nodes = np.empty(n, dtype=np.int64)
+    u = last
+    for i in range(n - 1, -1, -1):
+        nodes[i] = u
+        u = parent[u]
+    cum = np.zeros(n)
+    for i in range(1, n):
+        a = nodes[i - 1]
+        best = np.inf
+        for e in range(indptr[a], indptr[a + 1]):
+            if indices[e] == nodes[i] and weights[e] < best:
+                best = weights[e]
+        cum[i] = cum[i - 1] + best
+    return nodes, cum
+
+
+@njit(cache=True, nogil=True)
+def _fence_cells(cost, rows, cols, f, seeds):
+    """The fence around the parts of blocks that the flat cells ``seeds`` lie in: the *allowed* region is, in
+    the block of each seed, the cells connected to it inside that block; the fence is every passable cell of
+    another block 8-adjacent to an allowed cell and not allowed itself. A search that treats the fence as closed
+    stays in the allowed region: no legal move joins two parts of one block that the block itself does not join
+    (a diagonal move needs both cells beside it, which would join them), so every way out crosses a border."""
+    n = rows * cols
+    mark = np.zeros(n, dtype=np.uint8)  # 1 allowed, 2 fence
+    stack = np.empty(f * f + 1, dtype=np.int64)
+    border = []  # allowed cells on the edge of their block
+    for i in range(seeds.size):
+        u0 = seeds[i]
+        if mark[u0] != 0 or not cost[u0] < INF:
+            continue
+        br = (u0 // cols) // f * f
+        bc = (u0 % cols) // f * f
+        r1 = min(br + f, rows)
+        c1 = min(bc + f, cols)
+        mark[u0] = 1
+        top = 1
+        stack[0] = u0
+        while top > 0:
+            top -= 1
+            u = stack[top]
+            ur = u // cols
+            uc = u - ur * cols
+            if ur == br or ur == r1 - 1 or uc == bc or uc == c1 - 1:
+                border.append(u)
+            for k in range(4):
+                vr = ur + _DR[k]
+                vc = uc + _DC[k]
+                if vr < br or vr >= r1 or vc < bc or vc >= c1:
+                    continue
+                v = vr * cols + vc
+                if mark[v] == 0 and cost[v] < INF:
+                    mark[v] = 1
+                    stack[top] = v
+                    top += 1
+    out = np.empty(8 * len(border) + 1, dtype=np.int64)
+    m = 0
+    for u in border:
+        ur = u // cols
+        uc = u - ur * cols
+        for k in range(8):
+            vr = ur + _DR[k]
+            vc = uc + _DC[k]
+            if vr < 0 or vr >= rows or vc < 0 or vc >= cols:
+                continue
+            v = vr * cols + vc
+            if mark[v] == 0 and cost[v] < INF:
+                mark[v] = 2
+                out[m] = v
+                m += 1
     return out[:m]
+
+
+@njit(cache=True, nogil=True)
+def _route_of(parent, last, indptr, indices, weights):
+    """The nodes from a source to ``last`` along ``parent`` and the cost of the edges up to each (0 first)."""
+    n = 1
+    u = last
+    while parent[u] >= 0:
+        u = parent[u]
+        n += 1
+    nodes = np.empty(n, dtype=np.int64)
+    u = last
+    for i in range(n - 1, -1, -1):
+        nodes[i] = u
+        u = parent[u]
+    cum = np.zeros(n)
+    for i in range(1, n):
+        a = nodes[i - 1]
+        best = np.inf
+        for e in range(indptr[a], indptr[a + 1]):
+            if indices[e] == nodes[i] and weights[e] < best:
+                best = weights[e]
+        cum[i] = cum[i - 1] + best
+    return nodes, cum
 
 
 class BlockGraph:
@@ -598,10 +748,16 @@ class BlockGraph:
         cum = cum + src_cost[ok_s][first]
         return self.cells[nodes], cum, float(total)
 
-    def fence(self, cells: np.ndarray, margin: int = 1) -> np.ndarray:
-        """Flat cells around the blocks of the flat ``cells`` widened by ``margin`` blocks: closed to a search,
-        they keep it inside those blocks (see :func:`_fence_cells`)."""
-        return _fence_cells(np.asarray(cells, dtype=np.int64), self.grid.rows, self.grid.cols, self.factor, margin)
+    def fences(self, groups: list[np.ndarray]) -> list[np.ndarray]:
+        """For each array of flat cells, the fence around the parts of blocks those cells lie in (see
+        :func:`_fences`): closed to a search, it keeps the search where those cells are."""
+        g = self.grid
+        seeds = np.concatenate(groups).astype(np.int64) if groups else np.zeros(0, dtype=np.int64)
+        seed_ptr = np.cumsum([0] + [len(a) for a in groups]).astype(np.int64)
+        ws = workspace.get(g.rows * g.cols)
+        gen0 = ws.reserve_gens(2 * len(groups))
+        cells, ptr = _fences(g.flat, g.rows, g.cols, self.factor, seeds, seed_ptr, ws.mark, gen0)
+        return [cells[ptr[k] : ptr[k + 1]] for k in range(len(groups))]
 
     @property
     def nbytes(self) -> int:

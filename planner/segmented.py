@@ -19,13 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels
+from . import _kernels, workspace
 from .errors import NoPathError, PlanningError
 from .grid import Cell, CostGrid
 from .search import Path, _resolve, _run_astar, step_costs
 
 SPLITS = ("line", "guided")
-FENCE_MARGIN = 0  # blocks around the coarse route that a guided segment's A* may use
 
 
 def line_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int) -> list[Cell]:
@@ -62,8 +61,8 @@ def guided_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int,
 
 def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor: int | None
                  ) -> tuple[list[Cell], list[np.ndarray], int]:
-    """Split points on the coarse route, the fence of each segment (the cells around the blocks its part of the
-    route passes, widened by one block: its A* stays inside them, where the coarse route itself runs, so the
+    """Split points on the coarse route, the fence of each segment (the cells around the parts of blocks that its
+    part of the route passes through: its A* stays inside them, where that part of the coarse route runs, so the
     segment costs at most that part of the route) and the number of route nodes."""
     graph = grid.block_graph(factor or default_block_size(grid))
     found = graph.route(start, goal)
@@ -78,27 +77,35 @@ def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor:
             cut.append(i)
     cut.append(len(flat) - 1)
     points = [divmod(int(flat[i]), grid.cols) for i in cut[1:-1]]
-    fences = []
+    groups = []
     for k in range(len(cut) - 1):
-        part = flat[cut[k] : cut[k + 1] + 1]
-        ends = [s] if k == 0 else []
+        part = [flat[cut[k] : cut[k + 1] + 1]]
+        if k == 0:
+            part.append(np.array([s]))
         if k == len(cut) - 2:
-            ends.append(t)
-        fences.append(graph.fence(np.concatenate((part, ends)) if ends else part, FENCE_MARGIN))
+            part.append(np.array([t]))
+        groups.append(np.concatenate(part))
+    fences = graph.fences(groups)
     return points, fences, len(flat)
 
 
-def join_cells(pieces: list[np.ndarray]) -> np.ndarray:
+def join_cells(pieces: list[np.ndarray], cols: int | None = None, scratch: np.ndarray | None = None) -> np.ndarray:
     """Concatenate segment paths (each starting where the previous ended) and erase loops.
 
     The result visits no cell twice: when the walk returns to a cell it already visited, the loop between the
     two visits is cut out (both ends are the same cell, so every remaining step is still an 8-neighbour move).
+    ``cols`` and ``scratch`` (int32, at least rows x cols, e.g. a workspace's ``parent``) spare an allocation.
     """
     cells = np.concatenate([pieces[0]] + [p[1:] for p in pieces[1:]], axis=0).astype(np.int64).reshape(-1, 2)
-    lo = cells.min(axis=0)
-    span = cells.max(axis=0) - lo + 1
-    keys = (cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])
-    return cells[_kernels.erase_loops(keys, int(span[0] * span[1]))]
+    if cols is None or scratch is None:
+        lo = cells.min(axis=0)
+        cells_rel = cells - lo
+        cols = int(cells_rel[:, 1].max()) + 1
+        keys = cells_rel[:, 0] * cols + cells_rel[:, 1]
+        scratch = np.empty(int(keys.max()) + 1, dtype=np.int32)
+    else:
+        keys = cells[:, 0] * cols + cells[:, 1]
+    return cells[_kernels.erase_loops(keys, scratch)]
 
 
 def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: str = "line",
@@ -159,6 +166,6 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
         if j < len(waypoints) - 1:
             used.append(b)
         i = j
-    joined = join_cells(pieces)
+    joined = join_cells(pieces, grid.cols, workspace.get(grid.rows * grid.cols).parent)
     return Path(cells=joined, cost=float(step_costs(grid, joined).sum()), expanded=int(expanded),
                 split_points=tuple(used))

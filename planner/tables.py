@@ -24,6 +24,7 @@ import json
 import logging
 import os
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +110,14 @@ class TableCache:
         self.hits += 1
         return arrays
 
+    def _remove_stale(self, age_s: float = 3600.0) -> None:
+        """Remove temporary files of writes that never finished (a process killed while writing)."""
+        now = time.time()
+        for tmp in self.directory.glob(".*.tmp"):
+            with contextlib.suppress(OSError):
+                if now - tmp.stat().st_mtime > age_s:
+                    tmp.unlink()
+
     def store(self, name: str, key: str, arrays: dict[str, np.ndarray]) -> Path | None:
         """Write the arrays for (name, key): to a temporary file first, then renamed into place. Returns the path,
         or None when the directory cannot be written (logged; the tables still work, only not cached)."""
@@ -118,6 +127,7 @@ class TableCache:
         tmp = None
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
+            self._remove_stale()
             fd, tmp = tempfile.mkstemp(prefix=f".{name}-", suffix=".tmp", dir=self.directory)
             umask = os.umask(0)
             os.umask(umask)

@@ -79,6 +79,17 @@ class Workspace:
             self.gen = 1
         return self.gen
 
+    def reserve_gens(self, n: int) -> int:
+        """Reserve ``n`` consecutive generation numbers (for marks of several kinds in one pass, e.g. the fences of
+        planner.blockgraph in ``mark``); returns the first."""
+        if self.gen + n >= _INT32_MAX:
+            self.stamp.fill(0)
+            self.mark.fill(0)
+            self.gen = 0
+        first = self.gen + 1
+        self.gen += n
+        return first
+
     def grow_heap(self) -> None:
         """Double the queue (called when a search reports HEAP_FULL; the search is then rerun)."""
         self.resize_queue(max(2 * self.heap_n.size, 1024))
