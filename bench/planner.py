@@ -733,8 +733,8 @@ def bench_paper(cfg: Config) -> Section:
             f"two searches fan out), but wall time saved is {pct(min(line_saved), 0)} to {pct(max(line_saved), 0)}: "
             f"on this 9,000-cell grid an exact search takes {min(exact_us):.0f}-{max(exact_us):.0f} us, of which "
             f"about {trivial * 1e6:.0f} us is the fixed cost of any search call (A* between two neighbouring cells), "
-            "and every extra segment adds such a call plus split-point placement, joining the pieces (a Python "
-            "loop over the cells) and re-pricing the path; the guided split also plans on the coarse grid. So "
+            "and every extra segment adds such a call plus split-point placement, joining the pieces (loop "
+            "erasure) and re-pricing the path; the guided split also plans its coarse route. So "
             "segmenting saves time only when the searches it avoids are large: the paper's 0.1 s searches (MATLAB) "
             "were dominated by per-node work, ours are not at this size (see the default course below).")
     sec.add("")
@@ -789,7 +789,7 @@ def bench_segmented(cfg: Config, pg) -> tuple[Section, dict]:
     queries = long_queries(g, pg.main_component, cfg.seg_queries, DEFAULT_MIN_DIST, seed=3)
     variants = [(sp, n) for sp in SPLITS for n in SEG_NS]
     s0, t0_ = queries[0]
-    for h in HEURS:  # warm-up: JIT, work arrays, the coarse grid of the guided split (cached on the grid)
+    for h in HEURS:  # warm-up: JIT, work arrays, the block graph of the guided split (kept on the grid)
         astar(pg, s0, t0_, heuristic=h)
         for sp, n in variants:
             segmented_astar(pg, s0, t0_, segments=n, split=sp, heuristic=h)
@@ -841,8 +841,8 @@ def bench_segmented(cfg: Config, pg) -> tuple[Section, dict]:
             f"same query, median of {cfg.seg_reps} interleaved runs after an untimed one. Speed-up = exact time / "
             "segmented time on the same query (median over the queries); overhead = path cost over the optimum "
             f"(median / 90th percentile / worst). Exact A* (octile heuristic, every search in this table): "
-            f"{ms(median(exact_t))} ms per query (median). The guided split's time includes its coarse plan (the "
-            "coarse grid itself is built once per grid and cached).")
+            f"{ms(median(exact_t))} ms per query (median). The guided split's time includes its coarse route (the "
+            "block graph itself is built once per grid and kept).")
     sec.add("")
     rows = []
     for sp, n in variants:
@@ -1063,7 +1063,7 @@ def bench_startup(cfg: Config, default_pg, big_pg, big_build: dict, lm_info: dic
     sec.table(["numba cache", "runs", "import planner", "load default + planning grid", "first astar (octile)",
                "second astar", f"prepare_landmarks({lm_info['count']})", "first astar (landmarks)",
                "whole process"], rows)
-    sec.add("The planning-grid step includes compiling (or loading) the grid scan kernel; the first astar "
+    sec.add("The planning-grid step is the footprint inflation (scipy) and component labels; the first astar "
             "compiles (or loads) the search and path-tracing kernels and allocates the work arrays; preparing the "
             "landmarks compiles (or loads) the Dijkstra kernels, and the first landmark search its own kernel.")
     return sec
