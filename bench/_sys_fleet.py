@@ -123,6 +123,7 @@ class Site:
         proc = self.start("dispatcher", "fleet-dispatcher", "--site", SITE, *where, "--db",
                           str(self.dir / "rides.sqlite"), *extra)
         proc.wait_log("READY", timeout)
+        proc.wait_log("planner ready", timeout)  # (it serves before: measure the dispatcher, not its warm-up)
         return proc
 
     def fleet(self, name: str, n: int, *extra: str, prefix: str = "cart", speedup: float = 1.0,

@@ -31,6 +31,7 @@ import numpy as np
 from numba import njit
 
 from . import workspace
+from ._kernels import _heap_pop, _heap_push
 from .grid import Cell, CostGrid
 
 log = logging.getLogger(__name__)
@@ -125,41 +126,25 @@ def _transitions(cost, rows, cols, f, spacing):
 
 
 @njit(cache=True, nogil=True)
-def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, stamp, gen, heap_d, heap_n):
+def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, stamp, gen, hf, hg, hn):
     """Exact costs from flat cell ``source`` to the cells of rows [r_lo, r_hi) x cols [c_lo, c_hi), moving only
     inside that window (``reverse``: costs from each cell *to* ``source``, each move charged by the cell it
     leaves). ``dist``/``stamp`` are window-sized scratch (index (r - r_lo) * w + c - c_lo), valid where
-    ``stamp == gen``; the heap arrays need room for 8 entries per window cell."""
+    ``stamp == gen``; the heap arrays ``hf``/``hg``/``hn`` need room for 8 entries per window cell."""
     w = c_hi - c_lo
     s = (source // cols - r_lo) * w + (source % cols - c_lo)
     dist[s] = 0.0
     stamp[s] = gen
-    heap_d[0] = 0.0
-    heap_n[0] = s
+    hf[0] = 0.0
+    hg[0] = 0.0
+    hn[0] = s
     size = 1
     while size > 0:
-        d = heap_d[0]
-        cur = heap_n[0]
+        d = hf[0]
+        cur = hn[0]
         size -= 1
-        if size > 0:  # sift the last entry down from the root
-            ld = heap_d[size]
-            ln = heap_n[size]
-            i = 0
-            while True:
-                left = 2 * i + 1
-                if left >= size:
-                    break
-                k = left
-                if left + 1 < size and heap_d[left + 1] < heap_d[left]:
-                    k = left + 1
-                if heap_d[k] < ld:
-                    heap_d[i] = heap_d[k]
-                    heap_n[i] = heap_n[k]
-                    i = k
-                else:
-                    break
-            heap_d[i] = ld
-            heap_n[i] = ln
+        if size > 0:
+            _heap_pop(hf, hg, hn, size)
         if d > dist[cur]:
             continue
         lr = cur // w
@@ -185,18 +170,8 @@ def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, s
                 continue
             dist[nb] = nd
             stamp[nb] = gen
-            i = size
+            _heap_push(hf, hg, hn, size, nd, 0.0, nb)
             size += 1
-            while i > 0:
-                q = (i - 1) >> 1
-                if nd < heap_d[q]:
-                    heap_d[i] = heap_d[q]
-                    heap_n[i] = heap_n[q]
-                    i = q
-                else:
-                    break
-            heap_d[i] = nd
-            heap_n[i] = nb
 
 
 @njit(cache=True, nogil=True)
@@ -214,8 +189,9 @@ def _intra_edges(cost, rows, cols, f, block_ptr, block_cells):
     wt = np.empty(total, dtype=np.float64)
     dist = np.empty(f * f)
     stamp = np.zeros(f * f, dtype=np.int64)
-    heap_d = np.empty(8 * f * f + 8)
-    heap_n = np.empty(8 * f * f + 8, dtype=np.int64)
+    hf = np.empty(8 * f * f + 8)
+    hg = np.empty(8 * f * f + 8)
+    hn = np.empty(8 * f * f + 8, dtype=np.int64)
     gen = 0
     m = 0
     for k in range(nblocks):
@@ -230,8 +206,8 @@ def _intra_edges(cost, rows, cols, f, block_ptr, block_cells):
         w = c_hi - c_lo
         for i in range(lo, hi):
             gen += 1
-            _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, block_cells[i], False, dist, stamp, gen, heap_d,
-                            heap_n)
+            _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, block_cells[i], False, dist, stamp, gen, hf, hg,
+                            hn)
             for j in range(lo, hi):
                 if j == i:
                     continue
@@ -261,53 +237,16 @@ def _block_costs(cost, rows, cols, f, cell, reverse, block_ptr, block_cells):
     w = c_hi - c_lo
     dist = np.empty(f * f)
     stamp = np.zeros(f * f, dtype=np.int64)
-    heap_d = np.empty(8 * f * f + 8)
-    heap_n = np.empty(8 * f * f + 8, dtype=np.int64)
-    _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, cell, reverse, dist, stamp, 1, heap_d, heap_n)
+    hf = np.empty(8 * f * f + 8)
+    hg = np.empty(8 * f * f + 8)
+    hn = np.empty(8 * f * f + 8, dtype=np.int64)
+    _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, cell, reverse, dist, stamp, 1, hf, hg, hn)
     for j in range(lo, hi):
         t = block_cells[j]
         lt = (t // cols - r_lo) * w + (t % cols - c_lo)
         if stamp[lt] == 1:
             out[j - lo] = dist[lt]
     return out
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _push(hf, hn, size, f, n):
-    i = size
-    while i > 0:
-        q = (i - 1) >> 1
-        if f < hf[q] or (f == hf[q] and n < hn[q]):
-            hf[i] = hf[q]
-            hn[i] = hn[q]
-            i = q
-        else:
-            break
-    hf[i] = f
-    hn[i] = n
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _pop(hf, hn, size):
-    """Remove the root of a heap of ``size`` items (size already decremented)."""
-    f = hf[size]
-    n = hn[size]
-    i = 0
-    while True:
-        left = 2 * i + 1
-        if left >= size:
-            break
-        k = left
-        if left + 1 < size and (hf[left + 1] < hf[left] or (hf[left + 1] == hf[left] and hn[left + 1] < hn[left])):
-            k = left + 1
-        if hf[k] < f or (hf[k] == f and hn[k] < n):
-            hf[i] = hf[k]
-            hn[i] = hn[k]
-            i = k
-        else:
-            break
-    hf[i] = f
-    hn[i] = n
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -352,6 +291,7 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
     tc = goal % cols
     cap = indices.size + src_nodes.size + 1
     hf = np.empty(cap)
+    hg = np.zeros(cap)
     hn = np.empty(cap, dtype=np.int64)
     size = 0
     for i in range(src_nodes.size):
@@ -361,7 +301,7 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
             h = 0.0
             if astar:
                 h = _graph_h(u, node_cells, cols, hscale, tr, tc, lm_from, lm_to, goal_from, goal_to, nl)
-            _push(hf, hn, size, g[u] + h, u)
+            _heap_push(hf, hg, hn, size, g[u] + h, 0.0, u)
             size += 1
     best = np.inf
     best_exit = -1
@@ -371,7 +311,7 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
         u = hn[0]
         size -= 1
         if size > 0:
-            _pop(hf, hn, size)
+            _heap_pop(hf, hg, hn, size)
         if fu >= best:
             break
         if closed[u]:
@@ -391,7 +331,7 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
                 h = 0.0
                 if astar:
                     h = _graph_h(v, node_cells, cols, hscale, tr, tc, lm_from, lm_to, goal_from, goal_to, nl)
-                _push(hf, hn, size, nd + h, v)
+                _heap_push(hf, hg, hn, size, nd + h, 0.0, v)
                 size += 1
     return parent, g, best_exit, best, expanded
 
@@ -500,111 +440,6 @@ def _fences(cost, rows, cols, f, seeds, seed_ptr, stamp, gen0):
         m = w
         ptr[k + 1] = m
     return out[:m], ptr
-
-
-@njit(cache=True, nogil=True)
-def _route_of(parent, last, indptr, indices, weights):
-    """The nodes from a source to ``last`` along ``parent`` and the cost of the edges up to each (0 first)."""
-    n = 1
-    u = last
-    while parent[u] >= 0:
-        u = parent[u]
-        n += 1
-    nodes = np.empty(n, dtype=np.int64)
-    u = last
-    for i in range(n - 1, -1, -1):
-        nodes[i] = u
-        u = parent[u]
-    cum = np.zeros(n)
-    for i in range(1, n):
-        a = nodes[i - 1]
-        best = np.inf
-        for e in range(indptr[a], indptr[a + 1]):
-            if indices[e] == nodes[i] and weights[e] < best:
-                best = weights[e]
-        cum[i] = cum[i - 1] + best
-    return nodes, cum
-
-
-@njit(cache=True, nogil=True)
-def _fence_cells(cost, rows, cols, f, seeds):
-    """The fence around the parts of blocks that the flat cells ``seeds`` lie in: the *allowed* region is, in
-    the block of each seed, the cells connected to it inside that block; the fence is every passable cell of
-    another block 8-adjacent to an allowed cell and not allowed itself. A search that treats the fence as closed
-    stays in the allowed region: no legal move joins two parts of one block that the block itself does not join
-    (a diagonal move needs both cells beside it, which would join them), so every way out crosses a border."""
-    n = rows * cols
-    mark = np.zeros(n, dtype=np.uint8)  # 1 allowed, 2 fence
-    stack = np.empty(f * f + 1, dtype=np.int64)
-    border = []  # allowed cells on the edge of their block
-    for i in range(seeds.size):
-        u0 = seeds[i]
-        if mark[u0] != 0 or not cost[u0] < INF:
-            continue
-        br = (u0 // cols) // f * f
-        bc = (u0 % cols) // f * f
-        r1 = min(br + f, rows)
-        c1 = min(bc + f, cols)
-        mark[u0] = 1
-        top = 1
-        stack[0] = u0
-        while top > 0:
-            top -= 1
-            u = stack[top]
-            ur = u // cols
-            uc = u - ur * cols
-            if ur == br or ur == r1 - 1 or uc == bc or uc == c1 - 1:
-                border.append(u)
-            for k in range(4):
-                vr = ur + _DR[k]
-                vc = uc + _DC[k]
-                if vr < br or vr >= r1 or vc < bc or vc >= c1:
-                    continue
-                v = vr * cols + vc
-                if mark[v] == 0 and cost[v] < INF:
-                    mark[v] = 1
-                    stack[top] = v
-                    top += 1
-    out = np.empty(8 * len(border) + 1, dtype=np.int64)
-    m = 0
-    for u in border:
-        ur = u // cols
-        uc = u - ur * cols
-        for k in range(8):
-            vr = ur + _DR[k]
-            vc = uc + _DC[k]
-            if vr < 0 or vr >= rows or vc < 0 or vc >= cols:
-                continue
-            v = vr * cols + vc
-            if mark[v] == 0 and cost[v] < INF:
-                mark[v] = 2
-                out[m] = v
-                m += 1
-    return out[:m]
-
-
-@njit(cache=True, nogil=True)
-def _route_of(parent, last, indptr, indices, weights):
-    """The nodes from a source to ``last`` along ``parent`` and the cost of the edges up to each (0 first)."""
-    n = 1
-    u = last
-    while parent[u] >= 0:
-        u = parent[u]
-        n += 1
-    nodes = np.empty(n, dtype=np.int64)
-    u = last
-    for i in range(n - 1, -1, -1):
-        nodes[i] = u
-        u = parent[u]
-    cum = np.zeros(n)
-    for i in range(1, n):
-        a = nodes[i - 1]
-        best = np.inf
-        for e in range(indptr[a], indptr[a + 1]):
-            if indices[e] == nodes[i] and weights[e] < best:
-                best = weights[e]
-        cum[i] = cum[i - 1] + best
-    return nodes, cum
 
 
 class BlockGraph:
