@@ -361,83 +361,116 @@ def _route_of(parent, last, indptr, indices, weights):
 
 
 @njit(cache=True, nogil=True)
-def _fences(cost, rows, cols, f, seeds, seed_ptr, stamp, gen0):
-    """One fence per group of seed cells (group k: flat cells ``seeds[seed_ptr[k]:seed_ptr[k + 1]]``), as flat
-    cells (concatenated) and offsets. A group's *allowed* region is, in the block of each seed, the cells joined
-    to it inside that block; its fence is every passable cell of another block 8-adjacent to an allowed cell and
-    not allowed itself. A search that treats the fence as closed stays in the allowed region: no legal move joins
-    two parts of one block that the block itself does not join (a diagonal move needs both cells beside it, and
-    they would join them), so every way out crosses a block border into a fence cell.
-
-    ``stamp`` (int32 per cell) is scratch, never cleared: ``gen0 + 2k`` marks group k's allowed cells, ``gen0 + 2k +
-    1`` its fence (the caller reserves those numbers, see :meth:`planner.workspace.Workspace.reserve_gens`)."""
-    groups = seed_ptr.size - 1
+def _block_parts(cost, rows, cols, f):
+    """The parts of blocks: ``part`` (int32 per cell) numbers the cells joined inside their block (4-neighbour
+    flood fill; -1 impassable); ``out_ptr``/``out_cells`` list, for part k, the passable cells of other blocks
+    8-adjacent to it (where a search leaves it). No legal move joins two parts of one block (a diagonal move needs
+    both cells beside it, and they would join them), so every way out of a part is listed."""
+    n = rows * cols
+    part = np.full(n, -1, dtype=np.int32)
     stack = np.empty(f * f + 1, dtype=np.int64)
-    border = np.empty(f * f, dtype=np.int64)
-    cap = 1024
-    out = np.empty(cap, dtype=np.int64)
+    starts = np.empty(n + 1, dtype=np.int64)  # first cell of each part, in flood order (cells below)
+    order = np.empty(n, dtype=np.int64)
+    nparts = 0
+    m = 0
+    for br in range(0, rows, f):
+        for bc in range(0, cols, f):
+            r1 = min(br + f, rows)
+            c1 = min(bc + f, cols)
+            for r in range(br, r1):
+                for c in range(bc, c1):
+                    u0 = r * cols + c
+                    if part[u0] >= 0 or not cost[u0] < INF:
+                        continue
+                    part[u0] = nparts
+                    starts[nparts] = m
+                    top = 1
+                    stack[0] = u0
+                    while top > 0:
+                        top -= 1
+                        u = stack[top]
+                        order[m] = u
+                        m += 1
+                        ur = u // cols
+                        uc = u - ur * cols
+                        for d in range(4):
+                            vr = ur + _DR[d]
+                            vc = uc + _DC[d]
+                            if vr < br or vr >= r1 or vc < bc or vc >= c1:
+                                continue
+                            v = vr * cols + vc
+                            if part[v] < 0 and cost[v] < INF:
+                                part[v] = nparts
+                                stack[top] = v
+                                top += 1
+                    nparts += 1
+    starts[nparts] = m
+    out_ptr = np.zeros(nparts + 1, dtype=np.int64)
+    out_cells = np.empty(16, dtype=np.int32)
+    seen = np.full(n, -1, dtype=np.int32)  # last part that listed the cell
+    k_out = 0
+    for k in range(nparts):
+        for j in range(starts[k], starts[k + 1]):
+            u = order[j]
+            ur = u // cols
+            uc = u - ur * cols
+            br = ur // f * f
+            bc = uc // f * f
+            if not (ur == br or ur == min(br + f, rows) - 1 or uc == bc or uc == min(bc + f, cols) - 1):
+                continue  # inside the block: every neighbour is in the block
+            for d in range(8):
+                vr = ur + _DR[d]
+                vc = uc + _DC[d]
+                if vr < 0 or vr >= rows or vc < 0 or vc >= cols or (vr // f == ur // f and vc // f == uc // f):
+                    continue
+                v = vr * cols + vc
+                if cost[v] < INF and seen[v] != k:
+                    seen[v] = k
+                    if k_out >= out_cells.size:
+                        grown = np.empty(2 * out_cells.size, dtype=np.int32)
+                        grown[:k_out] = out_cells[:k_out]
+                        out_cells = grown
+                    out_cells[k_out] = v
+                    k_out += 1
+        out_ptr[k + 1] = k_out
+    return part, out_ptr, out_cells[:k_out].copy()
+
+
+@njit(cache=True, nogil=True)
+def _fences(part, out_ptr, out_cells, seeds, seed_ptr, stamp, gen0):
+    """One fence per group of seed cells (group k: flat cells ``seeds[seed_ptr[k]:seed_ptr[k + 1]]``), as flat
+    cells (concatenated) and offsets: the cells where a search leaves the parts of blocks the seeds lie in (see
+    :func:`_block_parts`), less those in one of these parts. A search that treats them as closed stays in those
+    parts. ``stamp`` (int32, at least one entry per part) is scratch, never cleared: ``gen0 + 2k`` marks group
+    k's parts and ``gen0 + 2k + 1`` those already listed (the caller reserves these numbers, see
+    :meth:`planner.workspace.Workspace.reserve_gens`)."""
+    groups = seed_ptr.size - 1
+    out = np.empty(1024, dtype=np.int64)
     ptr = np.zeros(groups + 1, dtype=np.int64)
     m = 0
     for k in range(groups):
-        allowed = gen0 + 2 * k
-        fenced = gen0 + 2 * k + 1
+        mine = gen0 + 2 * k
+        listed = mine + 1
         for i in range(seed_ptr[k], seed_ptr[k + 1]):
-            u0 = seeds[i]
-            if stamp[u0] == allowed or not cost[u0] < INF:
+            p = part[seeds[i]]
+            if p >= 0:
+                stamp[p] = mine
+        for i in range(seed_ptr[k], seed_ptr[k + 1]):
+            p = part[seeds[i]]
+            if p < 0 or stamp[p] == listed:
                 continue
-            br = (u0 // cols) // f * f
-            bc = (u0 % cols) // f * f
-            r1 = min(br + f, rows)
-            c1 = min(bc + f, cols)
-            stamp[u0] = allowed
-            top = 1
-            stack[0] = u0
-            nb = 0
-            while top > 0:  # the cells joined to the seed inside its block
-                top -= 1
-                u = stack[top]
-                ur = u // cols
-                uc = u - ur * cols
-                if ur == br or ur == r1 - 1 or uc == bc or uc == c1 - 1:
-                    border[nb] = u
-                    nb += 1
-                for d in range(4):
-                    vr = ur + _DR[d]
-                    vc = uc + _DC[d]
-                    if vr < br or vr >= r1 or vc < bc or vc >= c1:
-                        continue
-                    v = vr * cols + vc
-                    if stamp[v] != allowed and cost[v] < INF:
-                        stamp[v] = allowed
-                        stack[top] = v
-                        top += 1
-            for j in range(nb):  # their neighbours across the block's border
-                u = border[j]
-                ur = u // cols
-                uc = u - ur * cols
-                for d in range(8):
-                    vr = ur + _DR[d]
-                    vc = uc + _DC[d]
-                    outside = vr < br or vr >= r1 or vc < bc or vc >= c1
-                    if not (outside and 0 <= vr < rows and 0 <= vc < cols):
-                        continue
-                    v = vr * cols + vc
-                    if stamp[v] != allowed and stamp[v] != fenced and cost[v] < INF:
-                        stamp[v] = fenced
-                        if m >= cap:
-                            cap *= 2
-                            grown = np.empty(cap, dtype=np.int64)
-                            grown[:m] = out[:m]
-                            out = grown
-                        out[m] = v
-                        m += 1
-        # A cell fenced before a later seed of the group made it allowed is not a fence cell after all.
-        w = ptr[k]
-        for i in range(ptr[k], m):
-            if stamp[out[i]] == fenced:
-                out[w] = out[i]
-                w += 1
-        m = w
+            stamp[p] = listed
+            for j in range(out_ptr[p], out_ptr[p + 1]):
+                v = out_cells[j]
+                q = part[v]
+                if stamp[q] == mine or stamp[q] == listed:
+                    continue  # a part of this group: not a way out
+                if m >= out.size:
+                    grown = np.empty(2 * out.size, dtype=np.int64)
+                    grown[:m] = out[:m]
+                    out = grown
+                out[m] = v
+                m += 1
         ptr[k + 1] = m
     return out[:m], ptr
 
@@ -448,10 +481,11 @@ class BlockGraph:
     ``cells``: flat cell of each node; ``indptr``/``indices``/``weights``: the directed edges (CSR);
     ``block_ptr``: the nodes of block k (row-major index of the block) are ``block_ptr[k]:block_ptr[k + 1]``;
     ``lm_from``/``lm_to``: (nodes, LANDMARKS) graph distances from and to a few landmark nodes (farthest-point
-    picks), which make the coarse A* a landmark (ALT) search (unreachable: ``SENTINEL``).
+    picks), which make the coarse A* a landmark (ALT) search (unreachable: ``SENTINEL``); ``part``/``out_ptr``/
+    ``out_cells``: the parts of blocks and where each is left (see :func:`_block_parts`), for the fences.
     """
 
-    TABLES = ("cells", "indptr", "indices", "weights", "block_ptr", "lm_from", "lm_to")
+    TABLES = ("cells", "indptr", "indices", "weights", "block_ptr", "lm_from", "lm_to", "part", "out_ptr", "out_cells")
     LANDMARKS = 8
 
     def __init__(self, grid: CostGrid, factor: int, tables: dict[str, np.ndarray] | None = None):
@@ -500,6 +534,7 @@ class BlockGraph:
         self.indices = dst.astype(np.int64)
         self.weights = w.astype(np.float64)
         self._landmarks(src, dst, w)
+        self.part, self.out_ptr, self.out_cells = _block_parts(grid.flat, grid.rows, grid.cols, f)
 
     def _landmarks(self, src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> None:
         """Distances from and to ``LANDMARKS`` nodes picked farthest-first in the largest part of the graph."""
@@ -585,13 +620,13 @@ class BlockGraph:
 
     def fences(self, groups: list[np.ndarray]) -> list[np.ndarray]:
         """For each array of flat cells, the fence around the parts of blocks those cells lie in (see
-        :func:`_fences`): closed to a search, it keeps the search where those cells are."""
+        :func:`_fences`): closed to a search, it keeps the search in those parts."""
         g = self.grid
         seeds = np.concatenate(groups).astype(np.int64) if groups else np.zeros(0, dtype=np.int64)
         seed_ptr = np.cumsum([0] + [len(a) for a in groups]).astype(np.int64)
         ws = workspace.get(g.rows * g.cols)
         gen0 = ws.reserve_gens(2 * len(groups))
-        cells, ptr = _fences(g.flat, g.rows, g.cols, self.factor, seeds, seed_ptr, ws.mark, gen0)
+        cells, ptr = _fences(self.part, self.out_ptr, self.out_cells, seeds, seed_ptr, ws.mark, gen0)
         return [cells[ptr[k] : ptr[k + 1]] for k in range(len(groups))]
 
     @property
