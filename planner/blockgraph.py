@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -475,6 +476,17 @@ def _fences(part, out_ptr, out_cells, seeds, seed_ptr, stamp, gen0):
     return out[:m], ptr
 
 
+class CoarseRoute(NamedTuple):
+    """A route on the block graph: ``cells`` the flat cells of the nodes it passes (start and goal excluded),
+    ``cum`` the cost from the start to each, ``cost`` the whole route's cost (a real path's: at least the
+    optimum), ``expanded`` the graph nodes its search expanded."""
+
+    cells: np.ndarray
+    cum: np.ndarray
+    cost: float
+    expanded: int
+
+
 class BlockGraph:
     """Entrances on the borders of ``factor x factor`` blocks, joined by exact local costs (see module doc).
 
@@ -583,10 +595,9 @@ class BlockGraph:
     def block_of(self, cell: Cell) -> int:
         return (cell[0] // self.factor) * self.bcols + cell[1] // self.factor
 
-    def route(self, start: Cell, goal: Cell) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """The coarse route from ``start`` to ``goal``: the flat cells of the nodes it passes (start and goal
-        excluded), the cost from ``start`` to each, and the route's whole cost (the cost of a real path, at least
-        the optimum); None when the two share a block (no guide needed) or no route exists."""
+    def route(self, start: Cell, goal: Cell) -> CoarseRoute | None:
+        """The coarse route from ``start`` to ``goal`` (see :class:`CoarseRoute`); None when the two share a block
+        (no guide needed) or no route exists."""
         g = self.grid
         if self.block_of(start) == self.block_of(goal):
             return None
@@ -608,7 +619,7 @@ class BlockGraph:
         goal_to = np.min(self.lm_to[dst_nodes] + fwd_t[:, None], axis=0)
         goal_from = np.where(goal_from < SENTINEL, goal_from, SENTINEL)
         goal_to = np.where(goal_to < SENTINEL, goal_to, SENTINEL)
-        parent, _, exit_node, total, self.last_expanded = _graph_search(
+        parent, _, exit_node, total, expanded = _graph_search(
             self.indptr, self.indices, self.weights, self.cells, g.cols, g.min_cost, t, self.lm_from, self.lm_to,
             goal_from, goal_to, src_nodes[ok_s], src_cost[ok_s], dst_nodes[ok_t], dst_cost[ok_t])
         if exit_node < 0:
@@ -616,7 +627,7 @@ class BlockGraph:
         nodes, cum = _route_of(parent, exit_node, self.indptr, self.indices, self.weights)
         first = int(np.flatnonzero(src_nodes[ok_s] == nodes[0])[0])
         cum = cum + src_cost[ok_s][first]
-        return self.cells[nodes], cum, float(total)
+        return CoarseRoute(self.cells[nodes], cum, float(total), int(expanded))
 
     def fences(self, groups: list[np.ndarray]) -> list[np.ndarray]:
         """For each array of flat cells, the fence around the parts of blocks those cells lie in (see

@@ -52,23 +52,23 @@ def default_block_size(grid: CostGrid) -> int:
 def guided_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int,
                         factor: int | None = None) -> tuple[list[Cell], int]:
     """N - 1 split points on the coarse route of the grid's block graph (see planner.blockgraph), cut at equal
-    fractions of its cost; returns (points, nodes on the coarse route). None are needed (an empty list) when
-    start and goal share a block.
+    fractions of its cost; returns (points, graph nodes expanded). None are needed (an empty list) when start
+    and goal share a block.
     """
-    points, _, nodes = _guided_plan(grid, start, goal, segments, factor)
-    return points, nodes
+    points, _, expanded = _guided_plan(grid, start, goal, segments, factor)
+    return points, expanded
 
 
 def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor: int | None
                  ) -> tuple[list[Cell], list[np.ndarray], int]:
     """Split points on the coarse route, the fence of each segment (the cells around the parts of blocks that its
     part of the route passes through: its A* stays inside them, where that part of the coarse route runs, so the
-    segment costs at most that part of the route) and the number of route nodes."""
+    segment costs at most that part of the route) and the graph nodes its search expanded."""
     graph = grid.block_graph(factor or default_block_size(grid))
     found = graph.route(start, goal)
     if found is None:
         return [], [], 0
-    flat, cum, total = found
+    flat, cum, total = found.cells, found.cum, found.cost
     s, t = start[0] * grid.cols + start[1], goal[0] * grid.cols + goal[1]
     cut = [0]
     for k in range(1, segments):
@@ -86,7 +86,7 @@ def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor:
             part.append(np.array([t]))
         groups.append(np.concatenate(part))
     fences = graph.fences(groups)
-    return points, fences, len(flat)
+    return points, fences, found.expanded
 
 
 def join_cells(pieces: list[np.ndarray], cols: int | None = None, scratch: np.ndarray | None = None) -> np.ndarray:

@@ -178,7 +178,7 @@ def test_coarse_route_costs_a_real_path_and_guided_costs_no_more(case, factor):
     if found is None:  # same block: no guide needed
         assert (start[0] // factor, start[1] // factor) == (goal[0] // factor, goal[1] // factor)
         return
-    _, cum, total = found
+    cum, total = found.cum, found.cost
     assert total >= best.cost - 1e-9  # the coarse route is a path a cart can drive...
     assert np.all(np.diff(cum) >= 0) and cum[-1] <= total + 1e-9
     guided = segmented_astar(grid, start, goal, segments=4, split="guided", coarse_factor=factor)

@@ -51,7 +51,7 @@ def test_landmarks_and_block_graph_read_back_give_the_same_searches(cache):
     a, b = (tuple(int(v) for v in cells[i]) for i in (0, len(cells) - 1))
     assert astar(other, a, b, heuristic="landmarks").cost == pytest.approx(astar(grid, a, b, heuristic="octile").cost)
     r1, r2 = graph.route(a, b), graph2.route(a, b)
-    assert np.array_equal(r1[0], r2[0]) and r1[2] == r2[2]
+    assert np.array_equal(r1.cells, r2.cells) and r1.cost == r2.cost
 
 
 def test_a_changed_course_or_footprint_is_a_different_key(cache):
