@@ -14,10 +14,13 @@ are compiled into their cache by ``make`` before (as after any ``make``). Times 
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 import shutil
 import tempfile
 import time
+
+import psutil
 
 import schemas
 from dispatcher.ride_cli import Client, Unavailable
@@ -38,6 +41,11 @@ def one_start(cache_args: list[str], timeout: float = 240.0) -> dict[str, float]
         t0 = time.perf_counter()
         disp = site.start("dispatcher", "fleet-dispatcher", "--site", "demo", "--listen", site.endpoint, "--db",
                           str(site.dir / "rides.sqlite"), "--settle-s", "0", *cache_args)
+        proc = psutil.Process(disp.pid)
+
+        def cpu() -> float:  # the dispatcher's CPU seconds so far (all its threads)
+            t = proc.cpu_times()
+            return t.user + t.system
         session = site.session()
         client = Client(session, "demo", timeout=1.0, sender="bench-startup")
         clock = OrderClock(session, schemas.Keys("demo"))
@@ -46,6 +54,7 @@ def one_start(cache_args: list[str], timeout: float = 240.0) -> dict[str, float]
             with contextlib.suppress(Unavailable):
                 client.fleet()
                 answered = time.perf_counter() - t0
+                answered_cpu = cpu()
             if answered is None:
                 time.sleep(0.2)
         if answered is None:
@@ -57,11 +66,13 @@ def one_start(cache_args: list[str], timeout: float = 240.0) -> dict[str, float]
         if got is None:
             raise RuntimeError("the ride was never ordered")
         planned = got - t0
+        planned_cpu = cpu()
         log = disp.log_text()
         m = re.search(r"planner ready in ([0-9.]+) s", log)
         ready_in = float(m.group(1)) if m else float("nan")
         return {"answered": answered, "accepted": accepted, "planned": planned, "ready_in": ready_in,
-                "state": ride.state}
+                "state": ride.state, "answered_cpu": answered_cpu, "planned_cpu": planned_cpu,
+                "load": os.getloadavg()[0]}
 
 
 def run(quick: bool) -> list[Section]:
@@ -85,21 +96,31 @@ def run(quick: bool) -> list[Section]:
     for label, key in (("warm cache", "warm"), ("cold cache (empty directory)", "cold"), ("no cache", "off")):
         rs = results[key]
         rows.append([label, len(rs), f"{median([r['answered'] for r in rs]):.2f}",
-                     f"{max(r['answered'] for r in rs):.2f}", f"{median([r['accepted'] for r in rs]):.2f}",
-                     f"{median([r['planned'] for r in rs]):.2f}", f"{max(r['planned'] for r in rs):.2f}",
-                     f"{median([r['ready_in'] for r in rs]):.2f}"])
+                     f"{max(r['answered'] for r in rs):.2f}", f"{median([r['answered_cpu'] for r in rs]):.2f}",
+                     f"{median([r['accepted'] for r in rs]):.2f}", f"{median([r['planned'] for r in rs]):.2f}",
+                     f"{max(r['planned'] for r in rs):.2f}", f"{median([r['planned_cpu'] for r in rs]):.2f}",
+                     f"{median([r['ready_in'] for r in rs]):.2f}", f"{median([r['load'] for r in rs]):.1f}"])
     sec.table(["table cache", "starts", "first answer s (median)", "first answer s (worst)",
-               "ride accepted s (median)", "first planned route s (median)", "first planned route s (worst)",
-               "planner ready after the core (log), s"], rows)
+               "dispatcher CPU s by the first answer", "ride accepted s (median)", "first planned route s (median)",
+               "first planned route s (worst)", "dispatcher CPU s by the first route",
+               "planner ready after the core (log), s", "load average"], rows)
+    sec.add("On a shared machine the wall times grow with the load (last column: 1-minute load average of a "
+            "2-core machine); the dispatcher's own CPU seconds up to each moment (all its threads: the warm-up "
+            "thread runs beside the main loop) are what a quiet machine would take, give or take the waits "
+            "(the cart's and client's reconnection, at most 1 s each).")
+    sec.add("")
     warm = results["warm"]
     cold = results["cold"]
     wa, wp = max(r["answered"] for r in warm), max(r["planned"] for r in warm)
     ca = max(r["answered"] for r in cold)
+    wac, wpc, cac = (median([r[k] for r in rs]) for rs, k in ((warm, "answered_cpu"), (warm, "planned_cpu"),
+                                                                (cold, "answered_cpu")))
     sec.add(f"**Goals**: warm cache, answering within {ANSWER_GOAL_S:.0f} s of the start: worst {wa:.2f} s "
             f"(**{'met' if wa <= ANSWER_GOAL_S else 'not met'}**), planning within {PLAN_GOAL_S:.0f} s: worst "
             f"{wp:.2f} s (**{'met' if wp <= PLAN_GOAL_S else 'not met'}**); cold cache, answering within "
             f"{ANSWER_GOAL_S:.0f} s: worst {ca:.2f} s (**{'met' if ca <= ANSWER_GOAL_S else 'not met'}**), planning "
-            "once the tables are built (the column before last; the log shows each table's progress). A ride asked "
-            "for before the planner is ready is accepted and journaled at once (state "
-            f"`{cold[0]['state']}`), and assigned when it is.")
+            "once the tables are built (the log shows each table's progress). In CPU seconds of the dispatcher: "
+            f"{wac:.2f} s to the first answer and {wpc:.2f} s to the first route with a warm cache, {cac:.2f} s to "
+            "the first answer with a cold one. A ride asked for before the planner is ready is accepted and "
+            f"journaled at once (state `{cold[0]['state']}`), and assigned when it is.")
     return [sec]

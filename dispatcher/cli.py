@@ -130,10 +130,13 @@ def main(argv: list[str] | None = None) -> int:
         except RouteError as exc:
             print(f"fleet-dispatcher: {exc}", file=sys.stderr)
             return 2
-        log.info("planning grid and ride book ready in %.2f s; preparing the planner's tables in the background "
-                 "(cache: %s)", time.perf_counter() - t0, core.planner.cache.directory if core.planner.cache
-                 else "off")
-        core.planner.prepare_in_background(landmarks=0 if args.no_warmup else 8, places=not args.no_warmup)
+        log.info("planning grid and ride book ready in %.2f s (table cache: %s)", time.perf_counter() - t0,
+                 core.planner.cache.directory if core.planner.cache else "off")
+        core.planner.ready = False  # until the warm-up below has the tables: rides are queued, not assigned
+
+        def warm_up() -> None:  # once the dispatcher serves, so that it does not slow the first answers
+            log.info("preparing the planner's tables in the background")
+            core.planner.prepare_in_background(landmarks=0 if args.no_warmup else 8, places=not args.no_warmup)
         if args.rrd or args.rerun_grpc:
             from .viz import FleetViz
 
@@ -143,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda signum, _f: (log.info("received %s: stopping", signal.Signals(signum).name),
                                                    stop.set()))
-        node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz)
+        node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz, on_serving=warm_up)
         node.run(stop)
         if node.fatal:
             print(f"fleet-dispatcher: {node.fatal}", file=sys.stderr)

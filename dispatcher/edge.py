@@ -39,7 +39,8 @@ class DispatcherNode:
     """Runs the core over an open session until ``stop`` is set. ``viz`` (optional) gets a snapshot per tick."""
 
     def __init__(self, session: zenoh.Session, keys: schemas.Keys, core: Dispatcher, journal: Journal,
-                 viz=None, tick_s: float = 0.1, on_tick: Callable[[float], None] | None = None):
+                 viz=None, tick_s: float = 0.1, on_tick: Callable[[float], None] | None = None,
+                 on_serving: Callable[[], None] | None = None):
         self.session = session
         self.keys = keys
         self.core = core
@@ -47,6 +48,7 @@ class DispatcherNode:
         self.viz = viz
         self.tick_s = tick_s
         self.on_tick = on_tick
+        self.on_serving = on_serving  # called once every key is declared, before the first event is handled
         self.events: queue.Queue = queue.Queue(MAX_QUEUE)
         self.stamp = core.stamp  # one sender, one sequence
         self.rejected = 0
@@ -95,6 +97,8 @@ class DispatcherNode:
             entities.append(poses)
             log.info("dispatcher %s serving site %s", self.core.cfg.dispatcher_id, self.keys.site)
             print("READY", flush=True)
+            if self.on_serving is not None:
+                self.on_serving()
             next_tick = time.monotonic()
             while not stop.is_set() and self.fatal is None:
                 timeout = max(0.0, next_tick - time.monotonic())

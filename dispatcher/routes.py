@@ -7,6 +7,7 @@ terrain-weighted cells (1 per metre on cart paths at 1 m resolution); travel tim
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
 import threading
@@ -88,11 +89,8 @@ class RoutePlanner:
             names = sorted(self.course.places)
             if names and not self._stopping.is_set():  # loads (or compiles) the search, smoothing, traffic kernels
                 self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]))
-            # What assignment, pull-offs and traffic import on first use, loaded here rather than on a ride.
-            import scipy.ndimage
-            import scipy.optimize
-            import scipy.spatial  # noqa: F401
-
+            for module in ("scipy.ndimage", "scipy.optimize", "scipy.spatial"):  # what assignment, pull-offs
+                importlib.import_module(module)  # and traffic import on first use: loaded here, not on a ride
         except Exception:  # never leave the dispatcher without planning: it falls back to exact A*
             log.exception("planner: preparing the tables failed; routes are planned by exact A*")
             self.method = "exact"
@@ -128,7 +126,11 @@ class RoutePlanner:
     def _trial_route(self, a: tuple[int, int], b: tuple[int, int]) -> None:
         from .traffic import TrafficManager  # (a trial manager of its own: the core's is not touched here)
 
-        route = self._plan(a, b, None, self.method)  # (with the tables, though ready is not set yet)
+        try:
+            route = self._plan(a, b, None, self.method)  # (with the tables, though ready is not set yet)
+        except RouteError as exc:
+            log.warning("planner: the trial route from the first place to the last failed: %s", exc)
+            return
         TrafficManager(1.0, 0.0).plan("warm-up", route.waypoints, [], 0.0)
 
     # --- locations -----------------------------------------------------------------------------------------
