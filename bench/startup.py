@@ -43,9 +43,10 @@ def one_start(cache_args: list[str], timeout: float = 240.0) -> dict[str, float]
                           str(site.dir / "rides.sqlite"), "--settle-s", "0", *cache_args)
         proc = psutil.Process(disp.pid)
 
-        def cpu() -> float:  # the dispatcher's CPU seconds so far (all its threads)
+        def cpu() -> tuple[float, float]:  # the dispatcher's CPU seconds so far: all its threads, its main thread
             t = proc.cpu_times()
-            return t.user + t.system
+            main = next((th for th in proc.threads() if th.id == proc.pid), None)
+            return t.user + t.system, (main.user_time + main.system_time) if main else float("nan")
         session = site.session()
         client = Client(session, "demo", timeout=1.0, sender="bench-startup")
         clock = OrderClock(session, schemas.Keys("demo"))
@@ -71,8 +72,8 @@ def one_start(cache_args: list[str], timeout: float = 240.0) -> dict[str, float]
         m = re.search(r"planner ready in ([0-9.]+) s", log)
         ready_in = float(m.group(1)) if m else float("nan")
         return {"answered": answered, "accepted": accepted, "planned": planned, "ready_in": ready_in,
-                "state": ride.state, "answered_cpu": answered_cpu, "planned_cpu": planned_cpu,
-                "load": os.getloadavg()[0]}
+                "state": ride.state, "answered_cpu": answered_cpu[0], "planned_cpu": planned_cpu[0],
+                "planned_main_cpu": planned_cpu[1], "load": os.getloadavg()[0]}
 
 
 def run(quick: bool) -> list[Section]:
@@ -98,16 +99,18 @@ def run(quick: bool) -> list[Section]:
         rows.append([label, len(rs), f"{median([r['answered'] for r in rs]):.2f}",
                      f"{max(r['answered'] for r in rs):.2f}", f"{median([r['answered_cpu'] for r in rs]):.2f}",
                      f"{median([r['accepted'] for r in rs]):.2f}", f"{median([r['planned'] for r in rs]):.2f}",
-                     f"{max(r['planned'] for r in rs):.2f}", f"{median([r['planned_cpu'] for r in rs]):.2f}",
+                     f"{max(r['planned'] for r in rs):.2f}", f"{median([r['planned_cpu'] for r in rs]):.2f} "
+                     f"({median([r['planned_main_cpu'] for r in rs]):.2f})",
                      f"{median([r['ready_in'] for r in rs]):.2f}", f"{median([r['load'] for r in rs]):.1f}"])
     sec.table(["table cache", "starts", "first answer s (median)", "first answer s (worst)",
                "dispatcher CPU s by the first answer", "ride accepted s (median)", "first planned route s (median)",
-               "first planned route s (worst)", "dispatcher CPU s by the first route",
+               "first planned route s (worst)", "dispatcher CPU s by the first route (main thread)",
                "planner ready after the core (log), s", "load average"], rows)
     sec.add("On a shared machine the wall times grow with the load (last column: 1-minute load average of a "
-            "2-core machine); the dispatcher's own CPU seconds up to each moment (all its threads: the warm-up "
-            "thread runs beside the main loop) are what a quiet machine would take, give or take the waits "
-            "(the cart's and client's reconnection, at most 1 s each).")
+            "2-core machine). The dispatcher's own CPU seconds up to each moment show what it needs: in all its "
+            "threads, and (in brackets) in its main thread, which answers and plans the ride while the warm-up "
+            "thread (tables, kernels, then the travel times to every place) runs beside it, on the other core of "
+            "a quiet machine; add the waits (the cart's and client's reconnection, at most 1 s each).")
     sec.add("")
     warm = results["warm"]
     cold = results["cold"]

@@ -89,8 +89,6 @@ class RoutePlanner:
             names = sorted(self.course.places)
             if names and not self._stopping.is_set():  # loads (or compiles) the search, smoothing, traffic kernels
                 self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]))
-            for module in ("scipy.ndimage", "scipy.optimize", "scipy.spatial"):  # what assignment, pull-offs
-                importlib.import_module(module)  # and traffic import on first use: loaded here, not on a ride
         except Exception:  # never leave the dispatcher without planning: it falls back to exact A*
             log.exception("planner: preparing the tables failed; routes are planned by exact A*")
             self.method = "exact"
@@ -98,6 +96,8 @@ class RoutePlanner:
         self.ready = True
         log.info("planner ready in %.1f s (cache: %s)", self.ready_s,
                  f"{self.cache.hits} tables read, {self.cache.misses} built" if self.cache else "off")
+        for module in ("scipy.ndimage", "scipy.optimize", "scipy.spatial"):  # what assignment, pull-offs and
+            importlib.import_module(module)  # traffic import on first use: loaded here rather than on a ride
         if places:
             names = sorted(self.course.places)
             for i, name in enumerate(names, 1):

@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels
 from .errors import CostGridError, ImpassableError, OutsideGridError
 
 Cell = tuple[int, int]
@@ -88,6 +87,7 @@ class CostGrid:
     @property
     def moves(self) -> np.ndarray:
         """Per cell, the byte of legal moves (see :func:`planner._kernels.move_mask`), built on first use."""
+        from . import _kernels  # (on first use: numba costs a start-up 0.4 s)
         if self._moves is None:
             self._moves = _kernels.move_mask(self.flat, self.rows, self.cols)
         return self._moves
@@ -97,6 +97,7 @@ class CostGrid:
         the ring of buckets must span the largest rise of f in one move, sqrt 2 x the largest cost, plus the
         heuristic's largest change (sqrt 2 x the cheapest cost for the octile distance; up to the cost of the
         move back, plus float32 slack, for landmarks)."""
+        from . import _kernels  # (on first use: numba costs a start-up 0.4 s)
         from .workspace import BUCKETS
 
         rise = SQRT2 * self.max_cost

@@ -11,8 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import brake_limits, drive_times
-
 
 @dataclass(frozen=True)
 class Limits:
@@ -50,6 +48,7 @@ def corner_limits(points: np.ndarray, vmax: float, limits: Limits) -> np.ndarray
 def speed_limits(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
     """Highest speed at each point: corners, coming to rest at ``rest`` points (a boolean mask; the last point
     always), and able to brake in time for every limit ahead."""
+    from ._kernels import brake_limits
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     limit = corner_limits(pts, vmax, limits)
     if rest is not None:
@@ -63,6 +62,7 @@ def speed_limits(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarr
 def pass_times(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
     """Seconds from leaving the first point (at rest) to reaching each point, under the speed limits and the
     acceleration limit, stopping at every ``rest`` point (dwell not included)."""
+    from ._kernels import drive_times
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     n = len(pts)
     if n == 1:

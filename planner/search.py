@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, workspace
+from . import workspace
 from .errors import NoPathError, PlanningError
 from .grid import Cell, CostGrid
 
@@ -58,6 +58,7 @@ def path_cost(grid: Any, cells: np.ndarray) -> float:
 
 def step_costs(grid: CostGrid, cells: np.ndarray) -> np.ndarray:
     """Per-cell cost of entering ``cells[i]`` from ``cells[i-1]`` (0 for the first cell; inf for illegal moves)."""
+    from . import _kernels
     cells = np.ascontiguousarray(cells, dtype=np.int64).reshape(-1, 2)
     out = np.zeros(cells.shape[0], dtype=np.float64)
     if cells.shape[0] >= 2:
@@ -76,6 +77,7 @@ def _search(grid: CostGrid, s: int, t: int, mode: int, lm=None, act=_NONE, rever
     """Run :func:`planner._kernels.search_kernel` in this thread's workspace, growing the queue (or widening its
     buckets) and rerunning when a search needs it. ``fence``: flat cells the search treats as closed (it never
     enters them). Returns (workspace, status, expanded)."""
+    from . import _kernels
     ws = workspace.get(grid.rows * grid.cols)
     hcache = ws.ensure_hcache() if mode == _kernels.LANDMARKS else ws.g
     table = lm.table if lm is not None else _NO_LANDMARKS
@@ -106,6 +108,7 @@ def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto", fence: n
     ``heuristic``: "octile" (octile distance x cheapest cost), "landmarks" (needs grid.prepare_landmarks()), or
     "auto" (landmarks when prepared, else octile). ``fence``: flat cells not to enter (see :func:`_search`).
     """
+    from . import _kernels
     if heuristic not in HEURISTICS:
         raise PlanningError(f"heuristic must be one of {', '.join(HEURISTICS)}, got {heuristic!r}")
     lm = grid.landmarks if heuristic != "octile" else None
@@ -155,6 +158,7 @@ def distance_field(cost: Any, source: Any, reverse: bool = False) -> np.ndarray:
     With ``reverse=True`` it is the cost *from* every cell *to* ``source`` instead (the two differ because a move
     is charged by the cell it enters). One call answers "how far is every cart from this pickup".
     """
+    from . import _kernels
     grid, source, _ = _resolve(cost, source, None)
     s = grid.check(source, "source")
     ws, _, _ = _search(grid, s, -1, _kernels.DIJKSTRA, reverse=reverse)
@@ -170,6 +174,7 @@ def costs_to(cost: Any, cells: Any, goal: Any) -> np.ndarray:
     cost of asking for a few carts near a pickup is far less than a full field. Cells outside the grid or on
     impassable ground get inf.
     """
+    from . import _kernels
     grid, goal, _ = _resolve(cost, goal, None)
     t = grid.check(goal, "goal")
     arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, workspace
+from . import workspace
 from .errors import NoPathError, PlanningError
 from .grid import Cell, CostGrid
 from .search import Path, _resolve, _run_astar, step_costs
@@ -96,6 +96,7 @@ def join_cells(pieces: list[np.ndarray], cols: int | None = None, scratch: np.nd
     two visits is cut out (both ends are the same cell, so every remaining step is still an 8-neighbour move).
     ``cols`` and ``scratch`` (int32, at least rows x cols, e.g. a workspace's ``parent``) spare an allocation.
     """
+    from . import _kernels
     cells = np.concatenate([pieces[0]] + [p[1:] for p in pieces[1:]], axis=0).astype(np.int64).reshape(-1, 2)
     if cols is None or scratch is None:
         lo = cells.min(axis=0)

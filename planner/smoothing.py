@@ -16,13 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels
 from .grid import CostGrid
 from .search import Path, step_costs
 
 
 def shortcut(cost: Any, path: Path | np.ndarray) -> np.ndarray:
     """Vertices (M, 2) of (row, col) of the shortcut path; first and last cells are kept."""
+    from . import _kernels
     grid = CostGrid.of(cost)
     cells = np.ascontiguousarray(path.cells if isinstance(path, Path) else path, dtype=np.int64)
     if cells.shape[0] <= 2:
@@ -36,6 +36,7 @@ def drop_jogs(cost: Any, vertices: np.ndarray, min_segment_cells: float = 2.5) -
     passable. Such jogs come from the grid (a one-cell step onto a cart path) and would ask a cart for a turn
     tighter than it can drive. The result may cost a little more than the input; it stays collision-free.
     """
+    from . import _kernels
     grid = CostGrid.of(cost)
     v = [tuple(int(a) for a in row) for row in np.asarray(vertices, dtype=np.int64)]
     changed = True
@@ -54,6 +55,7 @@ def drop_jogs(cost: Any, vertices: np.ndarray, min_segment_cells: float = 2.5) -
 
 def polyline_cost(cost: Any, vertices: np.ndarray) -> float:
     """Cost of the straight segments joining ``vertices`` (grid units); inf if a segment is blocked."""
+    from . import _kernels
     grid = CostGrid.of(cost)
     v = np.asarray(vertices, dtype=np.int64)
     return float(sum(_kernels.line_cost(grid.flat, grid.rows, grid.cols, int(a[0]), int(a[1]), int(b[0]), int(b[1]))

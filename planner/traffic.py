@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ._kernels import safe_intervals_kernel, sipp_kernel
 from .kinematics import Limits, pass_times
 
 if TYPE_CHECKING:
@@ -346,6 +345,7 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     a conflict (stopping and starting take time the pass only estimates) the pass is repeated with wider time
     margins.
     """
+    from ._kernels import safe_intervals_kernel, sipp_kernel
     limits = limits or Limits()
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     skip = {owner, *ignore}
