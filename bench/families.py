@@ -161,7 +161,8 @@ def run(quick: bool) -> list[Section]:
                      f"{pct(median(go), 2)} / {pct(float(np.percentile(go, 90)), 2)} / {pct(max(go), 2)}",
                      xr(median(r["speed"][l6])),
                      f"{pct(median(lo), 2)} / {pct(float(np.percentile(lo, 90)), 2)} / {pct(max(lo), 2)}",
-                     f"{sum(a > b + 1e-9 for a, b in zip(go, lo, strict=True))} / {len(go)}"])
+                     f"{sum(a > b + 1e-9 for a, b in zip(go, lo, strict=True))} / {len(go)} (by at most "
+                     f"{max([a - b for a, b in zip(go, lo, strict=True)] + [0.0]):.2f} points)"])
     sec.add("### N = 6 on every map")
     sec.add("")
     sec.table(["map", "cells", "exact A* ms (median)", "guided speed-up (median)", "guided speed-up (10th pct)",
