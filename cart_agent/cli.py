@@ -46,6 +46,7 @@ DEFAULTS = {
     "wait": False,
     "fleet": 0,
     "log_level": "info",
+    "rider_aboard": None,
     "zenoh_config": None,
 }
 
@@ -66,6 +67,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="a TOML file with a [cart] table of these settings")
     p.add_argument("--fleet", type=int, help="run N simulated carts in this one process (load tests): ids ID-001..")
     p.add_argument("--log-level", help="debug, info, warning or error (default info)")
+    p.add_argument("--rider-aboard", metavar="RIDE", help="simulation only: the cart starts with the rider of this "
+                   "ride in it (an agent restarted where it stood, with its rider still sitting there)")
     return p
 
 
@@ -93,6 +96,8 @@ def load_settings(argv: list[str] | None) -> dict:
     try:
         schemas.check_id(settings["id"], "cart id")
         schemas.check_id(settings["site"], "site")
+        if settings.get("rider_aboard"):
+            schemas.check_id(settings["rider_aboard"], "--rider-aboard ride id")
     except schemas.SchemaError as exc:
         raise ConfigError(str(exc)) from None
     if not (math.isfinite(float(settings["speedup"])) and 0.01 <= float(settings["speedup"]) <= 1000):
@@ -192,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
         cores = [CartCore(cid, keys, SimulatedVehicle(x, y, heading, battery=float(settings["battery"])),
                           speedup=float(settings["speedup"]), mono=mono)
                  for cid, (x, y) in zip(ids, poses, strict=True)]
+        if settings.get("rider_aboard"):
+            for core in cores:
+                core.executor.aboard = settings["rider_aboard"]
         CartNode(session, keys, cores).run(stop)
     finally:
         session.close()

@@ -174,7 +174,7 @@ class CartCore:
             order_status=ex.status, ride_id=order.ride_id if order else None, waypoint_index=ex.waypoint_index,
             stops_done=ex.stops_done, last_action=ex.last_action, errors=ex.errors,
             rejected_messages=self.rejected_messages, odometer_m=getattr(self.vehicle, "odometer_m", 0.0),
-            late_s=ex.late_s, needs_update=ex.suspended is not None,
+            late_s=ex.late_s, needs_update=ex.suspended is not None, aboard=ex.aboard,
         )
         return self._stamp(msg, wall)
 

@@ -74,6 +74,7 @@ class OrderExecutor:
         self.late_s = 0.0  # how far behind its schedule the cart passed its last waypoint (s; < 0 = early)
         self._passed = -1
         self.suspended: str | None = None  # why the order is held until the dispatcher sends an update
+        self.aboard: str | None = None  # the ride whose rider is in the cart (boarded at a pickup, until set down)
         self._finished: OrderedDict[str, int] = OrderedDict()  # order_id -> last update id, for ended orders
         self._errors: dict[str, tuple[ErrorItem, float]] = {}
         self._dirty = True
@@ -220,7 +221,10 @@ class OrderExecutor:
                 return
             self.dwell_until = None
             self.vehicle.set_charging(False)
-            self._note_passed(self.order.stops[self.legs[self.leg_index].stop].index, now)  # lateness on leaving
+            done = self.order.stops[self.legs[self.leg_index].stop]
+            self._note_passed(done.index, now)  # lateness on leaving
+            if done.action == "dropoff" and self.aboard == self.order.ride_id:
+                self.aboard = None  # set down
             self.stops_done += 1
             self._dirty = True
             if self.pending is not None:
@@ -243,6 +247,8 @@ class OrderExecutor:
         stop = order.stops[leg.stop]
         if stop.action != "wait":
             self.last_action = stop.action
+        if stop.action == "pickup" and order.ride_id:
+            self.aboard = order.ride_id  # the rider gets in during the dwell
         self.dwell_started = now
         self.dwell_until = now + stop.dwell_s
         if self.sched_origin is not None and stop.index < len(order.schedule):

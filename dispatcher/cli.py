@@ -55,6 +55,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--boarding-s", type=float, default=20.0, help="dwell at a pickup (simulated seconds)")
     p.add_argument("--alighting-s", type=float, default=15.0, help="dwell at a drop-off (simulated seconds)")
     p.add_argument("--battery-reserve", type=float, default=0.25, help="below this charge a cart goes to charge")
+    p.add_argument("--rescue-after-s", type=float, default=20.0, help="a cart lost with its rider aboard has this "
+                   "long to come back before a rescue is sent (wall seconds)")
     p.add_argument("--no-warmup", action="store_true", help="skip precomputing distance fields of named places")
     p.add_argument("--no-traffic", action="store_true", help="plan every cart alone (no space-time reservations: "
                    "carts may meet head-on; for comparison only)")
@@ -65,7 +67,7 @@ def parser() -> argparse.ArgumentParser:
 def build_core(args, course, now: float, journal: Journal) -> Dispatcher:
     cfg = Config(site=args.site, dispatcher_id=args.id, speedup=args.speedup, battery_reserve=args.battery_reserve,
                  boarding_s=args.boarding_s, alighting_s=args.alighting_s, grace_s=args.grace_s,
-                 settle_s=args.settle_s, traffic=not args.no_traffic)
+                 settle_s=args.settle_s, traffic=not args.no_traffic, rescue_after_s=args.rescue_after_s)
     planner = RoutePlanner(course, method=args.planner, segments=args.segments)
     return Dispatcher(cfg, planner, journal.load(), now=now)
 
@@ -153,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, lambda signum, _f: (log.info("received %s: stopping", signal.Signals(signum).name),
                                                        stop.set()))
-            node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz)
+            node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz, client=bool(args.connect))
             node.run(stop)
         finally:
             session.close()

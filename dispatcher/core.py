@@ -192,7 +192,8 @@ class Dispatcher:
         self._charge_backoff: dict[str, tuple[float, float]] = {}  # cart -> (next try, current back-off)
         self._confirm_sent: dict[str, float] = {}  # cart -> when a suspended order was last confirmed
         self._charger_use: dict[str, str] = {}
-        self._work_until = math.inf  # perf_counter deadline of this tick's background planning
+        self._work_until = math.inf  # perf_counter deadline of this step's background planning
+        self._catching_up: list[str] = []  # carts whose newest report still waits to be acted on after settling
         if recovered:
             self._recover(recovered, now)
 
@@ -251,8 +252,17 @@ class Dispatcher:
         return cart
 
     def _budget(self) -> bool:
-        """True while this tick's CPU budget for background planning lasts."""
+        """True while this step's CPU budget for background planning lasts."""
         return time.perf_counter() < self._work_until
+
+    def begin_work(self, budget_s: float | None = None) -> None:
+        """The edge starts a batch of events: planning work that can wait (confirmations, matching, make-way)
+        stops after ``budget_s`` of wall time (default ``cfg.work_budget_s``) and goes on in a later step, so that
+        the loop comes back to the queries in time. Work that keeps carts apart is never put off."""
+        self._work_until = time.perf_counter() + (self.cfg.work_budget_s if budget_s is None else budget_s)
+
+    def end_work(self) -> None:
+        self._work_until = math.inf
 
     def _done(self, rec: OrderRecord, st: CartState) -> int:
         """How many of the ride's two real stops (pickup, drop-off) are done, by a report of ``rec``: the stops
@@ -415,12 +425,15 @@ class Dispatcher:
         self._reply(token, self.fleet_snapshot(include_finished=msg.include_finished))
         return self._take()
 
-    def fleet_snapshot(self, include_finished: bool = False) -> FleetStatus:
+    def fleet_snapshot(self, include_finished: bool = False, snapshot: bool = False) -> FleetStatus:
+        """The fleet as it stands. ``snapshot``: made to be served for a while (the edge answers plain fleet
+        queries from it while its loop works): its ``metrics`` carry ``snapshot_ts``, when it was made."""
         carts = []
+        stranded = self._stranded_carts()
         for c in sorted(self.carts.values(), key=lambda c: c.cart_id):
             st, xy = c.state, c.xy
             carts.append(CartSummary(
-                cart_id=c.cart_id, online=c.online, available=self._available(c),
+                cart_id=c.cart_id, online=c.online, available=self._available(c, stranded),
                 mode=st.mode if st else None, battery=st.battery if st else None,
                 x=xy[0] if xy else None, y=xy[1] if xy else None,
                 heading=(c.pose.heading if c.pose else st.heading if st else None),
@@ -439,6 +452,8 @@ class Dispatcher:
         counters["rides_waiting"] = sum(1 for r in self.open_rides.values() if r.state in ("queued", "stranded")
                                         and r.cart_id is None)
         metrics = dict(self.metrics)
+        if snapshot:
+            metrics["snapshot_ts"] = time.time()
         ms = self.planner.planning_ms
         if ms:
             metrics["planning_ms_p50"] = float(np.percentile(ms, 50))
@@ -505,9 +520,9 @@ class Dispatcher:
         self._reconcile(cart, st, now)
         if self.traffic is not None and cart.task is None:
             self.traffic.reserve_idle(cart, now)
-        if not self._settling(now):
+        if not self._settling(now) and cart.cart_id not in self._catching_up:
             self._act(cart, st, now)
-            if cart.task is None and self._waiting(now):
+            if cart.task is None and not self._catching_up and self._waiting(now):
                 self._dispatch(now)
         return self._take()
 
@@ -605,8 +620,8 @@ class Dispatcher:
         """A cart holds its order, suspended (it was cut off or frozen), and waits for the dispatcher: the order is
         still its job, so plan it afresh from where the cart stands and send that as an update (at most once a
         second per cart)."""
-        if now - self._confirm_sent.get(cart.cart_id, -1e18) < 1.0:
-            return
+        if now - self._confirm_sent.get(cart.cart_id, -1e18) < 1.0 or not self._budget():
+            return  # (its next report, at least once a second, tries again)
         self._confirm_sent[cart.cart_id] = now
         self._count("orders_confirmed")
         if self.traffic is not None and cart.xy is not None and cart.pose is not None and cart.pose.speed < 0.05:
@@ -690,9 +705,10 @@ class Dispatcher:
             outcome = ("completed" if done >= 2 or (st.order_status == "completed" and done >= 1) else
                        "aboard" if done >= 1 or self._boarding(st) else
                        "before_pickup" if st.order_status == "active" else None)
-        elif (st.order_status in ("none", "completed", "cancelled") and ride.stranded_xy is not None
-              and cart.xy is not None and math.dist(cart.xy, ride.stranded_xy) <= RETURN_NEAR_M
-              and (old is None or old.kind != "ride")):
+        elif st.order_status != "active" and (st.aboard == ride.ride_id or (
+                st.aboard is None and ride.stranded_xy is not None and cart.xy is not None
+                and math.dist(cart.xy, ride.stranded_xy) <= RETURN_NEAR_M and (old is None or old.kind != "ride"))):
+            # A restarted agent with the rider aboard (its seat sensor says so, or it stands where it was lost).
             outcome, old = "restarted", None
         else:
             return False
@@ -810,7 +826,7 @@ class Dispatcher:
 
     def _dispatch(self, now: float) -> None:
         """Match waiting rides to free carts by travel time (one matching round) and send the orders."""
-        if self._settling(now):
+        if self._settling(now) or self._catching_up:
             return
         waiting = self._waiting(now)
         if not waiting:
@@ -1208,6 +1224,8 @@ class Dispatcher:
         self._work_until = time.perf_counter() + self.cfg.work_budget_s
         if not self._settled and not self._settling(now):
             self._settled = True
+            self._catching_up = sorted(c.cart_id for c in self.carts.values() if c.online and c.state is not None)
+        if self._catching_up and not self._settling(now):
             self._catch_up(now)
         if not self._settling(now):
             for cid, since in list(self._pending_lost.items()):
@@ -1227,16 +1245,21 @@ class Dispatcher:
             self._watch_rides(now)
             if self.traffic is not None:
                 self.traffic.tick(now, self._budget)
-            self._send_to_charge(now)
-            self._dispatch(now)
+            if not self._catching_up:
+                self._send_to_charge(now)
+                self._dispatch(now)
         self._work_until = math.inf
         return self._take()
 
     def _catch_up(self, now: float) -> None:
         """The settle time is over: act on every cart's newest report (resends, cancels, confirmations, replans),
-        all of them before any new job is given (the tick then matches once)."""
-        for cart in sorted(self.carts.values(), key=lambda c: c.cart_id):
-            if cart.online and cart.state is not None:
+        all of them before any new job is given; spread over ticks by the work budget (at least one cart a tick),
+        matching waits until the last one is done."""
+        first = True
+        while self._catching_up and (first or self._budget()):
+            cart = self.carts.get(self._catching_up.pop(0))
+            first = False
+            if cart is not None and cart.online and cart.state is not None:
                 self._act(cart, cart.state, now)
 
     # --- recovery -------------------------------------------------------------------------------------------

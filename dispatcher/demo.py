@@ -2,7 +2,8 @@
 
     fleet-demo --carts 6 --rides 30 --speedup 10 --rrd demo.rrd [--seed S] [--course default]
 
-It starts a dispatcher (the site router, on a free loopback port) and one ``fleet-cart`` process per cart,
+It starts the site router (``fleet-router``, on a free loopback port: a dispatcher restart does not cut the carts
+off), a dispatcher connected to it and one ``fleet-cart`` process per cart,
 sends a stream of realistic ride requests (clubhouse to tee 1, green k to tee k+1, to and from the halfway hut,
 some cancelled), shows progress, waits until every ride has ended, prints a summary and stops every process.
 Exit status 0 only when every ride that was not cancelled was completed. Logs and the journal go to ``--workdir``.
@@ -113,13 +114,16 @@ def main(argv: list[str] | None = None) -> int:
     rng = random.Random(args.seed)
     t_start = time.time()
     try:
-        disp_args = ["fleet-dispatcher", "--site", "demo", "--course", args.course, "--listen", endpoint,
+        router = Process("router", ["fleet-router", "--listen", endpoint], work / "router.log")
+        procs.append(router)
+        router.wait_log("READY", 30)
+        disp_args = ["fleet-dispatcher", "--site", "demo", "--course", args.course, "--connect", endpoint,
                      "--db", str(work / "rides.sqlite"), "--speedup", speed, "--planner", args.planner]
         if args.rrd:
             disp_args += ["--rrd", args.rrd]
         dispatcher = Process("dispatcher", disp_args, work / "dispatcher.log")
         procs.append(dispatcher)
-        log.info("starting the dispatcher on %s (log: %s)", endpoint, dispatcher.log_path)
+        log.info("site router on %s; starting the dispatcher (log: %s)", endpoint, dispatcher.log_path)
         dispatcher.wait_log("READY", 120)
         for i in range(args.carts):
             cid = f"cart-{i + 1:02d}"

@@ -22,7 +22,7 @@ import zenoh
 import schemas
 from schemas import CartState, FleetStatusQuery, Pose, RideCancel, RideRejected, RideRequest, RideStatusQuery
 
-from .core import Dispatcher, Persist, PublishEvent, PublishOrder, Reply
+from .core import FREEZE_S, Dispatcher, Persist, PublishEvent, PublishOrder, Reply
 from .errors import JournalError
 from .journal import Journal
 
@@ -30,6 +30,8 @@ log = logging.getLogger(__name__)
 
 ENCODING = "application/msgpack"
 MAX_QUEUE = 5000
+SNAPSHOT_S = 0.5  # (wall) how often the fleet status that plain fleet queries are answered from is refreshed
+SNAPSHOT_MAX_AGE_S = 5.0  # (wall) an older snapshot is not served: the query waits for the loop
 POSE_RING = 4096
 QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery,
                "ops_cancel": RideCancel}
@@ -39,7 +41,8 @@ class DispatcherNode:
     """Runs the core over an open session until ``stop`` is set. ``viz`` (optional) gets a snapshot per tick."""
 
     def __init__(self, session: zenoh.Session, keys: schemas.Keys, core: Dispatcher, journal: Journal,
-                 viz=None, tick_s: float = 0.1, on_tick: Callable[[float], None] | None = None):
+                 viz=None, tick_s: float = 0.1, on_tick: Callable[[float], None] | None = None,
+                 client: bool = False):
         self.session = session
         self.keys = keys
         self.core = core
@@ -52,6 +55,10 @@ class DispatcherNode:
         self.rejected = 0
         self.fatal: str | None = None
         self.loop_busy_s = 0.0
+        self.client = client  # a client of the site router (not the router itself): watch our own link to it
+        # A plain fleet-status query is answered from the latest snapshot (taken after the journal commit of the
+        # loop step it describes), in the Zenoh callback, so it is answered at once even while the loop works.
+        self._snapshot: tuple[float, bytes | None] = (-1e18, None)
 
     # --- callbacks (zenoh threads): enqueue only ------------------------------------------------------------
     def _enqueue(self, item) -> bool:
@@ -61,8 +68,39 @@ class DispatcherNode:
         except queue.Full:
             return False
 
+    def _take_snapshot(self) -> None:
+        try:
+            payload = schemas.encode(self.stamp(self.core.fleet_snapshot(snapshot=True)))
+        except Exception:  # never let the snapshot stop the loop; queries then go through the loop
+            log.exception("could not take the fleet snapshot")
+            payload = None
+        self._snapshot = (time.monotonic(), payload)
+
+    def _fast_fleet(self, query: zenoh.Query) -> bool:
+        """Answer a fleet-status query for open rides from the snapshot, if it is fresh; False otherwise."""
+        taken, payload = self._snapshot
+        if payload is None or time.monotonic() - taken > SNAPSHOT_MAX_AGE_S:
+            return False
+        data = query.payload
+        if data is not None and len(data) > 0:
+            try:
+                msg = schemas.decode(data.to_bytes(), expect=FleetStatusQuery) if len(data) <= schemas.MAX_PAYLOAD \
+                    else None
+            except schemas.SchemaError:
+                return False  # the loop answers it (bad_request, counted)
+            if msg is None or msg.include_finished:
+                return False
+        try:
+            with query:
+                query.reply(query.key_expr, payload, encoding=ENCODING)
+        except zenoh.ZError as exc:
+            log.debug("fleet reply failed (the querier may have gone): %s", exc)
+        return True
+
     def _on_query(self, kind: str):
         def cb(query: zenoh.Query):
+            if kind == "fleet" and self._fast_fleet(query):
+                return
             if not self._enqueue(("query", kind, query)):
                 msg = self.stamp(RideRejected(code="unavailable", message="the dispatcher is overloaded; retry in a "
                                               "few seconds"))
@@ -96,7 +134,17 @@ class DispatcherNode:
             log.info("dispatcher %s serving site %s", self.core.cfg.dispatcher_id, self.keys.site)
             print("READY", flush=True)
             next_tick = time.monotonic()
+            last_wall, last_cpu = time.monotonic(), time.thread_time()
             while not stop.is_set() and self.fatal is None:
+                # Not running although not waiting either (wall time passed, no CPU time, beyond the queue wait):
+                # frozen (SIGSTOP) or starved; what came and went meanwhile needs re-learning.
+                wall, cpu = time.monotonic(), time.thread_time()
+                gap = (wall - last_wall) - (cpu - last_cpu)
+                last_wall, last_cpu = wall, cpu
+                if gap > FREEZE_S + 0.2:
+                    self._execute(self.core.resumed(time.time(), gap))
+                if self.client:
+                    self._execute(self.core.set_blind(not self._router_link(), time.time()))
                 timeout = max(0.0, next_tick - time.monotonic())
                 batch = []
                 try:
@@ -108,8 +156,10 @@ class DispatcherNode:
                 t0 = time.perf_counter()
                 now = time.time()
                 commands = []
+                self.core.begin_work()
                 for item in batch:
                     commands += self._handle(item, now)
+                self.core.end_work()
                 self._drain_poses(poses, now)
                 if time.monotonic() >= next_tick:
                     next_tick += self.tick_s
@@ -124,12 +174,21 @@ class DispatcherNode:
                     if self.on_tick is not None:
                         self.on_tick(now)
                 self._execute(commands)
+                if time.monotonic() - self._snapshot[0] >= SNAPSHOT_S:
+                    self._take_snapshot()
                 self.loop_busy_s += time.perf_counter() - t0
         finally:
             for e in reversed(entities):
                 with contextlib.suppress(zenoh.ZError):
                     e.undeclare()
             self._drain_unanswered()
+
+    def _router_link(self) -> bool:
+        """Whether our client session has a router (about a microsecond)."""
+        try:
+            return bool(self.session.info.routers_zid())
+        except zenoh.ZError:
+            return False
 
     def _guarded(self, what: str, fn, *args):
         """Run a periodic step; a bug in it is logged and counted, and the site keeps running."""

@@ -24,6 +24,7 @@ import os
 import queue
 import secrets
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -122,6 +123,7 @@ class Client:
         self.timeout = timeout
         self.stamp = schemas.Stamper(sender or f"rider-{uuid.uuid4().hex[:8]}")
         self.secrets: dict[str, str] = {}  # ride id or "request:ID" -> the secret it was requested with
+        self._lock = threading.Lock()  # a request sent twice at once (from two threads) carries one secret
 
     def call(self, key: str, msg: schemas.Message, expect) -> schemas.Message:
         """Send one query; return the reply message, raise Refused or Unavailable."""
@@ -148,13 +150,15 @@ class Client:
         """Ask for a ride owned by ``secret`` (default: a new one, or the one this client used before for the same
         ``request_id``); the client remembers it for :meth:`cancel`."""
         request_id = request_id or f"r-{uuid.uuid4().hex[:16]}"
-        secret = secret or self.secrets.get(f"request:{request_id}") or new_secret()
+        with self._lock:
+            secret = secret or self.secrets.get(f"request:{request_id}") or new_secret()
+            if len(self.secrets) > 20_000:
+                self.secrets.clear()
+            self.secrets[f"request:{request_id}"] = secret  # kept before asking: a retry after a lost reply reuses it
         msg = RideRequest(request_id=request_id, pickup=pickup, dropoff=dropoff, passengers=passengers, rider=rider,
                           secret=secret)
         accepted = self.call(self.keys.ride_request, msg, RideAccepted)
-        if len(self.secrets) > 20_000:
-            self.secrets.clear()
-        self.secrets[f"request:{request_id}"] = self.secrets[accepted.ride_id] = secret
+        self.secrets[accepted.ride_id] = secret
         return accepted
 
     def cancel(self, ride_id: str, reason: str | None = None, secret: str | None = None,

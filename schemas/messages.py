@@ -445,7 +445,9 @@ class CartState(Message):
     the agent process starts. ``rejected_messages`` counts malformed payloads received since start.
     ``late_s``: how far behind its order's schedule the cart runs (0 without a schedule). ``needs_update`` (1.1):
     the cart holds its order at a standstill until the dispatcher sends an update of it (it was cut off from the
-    site router, or its agent was frozen longer than a lease).
+    site router, or its agent was frozen longer than a lease). ``aboard`` (1.1): the ride whose rider is in the
+    cart (a seat sensor on a real cart; the reference cart: from the end of a pickup stop to the end of that
+    ride's drop-off stop), None when empty.
     """
 
     cart_id: str = spec(check_id)
@@ -469,6 +471,7 @@ class CartState(Message):
     rejected_messages: int = spec(integer(), 0)
     odometer_m: float = spec(real(0.0, 1.0e9), 0.0)
     needs_update: bool = spec(boolean, False)
+    aboard: str | None = spec(opt(check_id), None)
 
 
 @message("pose")
