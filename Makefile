@@ -1,5 +1,5 @@
 # fairway: two commands set everything up on a fresh machine.
-#   make demo   - a live local fleet on the built-in course (creates .venv when missing)
+#   make demo   - a live local fleet on a built-in course (COURSE=default|crescent-hill; creates .venv when missing)
 #   make test   - the whole test suite                      (creates .venv when missing)
 #   make bench  - benchmarks, written to docs/benchmarks.md
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
@@ -11,6 +11,7 @@ BENCH_STAMP := $(VENV)/.installed-bench
 export RERUN_ANALYTICS := false
 export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
 
+COURSE ?= default
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
 .PHONY: demo test unit integration bench lint courses clean venv
@@ -29,7 +30,7 @@ $(BENCH_STAMP): $(STAMP)
 	@touch $(BENCH_STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/fleet-demo $(DEMO_ARGS)
+	$(VENV)/bin/fleet-demo $(DEMO_ARGS) --course $(COURSE)
 	@echo
 	@echo "Open the recording with:  $(VENV)/bin/rerun demo.rrd"
 
@@ -49,7 +50,8 @@ bench: $(BENCH_STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
-# Regenerate the built-in courses (deterministic; the result is committed as package data).
+# Regenerate the built-in courses (deterministic; the result is committed as package data): the generated ones,
+# and crescent-hill imported from its OpenStreetMap extract (planner/data/osm).
 courses: $(STAMP)
 	$(PY) -m planner.generator --out planner/data
 

@@ -1,10 +1,11 @@
-"""``fleet-demo``: a live local fleet on the built-in course, from one command.
+"""``fleet-demo``: a live local fleet on a course, from one command.
 
-    fleet-demo --carts 6 --rides 30 --speedup 10 --rrd demo.rrd [--seed S] [--course default]
+    fleet-demo --carts 6 --rides 30 --speedup 10 --rrd demo.rrd [--seed S] [--course default|crescent-hill|FILE]
 
 It starts a dispatcher (the site router, on a free loopback port) and one ``fleet-cart`` process per cart,
-sends a stream of realistic ride requests (clubhouse to tee 1, green k to tee k+1, to and from the halfway hut,
-some cancelled), shows progress, waits until every ride has ended, prints a summary and stops every process.
+sends a stream of realistic ride requests made from the places the course has (clubhouse to the first tee,
+green k to tee k+1, to and from the halfway hut and the parking where there are some; see course_trips),
+some cancelled, shows progress, waits until every ride has ended, prints a summary and stops every process.
 Exit status 0 only when every ride that was not cancelled was completed. Logs and the journal go to ``--workdir``.
 """
 
@@ -14,6 +15,7 @@ import argparse
 import json
 import logging
 import random
+import re
 import shutil
 import statistics
 import sys
@@ -25,6 +27,7 @@ import zenoh
 
 import schemas
 from cart_agent.zenoh_session import open_session
+from planner import CourseError, load_course
 from schemas import Location, RideEvent
 from schemas.transport import session_settings
 
@@ -35,15 +38,61 @@ log = logging.getLogger("fleet-demo")
 
 START_PLACES = ("clubhouse", "parking", "halfway-hut", "charger-1", "tee-5", "green-3", "tee-8", "green-6",
                 "charger-2", "tee-2", "green-7", "tee-4")
+DEFAULT_PLACES = (*START_PLACES, "charger-3", "charger-4", *(f"{k}-{n}" for k in ("tee", "green") for n in range(1, 10)))
 
 
-def ride_stream(rng: random.Random, n: int) -> list[tuple[str, str]]:
-    """Golfers' rides: to the first tee, from each green to the next tee, the halfway hut, back home."""
-    trips = [("clubhouse", "tee-1"), ("parking", "clubhouse"), ("green-4", "halfway-hut"), ("halfway-hut", "tee-5"),
-             ("green-9", "clubhouse"), ("clubhouse", "halfway-hut")]
-    trips += [(f"green-{k}", f"tee-{k + 1}") for k in range(1, 9)]
-    trips += [(f"tee-{k}", f"green-{k}") for k in (3, 6, 8)]
-    weights = [4, 1, 2, 2, 3, 1] + [3] * 8 + [1, 1, 1]
+def _holes(names) -> list[int]:
+    return sorted({int(m.group(2)) for n in names if (m := re.fullmatch(r"(tee|green)-(\d+)", n))})
+
+
+def start_places(names) -> list[str]:
+    """Where the demo's carts start, in order: the usual spots the course has, then its other places."""
+    names = set(names)
+    first = [p for p in START_PLACES if p in names]
+    return first + sorted(names - set(first))
+
+
+def course_trips(names) -> tuple[list[tuple[str, str]], list[int]]:
+    """Golfers' trips on a course with these place names, and their weights: to the first tee, from each green to
+    the next hole's tee, tee to green on a few holes, the halfway hut and parking when the course has them, home
+    from the last green. Holes a course does not name (a tee without ref) are left out."""
+    names = set(names)
+    home = "clubhouse" if "clubhouse" in names else min(names)
+    holes = _holes(names)
+    tees = [k for k in holes if f"tee-{k}" in names]
+    greens = [k for k in holes if f"green-{k}" in names]
+    hut = "halfway-hut" if "halfway-hut" in names else None
+    mid = holes[len(holes) // 2 - 1] if len(holes) >= 2 else None
+    trips: list[tuple[tuple[str, str], int]] = []
+    if tees:
+        trips.append(((home, f"tee-{tees[0]}"), 4))
+    if "parking" in names:
+        trips.append((("parking", home), 1))
+    if hut and mid is not None and mid in greens:
+        trips.append(((f"green-{mid}", hut), 2))
+    if hut and mid is not None and mid + 1 in tees:
+        trips.append(((hut, f"tee-{mid + 1}"), 2))
+    if greens:
+        trips.append(((f"green-{greens[-1]}", home), 3))
+    if hut:
+        trips.append(((home, hut), 1))
+    trips += [((f"green-{k}", f"tee-{k + 1}"), 3) for k in greens if k + 1 in tees]
+    spread = sorted({holes[i] for i in (2, 5, len(holes) - 2) if 0 <= i < len(holes)})
+    # Holes the green-to-next-tee chain misses (a neighbour's tee or green is not named) are played on their own.
+    broken = [k for k in holes[1:-1] if k - 1 not in greens or k + 1 not in tees]
+    trips += [((f"tee-{k}", f"green-{k}"), 1) for k in sorted(set(spread) | set(broken)) if k in tees and k in greens]
+    trips = [(t, w) for t, w in trips if t[0] != t[1]]
+    if not trips:  # a course without holes: between any two places
+        ordered = sorted(names)
+        trips = [((a, b), 1) for a, b in zip(ordered, ordered[1:] + ordered[:1], strict=True) if a != b]
+    return [t for t, _ in trips], [w for _, w in trips]
+
+
+def ride_stream(rng: random.Random, n: int, names=DEFAULT_PLACES) -> list[tuple[str, str]]:
+    """``n`` golfers' rides on a course with these place names (default: the built-in course's), see course_trips."""
+    trips, weights = course_trips(names)
+    if not trips:
+        raise ValueError("the course has fewer than two places: no rides to make")
     return [rng.choices(trips, weights)[0] for _ in range(n)]
 
 
@@ -86,13 +135,14 @@ class EventLog:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="fleet-demo", description="Run a live local fleet on the built-in course.")
+    p = argparse.ArgumentParser(prog="fleet-demo", description="Run a live local fleet on a course (built-in or a "
+                                "course TOML): rides between the places it has.")
     p.add_argument("--carts", type=int, default=6)
     p.add_argument("--rides", type=int, default=30)
     p.add_argument("--speedup", type=float, default=10.0)
     p.add_argument("--rrd", default="demo.rrd", help="rerun recording to write ('' for none)")
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--course", default="default")
+    p.add_argument("--course", default="default", help="built-in course (default, crescent-hill) or a course TOML")
     p.add_argument("--cancel-fraction", type=float, default=0.1)
     p.add_argument("--mean-gap-s", type=float, default=40.0, help="mean simulated seconds between requests")
     p.add_argument("--workdir", default=".demo", help="logs and the ride journal go here (recreated)")
@@ -102,6 +152,16 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     if not (1 <= args.carts <= 100 and 1 <= args.rides <= 10000 and 0.1 <= args.speedup <= 100):
         print("fleet-demo: use 1-100 carts, 1-10000 rides and a speed-up of 0.1-100", file=sys.stderr)
+        return 2
+    try:
+        course = load_course(args.course)
+    except CourseError as exc:
+        print(f"fleet-demo: {exc}", file=sys.stderr)
+        return 2
+    names = sorted(course.places)
+    starts = start_places(names)
+    if len(names) < 2:
+        print(f"fleet-demo: course {course.name} has fewer than two places: nowhere to ride", file=sys.stderr)
         return 2
     work = Path(args.workdir)
     shutil.rmtree(work, ignore_errors=True)
@@ -125,12 +185,12 @@ def main(argv: list[str] | None = None) -> int:
             cid = f"cart-{i + 1:02d}"
             battery = "0.22" if i == 2 else f"{rng.uniform(0.6, 1.0):.2f}"  # one cart starts low: it charges first
             cart = Process(cid, ["fleet-cart", "--id", cid, "--site", "demo", "--connect", endpoint, "--course",
-                                 args.course, "--start", START_PLACES[i % len(START_PLACES)], "--speedup", speed,
+                                 args.course, "--start", starts[i % len(starts)], "--speedup", speed,
                                  "--battery", battery, "--wait"], work / f"{cid}.log")
             procs.append(cart)
         session = open_session(session_settings("client", connect=[endpoint], lease_ms=None, wait=True))
         try:
-            return run_rides(args, session, procs, rng, t_start)
+            return run_rides(args, session, procs, rng, t_start, names)
         finally:
             session.close()
     except (TimeoutError, RuntimeError) as exc:
@@ -148,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
             log.info("all %d processes stopped cleanly", len(procs))
 
 
-def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: float) -> int:
+def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: float, names) -> int:
     client = Client(session, "demo", timeout=10.0, sender="fleet-demo")
     events = EventLog()
     _sub = session.declare_subscriber(client.keys.all_ride_events, events)
@@ -156,7 +216,7 @@ def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: 
                f"{args.carts} carts to come online")
     log.info("%d carts online; sending %d rides (one every %.0f simulated s on average, %d%% cancelled)",
              args.carts, args.rides, args.mean_gap_s, round(100 * args.cancel_fraction))
-    plan = ride_stream(rng, args.rides)
+    plan = ride_stream(rng, args.rides, names)
     to_cancel = set(rng.sample(range(len(plan)), round(args.cancel_fraction * len(plan))))
     rides: dict[str, tuple[str, str]] = {}
     requested_at: dict[str, float] = {}

@@ -27,7 +27,7 @@ from .errors import CourseError, UnknownPlaceError
 from .geo import GeoReference
 
 DATA_DIR = FsPath(__file__).resolve().parent / "data"
-BUILTIN = ("default", "paper-75x120")
+BUILTIN = ("default", "paper-75x120", "crescent-hill")
 
 
 @dataclass(frozen=True)
@@ -46,11 +46,13 @@ class Terrain:
 
 @dataclass(frozen=True)
 class Place:
-    """A named location. ``cell`` is (row, col) as drawn on the map (before footprint snapping)."""
+    """A named location. ``cell`` is (row, col) as drawn on the map (before footprint snapping). ``note`` says
+    where the place came from (e.g. the OpenStreetMap feature an imported tee stands for); it is kept in the TOML."""
 
     name: str
     cell: tuple[int, int]
     kind: str = "place"
+    note: str = ""
 
 
 @dataclass(eq=False)
@@ -65,6 +67,7 @@ class Course:
     places: dict[str, Place] = field(default_factory=dict)
     description: str = ""
     source: str = "<memory>"
+    attribution: str = ""  # who the map data is from and its licence (shipped beside the files when not empty)
 
     def __post_init__(self):
         where = self.source
@@ -202,10 +205,13 @@ class Course:
         return [p for p in self.places.values() if p.kind == kind]
 
     # --- planning ------------------------------------------------------------------------------------------
-    def planning_grid(self, half_width_m: float = 0.6, margin_m: float = 0.3):
-        """The footprint-inflated planning grid for a cart of this half-width plus a safety margin (cached)."""
-        from .footprint import PlanningGrid
+    def planning_grid(self, half_width_m: float | None = None, margin_m: float | None = None):
+        """The footprint-inflated planning grid for a cart of this half-width plus a safety margin, metres (cached;
+        the defaults are planner.footprint's CART_HALF_WIDTH_M and CART_MARGIN_M)."""
+        from .footprint import CART_HALF_WIDTH_M, CART_MARGIN_M, PlanningGrid
 
+        half_width_m = CART_HALF_WIDTH_M if half_width_m is None else half_width_m
+        margin_m = CART_MARGIN_M if margin_m is None else margin_m
         key = (float(half_width_m), float(margin_m))
         grid = self._planning.get(key)
         if grid is None:
@@ -245,7 +251,8 @@ def resolve_course_path(name_or_path: str | FsPath) -> FsPath:
 
 
 def load_course(name_or_path: str | FsPath) -> Course:
-    """Load a built-in course by name (``"default"``, ``"paper-75x120"``) or a course TOML by path."""
+    """Load a built-in course by name (``"default"``, ``"paper-75x120"``, ``"crescent-hill"``) or a course TOML by
+    path."""
     path = resolve_course_path(name_or_path)
     where = str(path)
     try:
@@ -315,9 +322,10 @@ def load_course(name_or_path: str | FsPath) -> Course:
             raise CourseError(f"{pw}: x and y must be finite")
         col = math.floor(x / res)
         row = rows - 1 - math.floor(y / res)
-        places[pname] = Place(pname, (row, col), str(p.get("kind", "place")))
+        places[pname] = Place(pname, (row, col), str(p.get("kind", "place")), str(p.get("note", "")))
     return Course(name=name, resolution_m=float(res), terrain=ids, terrains=tuple(terrains), georef=georef,
-                  places=places, description=str(meta.get("description", "")), source=where)
+                  places=places, description=str(meta.get("description", "")), source=where,
+                  attribution=str(meta.get("attribution", "")))
 
 
 def _toml_value(v: Any) -> str:
@@ -328,7 +336,7 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, float):
         return repr(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t") + '"'
     raise TypeError(f"cannot write {v!r} to TOML")
 
 
@@ -336,8 +344,15 @@ def _toml_key(k: str) -> str:
     return k if all(ch.isalnum() or ch in "-_" for ch in k) else _toml_value(k)
 
 
+def attribution_path(toml_path: str | FsPath) -> FsPath:
+    """Where the attribution of a course's map data is kept: ``<stem>.attribution.txt`` beside its TOML."""
+    toml_path = FsPath(toml_path)
+    return toml_path.with_name(toml_path.stem + ".attribution.txt")
+
+
 def save_course(course: Course, toml_path: str | FsPath) -> FsPath:
-    """Write ``course`` as ``<stem>.png`` + the TOML at ``toml_path``; returns the TOML path."""
+    """Write ``course`` as ``<stem>.png`` + the TOML at ``toml_path`` (and, when the course has an attribution,
+    ``<stem>.attribution.txt``: a map made from others' data ships with their attribution); returns the TOML path."""
     toml_path = FsPath(toml_path)
     image_path = toml_path.with_suffix(".png")
     lut = np.zeros((256, 3), dtype=np.uint8)
@@ -352,6 +367,10 @@ def save_course(course: Course, toml_path: str | FsPath) -> FsPath:
         f"description = {_toml_value(course.description)}",
         f"resolution_m = {_toml_value(course.resolution_m)}",
         f"image = {_toml_value(image_path.name)}",
+    ]
+    if course.attribution:
+        lines.append(f"attribution = {_toml_value(course.attribution)}")
+    lines += [
         "",
         "[georef]  # WGS84 of the course origin; rotation = bearing of course +y, degrees clockwise from north",
         f"origin_lat = {_toml_value(course.georef.origin_lat)}",
@@ -366,5 +385,10 @@ def save_course(course: Course, toml_path: str | FsPath) -> FsPath:
         x, y = course.cell_to_xy(*p.cell)
         lines += ["", f"[places.{_toml_key(p.name)}]", f"x = {_toml_value(x)}", f"y = {_toml_value(y)}",
                   f"kind = {_toml_value(p.kind)}"]
+        if p.note:
+            lines.append(f"note = {_toml_value(p.note)}")
     toml_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    if course.attribution:
+        attribution_path(toml_path).write_text(
+            f"{course.name}: {image_path.name} and {toml_path.name}\n\n{course.attribution}\n", encoding="utf-8")
     return toml_path

@@ -47,3 +47,8 @@ class NoPathError(PlanningError):
 
 class CostGridError(PlanningError):
     """The cost array itself is unusable (wrong shape, NaN or negative costs)."""
+
+
+class OsmImportError(CourseError):
+    """An OpenStreetMap extract that cannot be turned into a usable course (unreadable, no course area, nowhere
+    a cart fits). Problems that leave the course usable are listed in the import report instead."""

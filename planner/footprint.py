@@ -22,6 +22,9 @@ from .grid import Cell, CostGrid
 
 log = logging.getLogger(__name__)
 
+CART_HALF_WIDTH_M = 0.6  # half the width of a cart, metres (planning grids use it unless told otherwise)
+CART_MARGIN_M = 0.3  # safety margin kept between a cart's side and impassable ground, metres
+
 
 def inflate(cost: np.ndarray, radius_m: float, resolution_m: float = 1.0) -> np.ndarray:
     """Return a copy of ``cost`` where cells with clearance below ``radius_m`` metres are impassable (inf).
@@ -45,7 +48,7 @@ class PlanningGrid:
     (row, col) to plan to. ``snapped``: name -> (drawn cell, snapped cell, distance in metres) for places moved.
     """
 
-    def __init__(self, course, half_width_m: float = 0.6, margin_m: float = 0.3):
+    def __init__(self, course, half_width_m: float = CART_HALF_WIDTH_M, margin_m: float = CART_MARGIN_M):
         if half_width_m < 0 or margin_m < 0:
             raise CourseError("cart half-width and margin must be >= 0 metres")
         self.course = course

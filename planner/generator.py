@@ -3,6 +3,8 @@
 - ``paper-75x120``: the 75 x 120 m course of Chen et al. at 1 m (their Fig. 2): free ground and obstacles
   (greens, bunkers, ponds, trees) only, so the paper's queries (1,1)->(75,90), (1,1)->(75,40), (1,1)->(45,90)
   can be rerun. Rows are the paper's first coordinate (1..75), columns the second (1..120).
+- ``crescent-hill``: a real 9-hole course imported from OpenStreetMap (``data/osm/crescent-hill.osm``, ODbL) by
+  :mod:`planner.osm`.
 - ``default``: a 9-hole course of 1000 x 720 cells at 1 m: tees, fairways, greens, bunkers, a lake and a creek,
   woods and tree lines, a clubhouse with parking and chargers, a halfway hut, and a 3 m cart-path network (with
   bridges over the creek) that joins them. Cart paths are cheapest, rough dearer, fairways dearer still;
@@ -24,6 +26,7 @@ import numpy as np
 
 from .course import Course, Place, Terrain, save_course
 from .geo import GeoReference
+from .raster import Canvas
 
 log = logging.getLogger(__name__)
 
@@ -50,72 +53,6 @@ PAPER_TERRAINS = (
     Terrain(0, "free", (255, 255, 255), 1.0),
     Terrain(1, "obstacle", (220, 30, 30), INF),
 )
-
-
-class Canvas:
-    """A terrain-id grid drawn on in course metres (x east, y north, origin bottom-left)."""
-
-    def __init__(self, rows: int, cols: int, fill: int, res: float = 1.0):
-        self.rows, self.cols, self.res = rows, cols, res
-        self.grid = np.full((rows, cols), fill, dtype=np.uint8)
-
-    def _window(self, xmin, xmax, ymin, ymax):
-        c0 = max(int(math.floor(xmin / self.res)), 0)
-        c1 = min(int(math.ceil(xmax / self.res)) + 1, self.cols)
-        r0 = max(int(math.floor(self.rows - ymax / self.res)) - 1, 0)
-        r1 = min(int(math.ceil(self.rows - ymin / self.res)) + 1, self.rows)
-        if c0 >= c1 or r0 >= r1:
-            return None
-        cols = (np.arange(c0, c1) + 0.5) * self.res
-        rows = (self.rows - np.arange(r0, r1) - 0.5) * self.res
-        x, y = np.meshgrid(cols, rows)
-        return (slice(r0, r1), slice(c0, c1)), x, y
-
-    def ellipse(self, xc, yc, rx, ry, terrain, angle_deg=0.0, where=None):
-        r = max(rx, ry)
-        w = self._window(xc - r, xc + r, yc - r, yc + r)
-        if w is None:
-            return
-        sl, x, y = w
-        a = math.radians(angle_deg)
-        dx, dy = x - xc, y - yc
-        u = dx * math.cos(a) + dy * math.sin(a)
-        v = -dx * math.sin(a) + dy * math.cos(a)
-        mask = (u / rx) ** 2 + (v / ry) ** 2 <= 1.0
-        self._paint(sl, mask, terrain, where)
-
-    def capsule(self, p0, p1, half_width, terrain, where=None):
-        (x0, y0), (x1, y1) = p0, p1
-        w = self._window(min(x0, x1) - half_width, max(x0, x1) + half_width,
-                         min(y0, y1) - half_width, max(y0, y1) + half_width)
-        if w is None:
-            return
-        sl, x, y = w
-        dx, dy = x1 - x0, y1 - y0
-        length2 = dx * dx + dy * dy
-        t = np.clip(((x - x0) * dx + (y - y0) * dy) / length2, 0.0, 1.0) if length2 > 0 else 0.0
-        d = np.hypot(x - (x0 + t * dx), y - (y0 + t * dy))
-        self._paint(sl, d <= half_width, terrain, where)
-
-    def polyline(self, points, half_width, terrain, where=None):
-        for a, b in itertools.pairwise(points):
-            self.capsule(a, b, half_width, terrain, where)
-
-    def rect(self, xmin, ymin, xmax, ymax, terrain, where=None):
-        w = self._window(xmin, xmax, ymin, ymax)
-        if w is None:
-            return
-        sl, x, y = w
-        self._paint(sl, (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax), terrain, where)
-
-    def _paint(self, sl, mask, terrain, where):
-        view = self.grid[sl]
-        if where is not None:
-            mask = mask & np.isin(view, where)
-        view[mask] = terrain
-
-    def cell(self, x, y):
-        return (int(self.rows - 1 - math.floor(y / self.res)), int(math.floor(x / self.res)))
 
 
 # --- default course -----------------------------------------------------------------------------------------
@@ -308,7 +245,18 @@ def make_paper(seed: int = 2019) -> Course:
 PAPER_QUERIES = (((0, 0), (74, 89)), ((0, 0), (74, 39)), ((0, 0), (44, 89)))
 """Table 1 of the paper, 0-indexed (row, col): (1,1)->(75,90), (1,1)->(75,40), (1,1)->(45,90)."""
 
-GENERATORS = {"default": make_default, "paper-75x120": make_paper}
+OSM_SOURCES = FsPath(__file__).resolve().parent / "data" / "osm"
+
+
+def make_crescent_hill() -> Course:
+    """Crescent Hill Golf Course (Louisville, KY), imported from the OpenStreetMap extract in data/osm with the
+    importer's defaults (1 m cells; clubhouse guessed and chargers placed as its report says)."""
+    from .osm import import_osm
+
+    return import_osm(OSM_SOURCES / "crescent-hill.osm", course_name="crescent-hill").course
+
+
+GENERATORS = {"default": make_default, "paper-75x120": make_paper, "crescent-hill": make_crescent_hill}
 
 
 def main(argv: list[str] | None = None) -> int:
