@@ -119,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
             listen = args.listen or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
             zsettings = session_settings("router", listen=listen, lease_ms=args.lease_ms)
         course = load_course(args.course)
+        if not course.places_of_kind("charger"):
+            log.warning("course %s has no place of kind 'charger': carts low on battery cannot be sent to charge "
+                        "(see docs/courses.md, 'Chargers')", course.name)
     except (ConfigError, TransportConfigError, CourseError, schemas.SchemaError) as exc:
         print(f"fleet-dispatcher: {exc}", file=sys.stderr)
         return 2

@@ -2,7 +2,7 @@
 
     fleet-course import-osm FILE.osm --out DIR [--resolution 1.0] [--course-name NAME] [--place NAME=LAT,LON ...]
     fleet-course check DIR|NAME|FILE.toml
-    fleet-course render DIR|NAME|FILE.toml --out FILE.png [--routes A:B ...]
+    fleet-course render DIR|NAME|FILE.toml --out FILE.png [--routes A:B ...] [--check] [--area X0,Y0,X1,Y1]
 
 A course is named by a built-in name (``crescent-hill``), a course TOML, or a directory holding one course TOML
 (what ``import-osm --out DIR`` writes). Exit status: 0 done (``check``: no problems), 1 ``check`` found problems,
@@ -17,10 +17,12 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from planner import CourseError, PlanningError, load_course, save_course
 from planner.check import check_course
 from planner.osm import import_osm, load_places_arg
-from planner.render import render_course
+from planner.render import render_course, window
 
 from .errors import RouteError
 
@@ -64,6 +66,9 @@ def parser() -> argparse.ArgumentParser:
                      "green-2:tee-3 (planned as the dispatcher plans them)")
     rnd.add_argument("--scale", type=int, metavar="PX", help="pixels per cell (default: about 2400 px across)")
     rnd.add_argument("--no-labels", action="store_true", help="draw place markers without their names")
+    rnd.add_argument("--check", action="store_true", help="ring what `fleet-course check` finds (narrow passages, "
+                     "unreachable places and their nearest gap) in red")
+    rnd.add_argument("--area", metavar="X0,Y0,X1,Y1", help="draw only this part (course metres), e.g. a detail")
     return p
 
 
@@ -156,7 +161,22 @@ def cmd_render(args) -> int:
             except RouteError as exc:
                 raise UsageError(f"no route {a} -> {b}: {exc}") from None
             routes.append((f"{a} -> {b}", route.waypoints))
-    image = render_course(course, routes, scale=args.scale, labels=not args.no_labels)
+    marks = []
+    if args.check:
+        found = check_course(course)
+        marks += [(*n.xy, f"narrow: {n.free_width_m:.1f} m") for n in found.narrow]
+        for gap in found.unreachable.values():
+            marks.append((*gap.near, f"{gap.place} cut off: {gap.width_m:.1f} m gap"))
+    if args.area:
+        try:
+            x0, y0, x1, y1 = (float(v) for v in args.area.split(","))
+            course, (dx, dy) = window(course, x0, y0, x1, y1)
+        except ValueError as exc:
+            raise UsageError(f"--area {args.area}: {exc if 'window' in str(exc) else 'use X0,Y0,X1,Y1 in course metres'}"
+                             ) from None
+        routes = [(label, wp - np.array([dx, dy])) for label, wp in routes]
+        marks = [(x - dx, y - dy, text) for x, y, text in marks]
+    image = render_course(course, routes, scale=args.scale, labels=not args.no_labels, marks=marks)
     try:
         image.save(out)
     except OSError as exc:

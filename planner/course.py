@@ -246,7 +246,10 @@ def resolve_course_path(name_or_path: str | FsPath) -> FsPath:
         return DATA_DIR / f"{text}.toml"
     path = FsPath(text)
     if not path.exists():
-        raise CourseError(f"course {text!r} is neither a built-in course ({', '.join(BUILTIN)}) nor an existing file")
+        close = difflib.get_close_matches(text, BUILTIN, n=1, cutoff=0.6)
+        hint = f"; did you mean {close[0]}?" if close else ""
+        raise CourseError(f"course {text!r} is neither a built-in course ({', '.join(BUILTIN)}) nor an existing "
+                          f"file{hint}")
     return path
 
 

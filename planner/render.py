@@ -37,9 +37,35 @@ def _rgb(hex_colour: str) -> tuple[int, int, int]:
     return tuple(int(hex_colour[i : i + 2], 16) for i in (1, 3, 5))
 
 
+def window(course, x0: float, y0: float, x1: float, y1: float):
+    """The part of ``course`` between course metres (x0, y0) and (x1, y1) as a course of its own, and the (dx, dy)
+    metres to subtract from the original's coordinates (routes, marks) to draw them on it."""
+    from .course import Course
+    from .geo import GeoReference
+
+    res = course.resolution_m
+    c0, c1 = max(int(math.floor(min(x0, x1) / res)), 0), min(int(math.ceil(max(x0, x1) / res)), course.cols)
+    r0 = max(course.rows - int(math.ceil(max(y0, y1) / res)), 0)
+    r1 = min(course.rows - int(math.floor(min(y0, y1) / res)), course.rows)
+    if c0 >= c1 or r0 >= r1:
+        raise ValueError(f"the window ({x0}, {y0}) - ({x1}, {y1}) m misses the {course.width_m:.0f} x "
+                         f"{course.height_m:.0f} m course")
+    dx, dy = c0 * res, (course.rows - r1) * res
+    lat, lon = course.xy_to_latlon(dx, dy)
+    places = {n: type(p)(p.name, (p.cell[0] - r0, p.cell[1] - c0), p.kind, p.note) for n, p in course.places.items()
+              if r0 <= p.cell[0] < r1 and c0 <= p.cell[1] < c1}
+    sub = Course(name=course.name, resolution_m=res, terrain=course.terrain[r0:r1, c0:c1], terrains=course.terrains,
+                 georef=GeoReference(lat, lon, course.georef.rotation_deg), places=places,
+                 description=course.description, source=course.source, attribution=course.attribution)
+    return sub, (dx, dy)
+
+
 def render_course(course, routes=(), scale: int | None = None, title: str | None = None,
-                  max_px: int = 2400, labels: bool = True) -> Image.Image:
-    """The course as an RGB image (``scale`` pixels per cell; default: the longer side near ``max_px``)."""
+                  max_px: int = 2400, labels: bool = True, marks=()) -> Image.Image:
+    """The course as an RGB image (``scale`` pixels per cell; default: the longer side near ``max_px``).
+
+    ``routes``: (label, (K, 2) course metres) drawn in colours with an arrow at the end; ``marks``: (x, y, text)
+    in course metres ringed in red (e.g. what ``fleet-course check`` found)."""
     if scale is None:
         scale = max(1, min(8, max_px // max(course.rows, course.cols)))
     s = int(scale)
@@ -77,7 +103,14 @@ def render_course(course, routes=(), scale: int | None = None, title: str | None
         route_info.append((label, colour, length))
 
     taken: list[tuple[float, float, float, float]] = []
-    marks = []
+    for x, y, text in marks:
+        cx, cy = (float(v) for v in px(x, y))
+        r = 9 * k
+        draw.ellipse((cx - r, cy - r, cx + r, cy + r), outline="#ff0000", width=max(2, round(2.5 * k)))
+        box = draw.textbbox((cx + r + 2 * k, cy - r), text, font=font, stroke_width=2)
+        draw.text((cx + r + 2 * k, cy - r), text, font=font, fill="#c00000", stroke_width=2, stroke_fill="#ffffff")
+        taken.append(box)
+    placed = []
     for p in course.places.values():
         cx, cy = (p.cell[1] + 0.5) * s, (p.cell[0] + 0.5) * s
         fill, outline, shape = MARKERS.get(p.kind, OTHER_MARKER)
@@ -90,9 +123,9 @@ def render_course(course, routes=(), scale: int | None = None, title: str | None
             draw.polygon([(cx, cy - r * 1.3), (cx + r, cy), (cx, cy + r * 1.3), (cx - r, cy)], fill=fill,
                          outline=outline)
         taken.append((cx - r, cy - r, cx + r, cy + r))
-        marks.append((p, cx, cy, r))
+        placed.append((p, cx, cy, r))
     if labels:
-        for p, cx, cy, r in sorted(marks, key=lambda m: (m[0].kind != "clubhouse", m[0].name)):
+        for p, cx, cy, r in sorted(placed, key=lambda m: (m[0].kind != "clubhouse", m[0].name)):
             box = draw.textbbox((0, 0), p.name, font=font, stroke_width=2)
             tw, th = box[2] - box[0], box[3] - box[1]
             gap = r + 2 * k
@@ -153,7 +186,8 @@ def _north_arrow(draw, course, k, w, font) -> None:
     # Grid up is the bearing rotation_deg: north is rotation_deg counter-clockwise from up on the picture.
     a = math.radians(-course.georef.rotation_deg)
     cx, cy, r = w - 26 * k, 30 * k, 14 * k
-    draw.ellipse((cx - r - 4 * k, cy - r - 4 * k, cx + r + 4 * k, cy + r + 16 * k), fill="#ffffff")
+    draw.rounded_rectangle((cx - r - 4 * k, cy - r - 4 * k, cx + r + 4 * k, cy + r + 16 * k), radius=6 * k,
+                           fill="#ffffff", outline="#000000")
     tip = (cx + r * math.sin(a), cy - r * math.cos(a))
     tail = (cx - 0.6 * r * math.sin(a), cy + 0.6 * r * math.cos(a))
     draw.line([tail, tip], fill="#000000", width=max(2, round(2 * k)))

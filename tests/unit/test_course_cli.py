@@ -95,3 +95,13 @@ def test_the_console_script_checks_the_builtin_real_course():
     assert "30 of 30 places reachable from the clubhouse" in proc.stdout
     proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "COMMAND" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_render_a_detail_with_what_check_found(tmp_path, capsys):
+    png = tmp_path / "detail.png"
+    rc, _out, _ = run(capsys, "render", "crescent-hill", "--out", str(png), "--area", "380,0,700,120", "--scale", "4",
+                     "--check")
+    assert rc == 0
+    img = np.asarray(Image.open(png).convert("RGB"))
+    assert img.shape[1] == 320 * 4  # the window's width at 4 px per metre
+    assert np.all(img == (255, 0, 0), axis=-1).sum() > 20  # the narrow passage at the south edge is ringed
