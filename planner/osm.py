@@ -753,7 +753,7 @@ def import_osm(source: str | FsPath | bytes, resolution_m: float = 1.0, course_n
                    "will never send a cart to charge")
     name = course_name or _slug(course_tags.get("name", "")) or FsPath(where).stem or "osm-course"
     title = course_tags.get("name", name)
-    base = f" (data as of {data.base})" if data.base else ""
+    base = f", data as of {data.base}" if data.base else ""
     course = Course(
         name=name,
         description=f"{title}: imported from OpenStreetMap ({course_osm}{base}) by planner.osm at "
@@ -876,11 +876,13 @@ def _name_places(imp: _Importer, areas: list[_Area], picker: _PlacePicker, repor
                 by_ref.setdefault(ref, []).append(f)
         for ref in sorted(by_ref, key=lambda r: (not r.isdigit(), int(r) if r.isdigit() else 0, r)):
             group = by_ref[ref]
+            order = "in OSM id order"
             if kind == "tee":
                 greens = [g for g in feats["green"] if ref in _refs(g.tags)]
                 if greens:
                     gx, gy = greens[0].xy
                     group = sorted(group, key=lambda f: -math.hypot(f.xy[0] - gx, f.xy[1] - gy))
+                    order = f"from the back: farthest from green {ref} first"
             colours = [f.tags.get("tee") or f.tags.get("colour") for f in group]
             suffixes = _suffixes()
             for i, f in enumerate(group):
@@ -891,8 +893,7 @@ def _name_places(imp: _Importer, areas: list[_Area], picker: _PlacePicker, repor
                     name = f"{kind}-{ref}{next(suffixes)}"
                     while name in out:
                         name = f"{kind}-{ref}{next(suffixes)}"
-                what = f"{kind} of hole {ref}" + (f" ({len(group)} {kind}s: {i + 1} of them, farthest from the "
-                                                  "green first)" if len(group) > 1 and kind == "tee" else "")
+                what = f"{kind} of hole {ref}" + (f" ({i + 1} of {len(group)}, {order})" if len(group) > 1 else "")
                 put(name, kind, f, what)
     for kind in ("clubhouse", "parking", "charger"):
         for i, f in enumerate(sorted(feats[kind], key=lambda f: f.osm)):

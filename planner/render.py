@@ -219,7 +219,7 @@ def _with_legend(base: Image.Image, course, route_info, title, k, font, small, b
     d = ImageDraw.Draw(out)
     y = h + pad
     head = title if title is not None else f"{course.name}: {course.width_m:.0f} x {course.height_m:.0f} m, " \
-        f"{course.resolution_m:g} m per cell, {len(course.places)} places"
+        f"{course.resolution_m:g} m per cell, {len(course.places)} place{'' if len(course.places) == 1 else 's'}"
     d.text((pad, y), head, font=big, fill="#000000")
     y += 26 * k
     for i, (what, text, colour) in enumerate(items):
