@@ -189,7 +189,11 @@ def run(quick: bool) -> list[Section]:
     l_d, l_c = facts[("default", "long", "line")], facts[("crescent-hill", "long", "line")]
     s2.add(f"Guided split, long queries: {xr(g_c[0])} faster than exact A* on crescent-hill (worst overhead "
            f"{pct(g_c[1], 2)}) against {xr(g_d[0])} on default (worst {pct(g_d[1], 2)}); the line split: "
-           f"{xr(l_c[0])} (worst {pct(l_c[1], 2)}) against {xr(l_d[0])} (worst {pct(l_d[1], 2)}).")
+           f"{xr(l_c[0])} (worst {pct(l_c[1], 2)}) against {xr(l_d[0])} (worst {pct(l_d[1], 2)}). The golfers' "
+           "trips are short (tens of metres to a few hundred), where splitting a search only adds work: there the "
+           "segmented searches are slower than exact A*. Cost is what the planner minimises; a path can be shorter "
+           "than the optimum and dearer (the line split cutting across the rough) or longer and as cheap (keeping "
+           "to the cart path), hence the two columns.")
     s2.add()
 
     s3 = Section("Courses: the fleet's wait and trip times on both courses")
@@ -211,4 +215,10 @@ def run(quick: bool) -> list[Section]:
                      f"{sum(r['make_way'] for r in rs)}", sum(r["wall_s"] for r in rs)])
     s3.table(["course", "completed", "wait mean s", "wait p95 s", "trip mean s", "trip p95 s", "closest approach m",
               "pairs too close", "holds / detours / make-way", "wall s"], rows)
+    d, c = rows
+    s3.add(f"On the real course the mean wait is {c[2] / d[2]:.2f}x and the mean trip {c[4] / d[4]:.2f}x those on "
+           f"default; {c[1]} against {d[1]} rides completed, closest approach {c[6]:.2f} m against {d[6]:.2f} m. "
+           f"A rider every 10 s is more than {n_carts} carts can serve at once (a ride takes a pickup drive, "
+           "35 s of boarding and alighting and the trip), so riders queue and the waits grow over a run alike on "
+           "both courses: they compare the courses, not a fleet size.")
     return [s1, s2, s3]
