@@ -128,7 +128,7 @@ def _pull_off_check(course, report) -> None:
     from .routes import RoutePlanner
 
     core = Dispatcher(Config(settle_s=0.0), RoutePlanner(course), now=0.0)
-    pull = core._pull_offs
+    pull = core.traffic.pull_offs
     grid = core.grid
     stops = [p.name for p in course.places.values() if p.kind in ("tee", "green", "clubhouse", "parking", "place")]
     none = [n for n in stops if pull.near(grid.cell_of(n)) is None]
