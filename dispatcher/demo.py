@@ -200,7 +200,9 @@ def main(argv: list[str] | None = None) -> int:
         print("fleet-demo: interrupted", file=sys.stderr)
         return 130
     finally:
-        codes = {p.name: p.stop() for p in reversed(procs)}
+        # The dispatcher, stopped last, flushes the rerun recording the run is watched in: on a loaded machine that
+        # and closing Zenoh took up to 5 s (SIGKILL would cut the recording short), so it is given longer.
+        codes = {p.name: p.stop(timeout=20.0 if p.name == "dispatcher" else 5.0) for p in reversed(procs)}
         bad = {n: c for n, c in codes.items() if c not in (0, None)}
         if bad:
             print(f"fleet-demo: processes that did not stop cleanly: {bad}", file=sys.stderr)
