@@ -53,7 +53,8 @@ def _pairs(rng: random.Random, n: int) -> list[tuple[str, str]]:
 
 def planning_time(quick: bool) -> dict:
     """21 carts: 20 on rides, 1 free. Each trial requests a ride (matched to the free cart, routed, fitted into
-    the table of the 20 others), is timed, and is cancelled again at once so the next trial sees the same fleet."""
+    the table of the 20 others), is timed, and is cancelled again at once (the cart then pulls off the path, as
+    after any cancel: the next trial waits, at most 5 s, until it stands off the path again)."""
     fleet = _fleet(21, traffic=True)
     fleet.core.planner.grid.grid.prepare_landmarks(8)
     for name in fleet.course.places:  # as fleet-dispatcher's warm-up does: travel-time fields of every place
@@ -69,8 +70,11 @@ def planning_time(quick: bool) -> dict:
         reply = fleet.request(a, b, f"new-{i}")
         times.append((time.perf_counter() - t0) * 1000.0)
         assigned += reply.state == "assigned"
-        fleet.cancel(reply.ride_id)
+        cart = fleet.core.rides[reply.ride_id].cart_id
+        fleet.cancel(reply.ride_id)  # the cart pulls off the path again, out of everyone's way
         fleet.step(0.1)
+        if cart is not None:
+            fleet.run_until(lambda cart=cart: fleet.core.carts[cart].task is None, max_s=5.0)
     still = sum(1 for r in warm if fleet.core.rides[r].state not in ("queued",))
     return {"busy": busy, "times": times, "assigned": assigned, "n": n, "plans": fleet.core.traffic.plans - plans0,
             "failures": fleet.core.traffic.failures - fails0, "still": still}

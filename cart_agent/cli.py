@@ -24,6 +24,7 @@ import numpy as np
 
 import schemas
 from planner import CourseError, load_course
+from planner.pulloffs import PullOffs
 from schemas.transport import DEFAULT_LEASE_MS, TransportConfigError, session_settings
 
 from .core import CartCore
@@ -47,6 +48,7 @@ DEFAULTS = {
     "fleet": 0,
     "log_level": "info",
     "rider_aboard": None,
+    "spread": False,
     "zenoh_config": None,
 }
 
@@ -66,6 +68,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS, credentials); endpoints given here win")
     p.add_argument("--config", help="a TOML file with a [cart] table of these settings")
     p.add_argument("--fleet", type=int, help="run N simulated carts in this one process (load tests): ids ID-001..")
+    p.add_argument("--spread", action="store_true", default=None, help="with --fleet: park the carts at every named "
+                   "place of the course in turn (as on a golf day), not all around --start")
     p.add_argument("--log-level", help="debug, info, warning or error (default info)")
     p.add_argument("--rider-aboard", metavar="RIDE", help="simulation only: the cart starts with the rider of this "
                    "ride in it (an agent restarted where it stood, with its rider still sitting there)")
@@ -109,7 +113,35 @@ def load_settings(argv: list[str] | None) -> dict:
     return settings
 
 
-FLEET_SPACING_M = 8.0  # between the start positions of a --fleet's carts: room to turn round (2.7 m) past the separation
+FLEET_SPACING_M = 10.0  # between the start positions of a --fleet's carts: a cart drives out between two parked
+# ones keeping 5 m from each, more than the 4.68 m (separation + 1 m) the reservations keep from a standing cart
+
+
+PULL_OFF_CLEARANCE_M = 9.98  # as the dispatcher's pull-off spots: the separation + 1.5 m + two turning radii
+
+
+def spread_poses(course, count: int) -> list[tuple[float, float]]:
+    """Course-metre start positions for a fleet spread over the course as on a golf day: carts waiting off the path
+    (on the spots the dispatcher pulls carts off to after a drop-off) beside every named place in turn (chargers
+    excepted), ``FLEET_SPACING_M`` apart."""
+    grid = course.planning_grid()
+    spots = PullOffs(course, grid, PULL_OFF_CLEARANCE_M)
+    places = sorted(p.name for p in course.places.values() if p.kind != "charger")
+    taken: list[tuple[float, float]] = []
+    full: set[str] = set()
+    while len(taken) < count and len(full) < len(places):
+        for name in places:
+            if name in full or len(taken) == count:
+                continue
+            cell = spots.near(grid.cell_of(name), np.asarray(taken).reshape(-1, 2), FLEET_SPACING_M)
+            if cell is None:
+                full.add(name)
+                continue
+            taken.append(course.cell_to_xy(*cell))
+    if len(taken) < count:
+        raise ConfigError(f"--fleet {count} --spread: only {len(taken)} spots off the paths, {FLEET_SPACING_M:.0f} m "
+                          "apart, near the course's places; use fewer carts")
+    return taken
 
 
 def start_poses(course, start: str, count: int) -> list[tuple[float, float]]:
@@ -164,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         course = load_course(settings["course"])
         count = int(settings["fleet"])
-        poses = start_poses(course, str(settings["start"]), count)
+        poses = (spread_poses(course, count) if settings["spread"] and count > 1
+                 else start_poses(course, str(settings["start"]), count))
         keys = schemas.Keys(settings["site"])
         ids = [settings["id"]] if count == 0 else [f"{settings['id']}-{i:03d}" for i in range(1, count + 1)]
         for cid in ids:

@@ -52,7 +52,7 @@ from schemas import (
 from schemas import Incident as IncidentMsg
 
 from .assignment import match
-from .errors import LocationError, RouteError
+from .errors import FitError, LocationError, RouteError
 from .model import (
     ABOARD,
     CANCELLABLE,
@@ -77,6 +77,19 @@ CHARGE_BACKOFF_S = (2.0, 60.0)  # (wall) a cart that could not be sent to charge
 RETURN_NEAR_M = 6.0  # a stranded cart whose restarted agent reports within this of where it was lost has the rider
 NEAR_PICKUP_M = 4.0  # a cart lost this close to its pickup may have begun boarding: the rider may be aboard
 FREEZE_S = 1.0  # (wall) a main loop this late was frozen (SIGSTOP, swap): re-learn the carts before acting
+
+
+FIT_RETRY_MAX_S = 30.0  # (wall) a failed fit is retried after this at the latest, whatever its cause
+
+
+@dataclass
+class FitBackoff:
+    """Why a (ride, cart) fit failed: retry it when ``until`` (wall s) has come, or sooner once the reservation of
+    ``blocker`` (the cart in the way) has changed from ``version``."""
+
+    until: float
+    blocker: str | None = None
+    version: int | None = None
 
 
 # --- commands ---------------------------------------------------------------------------------------------------
@@ -184,11 +197,18 @@ class Dispatcher:
         self._cancel_sent: dict[str, float] = {}
         self._chargers = [p.name for p in self.course.places_of_kind("charger")]
         self.traffic = TrafficPolicy(self, now, config.lost_skew_s) if config.traffic else None
+        if self.traffic is not None:
+            self.traffic.table.listeners.append(self._reservation_changed)
         self._last_eta: float | None = None
         self._stall_since: dict[str, float] = {}  # ride -> when fitting it into traffic first failed
         self._stall_told: set[str] = set()
         self._fail_window: tuple[float, int] = (0.0, 0)  # (start, failed fits in it): see MAX_FAILED_FITS
-        self._fit_backoff: dict[tuple[str, str], float] = {}  # (ride, cart) -> when a failed fit may be retried
+        self._fit_backoff: dict[tuple[str, str], FitBackoff] = {}  # (ride, cart) -> why its fit failed
+        self._match_due = True  # something that matters for matching changed since the last round
+        self._match_at = math.inf  # (wall) a back-off ends then: match again
+        self._cells: dict[str, tuple[float, float, tuple[int, int]]] = {}  # cart -> (x, y, its planning cell)
+        self._free_seen: set[str] = set()  # the free carts of the last matching round
+        self._blockers: set[str] = set()  # carts named as the cause of a failed fit (a move of one: match again)
         self._charge_backoff: dict[str, tuple[float, float]] = {}  # cart -> (next try, current back-off)
         self._confirm_sent: dict[str, float] = {}  # cart -> when a suspended order was last confirmed
         self._charger_use: dict[str, str] = {}
@@ -286,6 +306,8 @@ class Dispatcher:
         ride.event_index += 1
         if state == "queued" and not ride.queued_ts:
             ride.queued_ts = now  # a ride given back to the queue keeps its place (its first queued time)
+        if state in ("queued", "stranded"):
+            self._match_due = True
         if ride.incident_id and state in ("boarding", "to_dropoff", "completed", "cancelled"):
             # The stranding is over: the rescue has the rider, or the lost cart came back with them.
             self._resolve_incident(ride.incident_id, now, reason or f"ride {ride.ride_id} is {state}")
@@ -400,10 +422,9 @@ class Dispatcher:
                          ride_id=ride.ride_id)
             return self._take()
         if ride.cart_id is not None:
-            self._release_cart(ride.cart_id, now, cancel=True)
+            self._stand_down(ride.cart_id, now)
         ride.cart_id = None
         self._transition(ride, "cancelled", now, reason=msg.reason or "cancelled by the rider")
-        self._dispatch(now)
         self._reply(token, self._status(ride))
         return self._take()
 
@@ -476,6 +497,7 @@ class Dispatcher:
             cart.online_since_ts = now
             cart.offline_since_ts = None
             self._pending_lost.pop(cart_id, None)
+            self._match_due = True
             self._notice(now, "info", f"{cart_id} is online")
         return self._take()
 
@@ -499,6 +521,7 @@ class Dispatcher:
         if (lost >= 2 and lost >= self.cfg.mass_loss_fraction * online_before and now >= self.grace_until
                 and not self._settling(now)):  # (while settling nothing is decided anyway)
             self.grace_until = now + self.cfg.grace_s
+            self._match_at = min(self._match_at, self.grace_until)
             self._count("mass_losses")
             self._notice(now, "warning", f"{lost} carts lost within {self.cfg.loss_window_s:.0f} s: the network or "
                          f"router probably went away; waiting {self.cfg.grace_s:.0f} s before reassigning anything")
@@ -522,8 +545,8 @@ class Dispatcher:
             self.traffic.reserve_idle(cart, now)
         if not self._settling(now) and cart.cart_id not in self._catching_up:
             self._act(cart, st, now)
-            if cart.task is None and not self._catching_up and self._waiting(now):
-                self._dispatch(now)
+        if cart.task is None and cart.cart_id not in self._free_seen and self._available(cart):
+            self._match_due = True  # a cart newly free: the next tick matches
         return self._take()
 
     def cart_pose(self, pose: Pose, now: float) -> None:
@@ -671,6 +694,7 @@ class Dispatcher:
             cart.order_id = None
             cart.ride_id = None
             cart.task = None
+            self._match_due = True
 
     def _resend(self, cart: Cart, rec: OrderRecord, now: float) -> None:
         """The cart has not reported our order: send it again (replanned from where the cart is if stale)."""
@@ -763,6 +787,23 @@ class Dispatcher:
         self._out.append(PublishOrder(cart_id, self.stamp(Order(order_id=rec.order_id, order_update_id=rec.update_id,
                                                                  cart_id=cart_id, cancel=True))))
 
+    def _stand_down(self, cart_id: str, now: float) -> None:
+        """Take a cart off a ride it was driving to: it pulls off the path to the nearest free spot beside it (a
+        park order, which replaces the ride's order at once) instead of stopping where it is, in everyone's way;
+        where there is no such spot, or no route to it, its order is cancelled (it brakes and stands)."""
+        cart = self.carts.get(cart_id)
+        spot = None
+        if self.traffic is not None and cart is not None and cart.online and cart.xy is not None:
+            spot = self.traffic.pull_off(self._cell(cart), cart_id)
+        if spot is not None:
+            try:
+                self._send_order(cart, "park", self._cell(cart), now, target=spot)
+                self._count("pull_offs_after_cancel")
+                return
+            except RouteError as exc:
+                log.info("%s cannot pull off after the cancel (%s): it stops where it is", cart_id, exc)
+        self._release_cart(cart_id, now, cancel=True)
+
     def _release_cart(self, cart_id: str, now: float, cancel: bool) -> None:
         """Take the cart off its current job (the ride is handled by the caller)."""
         cart = self.carts.get(cart_id)
@@ -780,6 +821,7 @@ class Dispatcher:
                                                                          cart_id=cart_id, cancel=True))))
             self._persist_order(rec)
         cart.order_id = cart.ride_id = cart.task = None
+        self._match_due = True
         if self.traffic is not None:
             self.traffic.released(cart_id)
             if cancel and cart.online and cart.xy is not None:
@@ -802,10 +844,17 @@ class Dispatcher:
         return not (st.order_status == "active" and (st.order_id not in self.orders) and cart.task is None)
 
     def _waiting(self, now: float) -> list[Ride]:
-        """Rides waiting for a cart: queued ones, and stranded ones whose lost cart had its time to come back."""
-        rides = [r for r in self.open_rides.values()
-                 if r.state == "queued" or (r.state == "stranded" and r.cart_id is None and r.rescue
-                                             and r.rescue_after_ts <= now)]
+        """Rides waiting for a cart: queued ones, and stranded ones whose lost cart had its time to come back (the
+        next matching round is due when the next one's time comes)."""
+        rides = []
+        for r in self.open_rides.values():
+            if r.state == "queued":
+                rides.append(r)
+            elif r.state == "stranded" and r.cart_id is None and r.rescue:
+                if r.rescue_after_ts <= now:
+                    rides.append(r)
+                else:
+                    self._match_at = min(self._match_at, r.rescue_after_ts)
         rides.sort(key=lambda r: (not r.rescue, r.queued_ts))
         return rides
 
@@ -827,41 +876,93 @@ class Dispatcher:
     def _dispatch(self, now: float) -> None:
         """Match waiting rides to free carts by travel time (one matching round) and send the orders."""
         if self._settling(now) or self._catching_up:
+            self._match_due = True  # once that is over
             return
         waiting = self._waiting(now)
         if not waiting:
             return
         stranded = self._stranded_carts()
         free = [c for c in self.carts.values() if self._available(c, stranded) and c.xy is not None]
+        self._free_seen = {c.cart_id for c in free}
         if not free:
             return
         window = waiting[: min(self.cfg.match_window, len(free) + 4)]
-        cells = [self.planner.cell_of_xy(*c.xy) for c in free]
+        cells = [self._cell(c) for c in free]
         times = np.vstack([self.planner.travel_times_to(self.planner.cell_of_xy(*self._pickup_xy(r)), cells)
                            for r in window])
-        if self._fit_backoff:  # a cart that failed this ride a moment ago is not matched to it now
+        if self._fit_backoff:  # a pair whose fit failed is not matched until its cause has changed
             rows = {r.ride_id: i for i, r in enumerate(window)}
             cols = {c.cart_id: i for i, c in enumerate(free)}
-            for (rid, cid), until in self._fit_backoff.items():
-                if until > now and rid in rows and cid in cols:
+            for key in list(self._fit_backoff):
+                rid, cid = key
+                if rid in rows and cid in cols and self._backed_off(key, now):
                     times[rows[rid], cols[cid]] = np.inf
         ages = np.array([self.sim(now - r.queued_ts) for r in window])
         priority = np.array([r.rescue for r in window])
         if not 0.0 <= now - self._fail_window[0] < FAILED_FITS_WINDOW_S:  # (a clock stepped back resets it too)
             self._fail_window = (now, 0)
+        tried = 0
         for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
             key = (window[ri].ride_id, free[ci].cart_id)
-            if not window[ri].rescue and (self._fail_window[1] >= MAX_FAILED_FITS or not self._budget()):
-                continue  # bounded work: the others are tried in a later round (a rescue always)
+            if not window[ri].rescue and tried and (self._fail_window[1] >= MAX_FAILED_FITS or not self._budget()):
+                self._match_due = True  # bounded work: the others are tried in the next round (a rescue always)
+                continue
+            tried += 1
             try:
                 self._assign(window[ri], free[ci], cells[ci], now)
             except RouteError as exc:
                 self._fail_window = (self._fail_window[0], self._fail_window[1] + 1)
-                self._fit_backoff[key] = now + 2 * self.cfg.retry_s
-                if len(self._fit_backoff) > 4096:
-                    self._fit_backoff = {k: v for k, v in self._fit_backoff.items() if v > now}
+                self._back_off(key, exc, now)
                 log.info("could not route %s to %s yet: %s", free[ci].cart_id, window[ri].ride_id, exc)
                 self._stalled(window[ri], str(exc), now)
+
+    def _back_off(self, key: tuple[str, str], exc: RouteError, now: float, at_least: float = 0.5) -> None:
+        """Remember why a fit failed, so that it is tried again only when that may have changed."""
+        if isinstance(exc, FitError):
+            until = min(max(exc.free_at, now + at_least), now + FIT_RETRY_MAX_S)
+            entry = FitBackoff(until, exc.blocker, exc.blocker_version)
+        else:
+            entry = FitBackoff(now + max(2 * self.cfg.retry_s, at_least))
+        self._fit_backoff[key] = entry
+        self._match_at = min(self._match_at, entry.until)
+        if entry.blocker is not None:
+            self._blockers.add(entry.blocker)
+        if len(self._fit_backoff) > 4096:
+            self._fit_backoff = {k: v for k, v in self._fit_backoff.items() if v.until > now}
+            self._blockers = {v.blocker for v in self._fit_backoff.values() if v.blocker is not None}
+
+    def _backed_off(self, key: tuple[str, str], now: float) -> bool:
+        """Whether a failed fit of this (ride, cart) would fail again now: its time has not come and the cart in
+        its way has not moved (nor got a new route)."""
+        entry = self._fit_backoff.get(key)
+        if entry is None:
+            return False
+        if now >= entry.until or (entry.blocker is not None and self.traffic is not None
+                                  and self.traffic.table.owner_version.get(entry.blocker) != entry.version):
+            del self._fit_backoff[key]
+            return False
+        return True
+
+    def _reservation_changed(self, traj) -> None:
+        if traj.owner in self._blockers:
+            self._match_due = True  # a cart that was in the way of a fit has a new reservation
+
+    def _match_if_due(self, now: float) -> None:
+        """One matching round, if anything that matters changed (a ride waiting, a cart freed, a back-off over,
+        a cart in the way moved) since the last one."""
+        if self._match_due or now >= self._match_at:
+            self._match_due, self._match_at = False, math.inf
+            self._dispatch(now)
+
+    def _cell(self, cart: Cart) -> tuple[int, int]:
+        """The planning cell of a cart's position (cached until it has moved more than half a cell)."""
+        x, y = cart.xy
+        cached = self._cells.get(cart.cart_id)
+        if cached is not None and abs(cached[0] - x) + abs(cached[1] - y) < 0.5 * self.course.resolution_m:
+            return cached[2]
+        cell = self.planner.cell_of_xy(x, y)
+        self._cells[cart.cart_id] = (x, y, cell)
+        return cell
 
     def _stalled(self, ride: Ride, why: str, now: float) -> None:
         """A ride that no cart can be routed to clear of the traffic: tell the operator once it has lasted."""
@@ -873,10 +974,8 @@ class Dispatcher:
                          f"the other carts ({why}); it keeps being retried until {self.cfg.max_queue_s:.0f} s")
 
     # --- routes and orders ---------------------------------------------------------------------------------
-    def _leg(self, a, b, grid=None):
-        """A route between two cells; legs between named places are cached (not on a modified grid)."""
-        if grid is not None:
-            return self.planner.plan(a, b, grid=grid)
+    def _leg(self, a, b):
+        """A route between two cells; legs between named places are cached."""
         key = ("leg", a, b)
         leg = self._route_cache.get(key)
         if leg is None:
@@ -907,17 +1006,14 @@ class Dispatcher:
         return legs
 
     def _build(self, kind: str, start: tuple[int, int], ride: Ride | None = None, target: tuple[int, int] | None = None,
-               grid=None, redo: int | None = None, previous: dict | None = None, cart_id: str | None = None) -> dict:
-        """Waypoints and stops of an order from ``start`` (see :meth:`_leg_plan`). With ``previous`` and ``redo``
-        only that leg is planned again (on ``grid``), the others are reused."""
+               cart_id: str | None = None) -> dict:
+        """Waypoints and stops of an order from ``start`` (see :meth:`_leg_plan`); the legs after the first are
+        cached when they join named places."""
         legs = self._leg_plan(kind, start, ride, target, cart_id)
         routes = []
         for i, (a, b, action, _dwell) in enumerate(legs):
-            if previous is not None and redo is not None and i != redo and i < len(previous["routes"]):
-                routes.append(previous["routes"][i])
-                continue
             try:
-                routes.append(self.planner.plan(a, b, grid=grid) if (i == 0 or grid is not None) else self._leg(a, b))
+                routes.append(self.planner.plan(a, b) if i == 0 else self._leg(a, b))
             except RouteError:
                 if action != "park" or i == 0:  # a make-way order's only leg is a park leg too
                     raise
@@ -935,7 +1031,7 @@ class Dispatcher:
         done_before = 1 if kind == "ride" and pickup_index is None else 0
         return {"wp": wp, "stops": stops, "pickup_index": pickup_index, "done_before": done_before,
                 "length_m": float(sum(r.length_m for r in routes)), "eta_s": routes[0].travel_s(self.planner.cruise_mps),
-                "routes": routes, "ends": ends, "schedule": (), "t0": None}
+                "ends": ends, "schedule": (), "t0": None}
 
     def _route(self, cart: Cart, kind: str, start, now: float, ride: Ride | None = None, target=None) -> dict:
         """The order's route, fitted into the traffic when traffic is on (RouteError when it cannot be)."""
@@ -1147,6 +1243,7 @@ class Dispatcher:
         ride.stranded_xy = (float(xy[0]), float(xy[1]))
         ride.rescue_xy = None
         ride.rescue_after_ts = now + wait
+        self._match_at = min(self._match_at, ride.rescue_after_ts)
         self._transition(ride, "stranded", now, reason=f"{cart.cart_id} {why} {aboard}")
 
     def _resolve_incident(self, iid: str, now: float, text: str) -> None:
@@ -1196,7 +1293,7 @@ class Dispatcher:
                     self._count("rides_overdue")
                     self._notice(now, "warning", f"{ride.ride_id}: {late}; giving the ride to another cart")
                     self._release_cart(cart.cart_id, now, cancel=cart.online)
-                    self._fit_backoff[(ride.ride_id, cart.cart_id)] = now + 10 * self.cfg.retry_s  # another cart
+                    self._back_off((ride.ride_id, cart.cart_id), RouteError(late), now, 10 * self.cfg.retry_s)
                     ride.cart_id = None
                     ride.eta_s = None
                     self._count("rides_requeued")
@@ -1247,7 +1344,7 @@ class Dispatcher:
                 self.traffic.tick(now, self._budget)
             if not self._catching_up:
                 self._send_to_charge(now)
-                self._dispatch(now)
+                self._match_if_due(now)
         self._work_until = math.inf
         return self._take()
 
@@ -1261,6 +1358,7 @@ class Dispatcher:
             first = False
             if cart is not None and cart.online and cart.state is not None:
                 self._act(cart, cart.state, now)
+        self._match_due = True
 
     # --- recovery -------------------------------------------------------------------------------------------
     def _recover(self, rec: Recovered, now: float) -> None:

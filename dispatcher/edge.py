@@ -32,6 +32,7 @@ ENCODING = "application/msgpack"
 MAX_QUEUE = 5000
 SNAPSHOT_S = 0.5  # (wall) how often the fleet status that plain fleet queries are answered from is refreshed
 SNAPSHOT_MAX_AGE_S = 5.0  # (wall) an older snapshot is not served: the query waits for the loop
+BUSY_S = 0.2  # (wall) a loop step longer than this so far: plain fleet queries are answered from the snapshot
 POSE_RING = 4096
 QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery,
                "ops_cancel": RideCancel}
@@ -59,6 +60,7 @@ class DispatcherNode:
         # A plain fleet-status query is answered from the latest snapshot (taken after the journal commit of the
         # loop step it describes), in the Zenoh callback, so it is answered at once even while the loop works.
         self._snapshot: tuple[float, bytes | None] = (-1e18, None)
+        self._busy_since: float | None = None  # monotonic start of the loop step under way (None: waiting)
 
     # --- callbacks (zenoh threads): enqueue only ------------------------------------------------------------
     def _enqueue(self, item) -> bool:
@@ -77,7 +79,11 @@ class DispatcherNode:
         self._snapshot = (time.monotonic(), payload)
 
     def _fast_fleet(self, query: zenoh.Query) -> bool:
-        """Answer a fleet-status query for open rides from the snapshot, if it is fresh; False otherwise."""
+        """While the loop is busy with a long step, answer a fleet-status query for open rides from the snapshot,
+        if it is fresh enough; False otherwise (then the loop answers it, exactly, as soon as it gets to it)."""
+        busy = self._busy_since
+        if busy is None or time.monotonic() - busy < BUSY_S:
+            return False
         taken, payload = self._snapshot
         if payload is None or time.monotonic() - taken > SNAPSHOT_MAX_AGE_S:
             return False
@@ -154,6 +160,7 @@ class DispatcherNode:
                 except queue.Empty:
                     pass
                 t0 = time.perf_counter()
+                self._busy_since = time.monotonic()
                 now = time.time()
                 commands = []
                 self.core.begin_work()
@@ -176,6 +183,7 @@ class DispatcherNode:
                 self._execute(commands)
                 if time.monotonic() - self._snapshot[0] >= SNAPSHOT_S:
                     self._take_snapshot()
+                self._busy_since = None
                 self.loop_busy_s += time.perf_counter() - t0
         finally:
             for e in reversed(entities):

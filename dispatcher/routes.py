@@ -66,12 +66,17 @@ class RoutePlanner:
         return self.course.cell_to_xy(*cell)
 
     # --- routes --------------------------------------------------------------------------------------------
-    def plan(self, start: tuple[int, int], goal: tuple[int, int], grid=None) -> Route:
+    def plan(self, start: tuple[int, int], goal: tuple[int, int], grid=None,
+             origin: tuple[int, int] | None = None) -> Route:
         """A smoothed, drivable route between two reachable cells (on ``grid``, a CostGrid, when given: e.g. with
-        standing carts blocked out). Raises RouteError when there is none."""
+        standing carts blocked out). ``origin``: ``grid`` is the part of the course grid whose cell (0, 0) is that
+        course cell (a detour's window); ``start`` and ``goal`` are course cells either way. Raises RouteError when
+        there is none."""
         t0 = time.perf_counter()
         method = self.method if grid is None else "exact"  # a one-off grid: no coarse grid to guide with
         grid = self.grid if grid is None else grid
+        if origin is not None:
+            return self._plan_window(start, goal, grid, origin, t0)
         try:
             if start == goal:
                 cells = np.array([start], dtype=np.int64)
@@ -93,6 +98,22 @@ class RoutePlanner:
         self.planning_ms.append(ms)
         del self.planning_ms[:-200]
         return Route(wp, length, float(cost) * self.course.resolution_m, ms)
+
+    def _plan_window(self, start, goal, grid, origin, t0: float) -> Route:
+        r0, c0 = origin
+        try:
+            path = astar(grid, (start[0] - r0, start[1] - c0), (goal[0] - r0, goal[1] - c0))
+            cells = drop_jogs(grid, shortcut(grid, path)) + np.array([r0, c0], dtype=np.int64)
+        except PlanningError as exc:
+            raise RouteError(str(exc)) from None
+        # Corners are rounded against the course's planning grid (the window changes only what others occupy).
+        wp = to_waypoints(self.course, cells, spacing_m=self.spacing_m, corner_radius_m=self.corner_radius_m,
+                          cost=self.grid)[:, :2]
+        length = float(np.sum(np.hypot(*np.diff(wp, axis=0).T))) if len(wp) > 1 else 0.0
+        ms = (time.perf_counter() - t0) * 1000.0
+        self.planning_ms.append(ms)
+        del self.planning_ms[:-200]
+        return Route(wp, length, float(path.cost) * self.course.resolution_m, ms)
 
     def travel_times_to(self, goal: tuple[int, int], starts: list[tuple[int, int]]) -> np.ndarray:
         """Travel time (s) from each start cell to ``goal`` from one reverse distance field (inf if unreachable).

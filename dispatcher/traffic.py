@@ -21,8 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from planner.kinematics import Limits
+from planner.pulloffs import PullOffs
 from planner.traffic import (
     INF,
     ReservationTable,
@@ -33,7 +35,7 @@ from planner.traffic import (
     stationary,
 )
 
-from .errors import RouteError
+from .errors import FitError, RouteError
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +57,7 @@ class Plan:
     holds: int = 0
     blocker: str | None = None  # the cart whose reservation could not be avoided
     conflict_index: int | None = None  # the waypoint where it could not be avoided
+    free_at_wall: float = math.inf  # when that waypoint is clear of the others (wall s; inf: someone stays there)
     arrival: tuple[float, ...] = ()  # planned arrival at each waypoint, simulated seconds after t0_wall
 
 
@@ -139,8 +142,9 @@ class TrafficManager:
             self.failures += 1
             blocker = sched.conflict[1] if sched.conflict else None
             index = sched.conflict[0] if sched.conflict else None
+            free = self.epoch + sched.free_at / self.speedup if math.isfinite(sched.free_at) else math.inf
             return Plan(wp, [s for s in stops if s["action"] != "turn"], (), wall, False, blocker=blocker,
-                        conflict_index=index)
+                        conflict_index=index, free_at_wall=free)
         traj = sched.trajectory(cart_id, wp)
         # The end is held for park_s after arrival (and the last dwell). After that the spot counts as free: a cart
         # still standing there when someone's route needs it is sent to make way (the dispatcher's traffic tick),
@@ -177,8 +181,9 @@ class TrafficManager:
         """Carts whose reserved future passes within the separation of a point (they must replan around it)."""
         now = self.fleet_time(wall)
         out = []
+        near = self.table.owners_near(np.asarray(xy, dtype=float), self.separation + 1.0)
         for owner, traj in self.table.trajectories.items():
-            if owner == exclude or len(traj.xy) < 2:
+            if owner == exclude or owner not in near or len(traj.xy) < 2:
                 continue
             idx = traj.tree.query_ball_point([xy[0], xy[1]], self.separation + 1.0)
             t_out = traj.windows[1]
@@ -191,8 +196,9 @@ class TrafficManager:
         out = []
         pts = np.asarray(waypoints, dtype=float).reshape(-1, 2)
         skip = {exclude} if isinstance(exclude, str) else set(exclude)
+        near = self.table.owners_near(pts, self.separation + 1.0)
         for owner, traj in self.table.trajectories.items():
-            if owner in skip or len(traj.xy) != 1:
+            if owner in skip or owner not in near or len(traj.xy) != 1:
                 continue
             d = np.hypot(pts[:, 0] - traj.xy[0, 0], pts[:, 1] - traj.xy[0, 1])
             if d.min() < self.separation + 1.0:
@@ -215,55 +221,6 @@ class TrafficManager:
 
     def late(self, late_s: float) -> bool:
         return late_s > self.late_margin_s
-
-
-class PullOffs:
-    """Spots beside the cart-path network where a cart can wait without standing in anyone's way.
-
-    A cart that has dropped its rider pulls off to the nearest such spot (at least ``clearance_m`` from any cart
-    path, bridge or parking cell, reachable, within ``search_m``), so that the path past a tee stays free.
-    """
-
-    def __init__(self, planner, clearance_m: float, search_m: float = 40.0):
-        course = planner.course
-        grid = planner.grid
-        cheap = np.zeros(course.terrain.shape, dtype=bool)
-        for t in course.terrains:
-            if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
-                cheap |= course.terrain == t.id
-        dist = ndimage.distance_transform_edt(~cheap, sampling=course.resolution_m)
-        self.ok = (dist >= clearance_m) & (grid.grid.components == grid.main_component)
-        self.course = course
-        self.search_cells = int(math.ceil(search_m / course.resolution_m))
-        self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # cell -> spots nearest first
-
-    def near(self, cell: tuple[int, int], taken: np.ndarray | None = None, spacing_m: float = 0.0
-             ) -> tuple[int, int] | None:
-        """The pull-off spot nearest to ``cell`` (row, col) that is at least ``spacing_m`` from every ``taken``
-        point ((K, 2) course metres: spots other carts are given or stand on), or None when there is none close
-        by. So two carts are never sent to one spot, even when they finish while the dispatcher is away."""
-        if cell not in self._cache:
-            r, c = cell
-            k = self.search_cells
-            r0, c0 = max(r - k, 0), max(c - k, 0)
-            rr, cc = np.nonzero(self.ok[r0 : r + k + 1, c0 : c + k + 1])
-            rr, cc = rr + r0, cc + c0
-            order = np.argsort((rr - r) ** 2 + (cc - c) ** 2, kind="stable")
-            if len(self._cache) > 1024:
-                self._cache.clear()
-            self._cache[cell] = (rr[order], cc[order])
-        rr, cc = self._cache[cell]
-        if len(rr) == 0:
-            return None
-        if taken is None or len(taken) == 0 or spacing_m <= 0:
-            return int(rr[0]), int(cc[0])
-        xs = (cc + 0.5) * self.course.resolution_m
-        ys = (self.course.terrain.shape[0] - rr - 0.5) * self.course.resolution_m
-        taken = np.asarray(taken, dtype=float).reshape(-1, 2)
-        taken = taken[np.hypot(taken[:, 0] - xs[0], taken[:, 1] - ys[0]) < 3 * self.search_cells * self.course.resolution_m + spacing_m]
-        d = np.hypot(taken[None, :, 0] - xs[:, None], taken[None, :, 1] - ys[:, None])
-        i = np.flatnonzero((d >= spacing_m).all(axis=1))
-        return (int(rr[i[0]]), int(cc[i[0]])) if len(i) else None
 
 
 def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: list[tuple[float, float]],
@@ -306,17 +263,22 @@ def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: l
 
 
 def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float, keep: list[tuple[int, int]],
-                 corridors: list[np.ndarray] = (), corridor_factor: float = 4.0):
+                 corridors: list[np.ndarray] = (), corridor_factor: float = 4.0,
+                 window: tuple[int, int, int, int] | None = None):
     """The planning grid changed for a detour: the surroundings of carts standing at ``obstacles`` (course metres)
     impassable, and the cells within ``radius_m`` of other carts' routes (``corridors``, (K, 2) arrays) made
     ``corridor_factor`` times dearer (4: dearer than the rough beside a path, yet not so dear that a long loop
     wins) so the detour keeps off them where there is room (alongside a path, on the rough) but may still share
-    them where there is none. Cells near ``keep`` (the route's own start and goals) are left as they are. Raises
-    RouteError if a kept cell is cut off."""
+    them where there is none. Cells near ``keep`` (the detour's own ends, cells of the whole grid) are left as they
+    are. ``window`` (rows r0..r1, cols c0..c1, end exclusive): only that part of the grid is copied and changed,
+    and the grid returned is that part (a cell (r, c) of it is (r0 + r, c0 + c) of the course). Raises RouteError
+    if a kept cell is cut off."""
     from planner import CostGrid
 
     course = planner.course
-    cost = np.array(planner.grid.cost, copy=True)
+    rows_all, cols_all = planner.grid.cost.shape
+    w0, w1, v0, v1 = window if window is not None else (0, rows_all, 0, cols_all)
+    cost = np.array(planner.grid.cost[w0:w1, v0:v1], copy=True)
     res = course.resolution_m
     kept = [course.cell_to_xy(*c) for c in keep]
     k = int(math.ceil(radius_m / res)) + 1
@@ -324,6 +286,7 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
 
     def disk(x, y, radius=radius_m):
         r, c = course.xy_to_cell(x, y)
+        r, c = r - w0, c - v0
         r0, r1 = max(r - k, 0), min(r + k + 1, rows)
         c0, c1 = max(c - k, 0), min(c + k + 1, cols)
         if r0 >= r1 or c0 >= c1:
@@ -348,13 +311,15 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
     if len(centres):
         # Mark the corridor centres on a window around them and grow them by the radius in one distance transform.
         rows_c, cols_c = course.xy_to_cell(centres[:, 0], centres[:, 1])
+        rows_c, cols_c = rows_c - w0, cols_c - v0
         r0, r1 = max(int(rows_c.min()) - k, 0), min(int(rows_c.max()) + k + 1, rows)
         c0, c1 = max(int(cols_c.min()) - k, 0), min(int(cols_c.max()) + k + 1, cols)
-        seeds = np.ones((r1 - r0, c1 - c0), dtype=bool)
-        inside = (rows_c >= r0) & (rows_c < r1) & (cols_c >= c0) & (cols_c < c1)
-        seeds[rows_c[inside] - r0, cols_c[inside] - c0] = False
-        near = ndimage.distance_transform_edt(seeds) <= radius_m / res
-        cost[r0:r1, c0:c1][near] *= corridor_factor
+        if r0 < r1 and c0 < c1:
+            seeds = np.ones((r1 - r0, c1 - c0), dtype=bool)
+            inside = (rows_c >= r0) & (rows_c < r1) & (cols_c >= c0) & (cols_c < c1)
+            seeds[rows_c[inside] - r0, cols_c[inside] - c0] = False
+            near = ndimage.distance_transform_edt(seeds) <= radius_m / res
+            cost[r0:r1, c0:c1][near] *= corridor_factor
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
     for (x, y), near in zip(obstacles.tolist(), near_ends(obstacles).tolist(), strict=True):
         r = radius_m
@@ -366,10 +331,11 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
         if d is not None:
             cost[d[0]][d[1]] = np.inf
     grid = CostGrid(cost, res)
-    # Costs only went up, so the planning grid's landmark bounds stay admissible: exact A* keeps its speed.
-    grid.landmarks = planner.grid.grid.landmarks
+    if window is None:
+        # Costs only went up, so the planning grid's landmark bounds stay admissible: exact A* keeps its speed.
+        grid.landmarks = planner.grid.grid.landmarks
     for cell in keep:
-        if not grid.passable(cell):
+        if not grid.passable((cell[0] - w0, cell[1] - v0)):
             raise RouteError("no way around the carts standing on the route")
     return grid
 
@@ -381,6 +347,11 @@ TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4
 MAX_MOVERS = 8  # idle carts asked to make way for one route before it is detoured instead
 MAKE_WAY_PER_TICK = 2  # idle carts sent out of the way unprompted per tick (each may try 8 spots); the rest wait
 MAKE_WAY_COOLDOWN_S = 5.0  # (wall) a cart that could not make way is not asked again for this long
+DETOUR_WAIT_S = 60.0  # (sim) a fit that fails on a place that clears within this is retried, not detoured
+MAX_REPAIRS = 3  # local repairs of one route (each around the next conflict) before the fit gives up
+DETOUR_BEFORE_M = 30.0  # a local repair leaves the route this far before it comes near the cart in the way
+DETOUR_AFTER_M = 20.0  # and joins it again this far past
+DETOUR_MARGIN_M = 40.0  # within this much room around that stretch
 BRAKE_M = 11.0  # braking distance from 5.5 m/s at 1.5 m/s^2 (10.1 m), rounded up
 
 
@@ -419,7 +390,7 @@ class TrafficPolicy:
         self.manager = TrafficManager(core.cfg.speedup, now, late_margin_s=core.cfg.late_margin_s)
         # Far enough off the paths that a cart turning round on a path (a sweep of 2 turning radii) passes clear.
         self.clear_m = self.manager.separation + 1.5 + 2 * TURN_RADIUS_M
-        self.pull_offs = PullOffs(core.planner, self.clear_m)
+        self.pull_offs = PullOffs(core.course, core.grid, self.clear_m)
         self.near_misses: deque[tuple[float, str, str, float, float, float]] = deque(maxlen=200)
         self._close_pairs: set[tuple[str, str]] = set()
         self._make_way_sent: dict[str, float] = {}
@@ -427,6 +398,8 @@ class TrafficPolicy:
         self._moving: set[str] = set()
         self.held: dict[str, float] = {}  # cart -> when it was last told to stop short (or retried)
         self.lost_carts: set[str] = set()  # offline carts whose reservation is the stretch where they may stand
+        self.needed: set[str] = set()  # standing carts some reserved route passes (found as routes enter the table)
+        self.table.listeners.append(self._entered)
         self._held_since: dict[str, float] = {}  # cart -> when it was first stopped short (for the stall notice)
 
     # --- the table (also read by the viewer and the benchmarks) ------------------------------------------
@@ -483,33 +456,23 @@ class TrafficPolicy:
                 self._moving.discard(cart.cart_id)
             if movers:
                 plan = self.manager.plan(cart.cart_id, built["wp"], built["stops"], now)
-        if not plan.ok and kind != "park":  # a cart making way tries another spot instead
-            # Detour the leg where the conflict is: around carts standing for good, and off the route of the cart
-            # in the way where there is room (alongside a path, on the rough).
-            ends = [start] + ([target] if target else []) + (
-                [core.planner.cell_of_xy(*core._pickup_xy(ride)), core.planner.cell_of_xy(*ride.dropoff_xy)]
-                if ride else [])
-            blocker = self.table.get(plan.blocker) if plan.blocker else None
-            corridors = [blocker.xy] if blocker is not None and len(blocker.xy) > 1 else []
-            standing = self.manager.standing_points(exclude={cart.cart_id})
-            try:
-                grid = blocked_grid(core.planner, standing, self.separation + 2.0, ends, corridors)
-                j = plan.conflict_index if plan.conflict_index is not None else 0
-                leg = next((i for i, e in enumerate(built["ends"]) if j <= e), len(built["ends"]) - 1)
-                for redo in (leg, None) if len(built["ends"]) > 1 else (leg,):  # that leg, then every leg
-                    built = core._build(kind, start, ride, target, grid=grid, redo=redo,
-                                        previous=built if redo is not None else None, cart_id=cart.cart_id)
-                    built["stops"] = self.with_turn(cart, built["wp"], built["stops"])
-                    plan = self.manager.plan(cart.cart_id, built["wp"], built["stops"], now)
-                    if plan.ok:
-                        core._count("traffic_detours")
-                        break
-            except RouteError:
-                pass
+        repairs = 0
+        while not plan.ok and kind != "park" and repairs < MAX_REPAIRS and self._detour_may_help(plan, now):
+            # Repair the route locally where the conflict is: around carts standing for good, and off the route
+            # of the cart in the way where there is room (alongside a path, on the rough); then the next conflict.
+            repairs += 1
+            detour = self.local_detour(cart, built, plan)
+            if detour is None:
+                break
+            detour["stops"] = self.with_turn(cart, detour["wp"], detour["stops"])
+            plan = self.manager.plan(cart.cart_id, detour["wp"], detour["stops"], now)
+            built = detour
+            core._count("traffic_detours" if plan.ok else "traffic_detours_failed")
         if not plan.ok:
             core._count("traffic_unresolved")
-            raise RouteError(f"no route for {cart.cart_id} clear of the other carts right now"
-                             + (f" ({plan.blocker} is in the way)" if plan.blocker else ""))
+            raise FitError(f"no route for {cart.cart_id} clear of the other carts right now"
+                           + (f" ({plan.blocker} is in the way)" if plan.blocker else ""), plan.blocker,
+                           self.table.owner_version.get(plan.blocker) if plan.blocker else None, plan.free_at_wall)
         if plan.holds:
             core._count("traffic_holds", plan.holds)
         built["stops"], built["schedule"], built["t0"] = plan.stops, plan.schedule, plan.t0_wall
@@ -519,6 +482,71 @@ class TrafficPolicy:
             built["pickup_at_ts"] = plan.t0_wall + plan.arrival[built["pickup_index"]] / core.cfg.speedup
         self.lost_carts.discard(cart.cart_id)
         return built
+
+    def local_detour(self, cart, built: dict, plan: Plan) -> dict | None:
+        """The route with its stretch past the cart in the way (``plan.blocker``) planned again in a window around
+        it: from ``DETOUR_BEFORE_M`` before the route comes near that cart to ``DETOUR_AFTER_M`` past, within
+        ``DETOUR_MARGIN_M`` of that stretch (no stop in between), on a copy of that window only with standing
+        carts blocked out and the blocker's route made dearer (see :func:`blocked_grid`). None when no such
+        repair exists (a stop lies where the blocker is, or there is no way round in the window)."""
+        core = self.core
+        blocker = self.table.get(plan.blocker) if plan.blocker else None
+        wp = np.asarray(built["wp"], dtype=float)
+        if blocker is None or len(wp) < 3:
+            return None
+        n = len(wp)
+        j = min(max(plan.conflict_index or 0, 0), n - 1)
+        dist, _ = cKDTree(blocker._all()[0]).query(wp)
+        near = dist < self.separation + 1.0  # where the table would find the conflict
+        a = b = j
+        while a > 0 and near[a - 1]:
+            a -= 1
+        while b < n - 1 and near[b + 1]:
+            b += 1
+        stops = sorted({int(st["index"]) for st in built["stops"] if st["action"] != "turn"})
+        prev = max((i for i in stops if i <= j), default=0)
+        nxt = min((i for i in stops if i > j), default=n - 1)
+        if (a <= prev and prev > 0) or (b >= nxt and nxt < n - 1):
+            return None  # a stop of the route is where the blocker is: no way round what one stops at
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
+        k1 = max(int(np.searchsorted(along, along[a] - DETOUR_BEFORE_M)), prev)
+        k2 = min(int(np.searchsorted(along, along[b] + DETOUR_AFTER_M)), nxt)
+        if k2 <= k1 + 1:
+            return None
+        course, planner = core.course, core.planner
+        seg = wp[k1 : k2 + 1]
+        lo = course.xy_to_cell(*(seg.min(axis=0) - DETOUR_MARGIN_M))
+        hi = course.xy_to_cell(*(seg.max(axis=0) + DETOUR_MARGIN_M))
+        rows, cols = planner.grid.cost.shape
+        window = (max(min(lo[0], hi[0]), 0), min(max(lo[0], hi[0]) + 1, rows),
+                  max(min(lo[1], hi[1]), 0), min(max(lo[1], hi[1]) + 1, cols))
+        start, goal = planner.cell_of_xy(*wp[k1]), planner.cell_of_xy(*wp[k2])
+        corridors = [blocker.xy] if len(blocker.xy) > 1 and not np.isinf(blocker.t_out).all() else []
+        standing = self.manager.standing_points(exclude={cart.cart_id})
+        try:
+            grid = blocked_grid(planner, standing, self.separation + 2.0, [start, goal], corridors, window=window)
+            route = planner.plan(start, goal, grid=grid, origin=(window[0], window[2]))
+        except RouteError:
+            return None
+        mid = route.waypoints
+        shift = len(mid) - (k2 - k1 + 1)
+        new = dict(built)
+        new["wp"] = np.vstack([wp[:k1], mid, wp[k2 + 1 :]])
+        new["stops"] = [dict(st, index=int(st["index"]) + (shift if int(st["index"]) >= k2 else 0))
+                        for st in built["stops"] if st["action"] != "turn"]
+        new["ends"] = [e + (shift if e >= k2 else 0) for e in built["ends"]]
+        if built.get("pickup_index") is not None:
+            new["pickup_index"] = built["pickup_index"] + (shift if built["pickup_index"] >= k2 else 0)
+        new["length_m"] = float(np.sum(np.hypot(*np.diff(new["wp"], axis=0).T)))
+        return new
+
+    def _detour_may_help(self, plan: Plan, now: float) -> bool:
+        """A detour costs a search; skip it when the place where the fit got stuck clears within
+        ``DETOUR_WAIT_S`` anyway (waiting is then better, and the fit is retried then)."""
+        if math.isfinite(plan.free_at_wall) and self.core.sim(plan.free_at_wall - now) < DETOUR_WAIT_S:
+            self.core._count("traffic_detours_skipped")
+            return False
+        return True
 
     def with_turn(self, cart, wp: np.ndarray, stops: list[dict]) -> list[dict]:
         """Allow in the timing for turning round: at the start when the cart faces away from its route, and at a
@@ -800,6 +828,31 @@ class TrafficPolicy:
         if traj is None or len(traj.xy) != 1 or math.hypot(traj.xy[0, 0] - x, traj.xy[0, 1] - y) > 0.5:
             self.manager.stand(cart.cart_id, cart.xy, now)
 
+    def _entered(self, traj: Trajectory) -> None:
+        """A reservation entered the table: a route marks the standing carts it passes as needed elsewhere; a
+        standing cart is marked if a route reserved before passes it. Checked once here, not every tick."""
+        near = self.table.owners_near(traj.xy, self.separation + 1.0)
+        near.discard(traj.owner)
+        if len(traj.xy) == 1:
+            x, y = traj.xy[0]
+            since = traj.t_in[0]
+            for owner in near:
+                other = self.table.get(owner)
+                if other is None or len(other.xy) < 2:
+                    continue
+                d = np.hypot(other.xy[:, 0] - x, other.xy[:, 1] - y)
+                if np.any((d < self.separation + 1.0) & (other.t_out >= since)):
+                    self.needed.add(traj.owner)
+                    return
+            return
+        for owner in near:
+            other = self.table.get(owner)
+            if other is None or len(other.xy) != 1 or owner in self.lost_carts:
+                continue
+            d = np.hypot(traj.xy[:, 0] - other.xy[0, 0], traj.xy[:, 1] - other.xy[0, 1])
+            if np.any(d < self.separation + 1.0):
+                self.needed.add(owner)
+
     # --- every tick ------------------------------------------------------------------------------------------
     def tick(self, now: float, budget) -> None:
         """Keep the reservations of idle carts where they stand, send idle carts out of the way of routes that
@@ -807,26 +860,33 @@ class TrafficPolicy:
         when ``budget()`` (the tick's CPU budget) says so; the rest waits for the next tick."""
         core = self.core
         online = [c for c in core.carts.values() if c.online and c.xy is not None]
-        quota = MAKE_WAY_PER_TICK
         for cart in online:
-            if cart.task is not None:
+            if cart.task is None:
+                self.reserve_idle(cart, now)
+        quota = MAKE_WAY_PER_TICK
+        for cid in sorted(self.needed):
+            cart = core.carts.get(cid)
+            if cart is None or not cart.online or cart.task is not None or cart.xy is None:
+                self.needed.discard(cid)  # it got a job, or it is gone: no longer standing in anyone's way
                 continue
-            self.reserve_idle(cart, now)
-            last = self._make_way_sent.get(cart.cart_id, -1e18)
-            if (quota > 0 and now - last > 3 * core.cfg.retry_s and self.can_make_way(cart.cart_id, now)
-                    and budget() and self.manager.needed_elsewhere(cart.cart_id, cart.xy, now)):
-                quota -= 1
-                self._make_way_sent[cart.cart_id] = now
-                needers = self.manager.owners_near(cart.xy, now, exclude=cart.cart_id)
-                route = np.vstack([self.table.get(o).xy for o in needers])
-                if not self.make_way(cart, route, now):
-                    # It cannot move: the carts that need its spot plan around it instead.
-                    for owner in needers:
-                        other = core.carts.get(owner)
-                        rec = core.orders.get(other.order_id) if other and other.order_id else None
-                        if (other and other.online and other.xy and rec is not None and rec.status == "active"
-                                and owner not in self.held):
-                            self.replan_or_hold(other, rec, now, f"{cart.cart_id} cannot leave its spot")
+            last = self._make_way_sent.get(cid, -1e18)
+            if quota <= 0 or now - last <= 3 * core.cfg.retry_s or not self.can_make_way(cid, now) or not budget():
+                continue  # later: it stays marked
+            needers = self.manager.owners_near(cart.xy, now, exclude=cid)
+            if not needers:
+                self.needed.discard(cid)  # the routes that passed it are over or were planned anew
+                continue
+            quota -= 1
+            self._make_way_sent[cid] = now
+            route = np.vstack([self.table.get(o).xy for o in needers])
+            if not self.make_way(cart, route, now):
+                # It cannot move: the carts that need its spot plan around it instead.
+                for owner in needers:
+                    other = core.carts.get(owner)
+                    rec = core.orders.get(other.order_id) if other and other.order_id else None
+                    if (other and other.online and other.xy and rec is not None and rec.status == "active"
+                            and owner not in self.held):
+                        self.replan_or_hold(other, rec, now, f"{cart.cart_id} cannot leave its spot")
         for cid, since in list(self.held.items()):
             cart = core.carts.get(cid)
             rec = core.orders.get(cart.order_id) if cart and cart.order_id else None

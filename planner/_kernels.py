@@ -521,7 +521,9 @@ def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, c
     ``travel[i]`` seconds to drive from i to i + 1, ``dwell[i]`` seconds to stand at i, ``stop_loss`` seconds lost
     by a hold (allowed at waypoint i only where ``can_hold[i]``), ``last_stay`` seconds to stand at the end.
     Moving from i to i + 1 must fall inside a safe interval
-    of both. Returns ``(ok, leave)``: ``leave[i]`` is the time to leave waypoint i after a hold there, or NaN."""
+    of both. Returns ``(ok, leave, reach)``: ``leave[i]`` is the time to leave waypoint i after a hold there, or NaN;
+    ``reach`` the last waypoint the pass could get to (-1 when not even the start is safe now; n - 1 and not ok:
+    the end cannot be stood at for ``last_stay``)."""
     n = len(iv_off) - 1
     m = len(iv_lo)
     best = np.full(m, INF)
@@ -529,10 +531,14 @@ def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, c
     left = np.zeros(m)
     waited = np.zeros(m, dtype=np.bool_)
     hold_leave = np.full(n, np.nan)
+    reach = -1
     for k in range(iv_off[0], iv_off[1]):
         if iv_lo[k] <= t0 < iv_hi[k]:
             best[k] = t0
+            reach = 0
     for i in range(n - 1):
+        if reach < i:
+            break
         stay = dwell[i]
         for k in range(iv_off[i], iv_off[i + 1]):
             arrive = best[k]
@@ -557,6 +563,7 @@ def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, c
                     parent[k2] = k
                     left[k2] = leave
                     waited[k2] = w
+                    reach = i + 1
     kbest = -1
     tbest = INF
     for k in range(iv_off[n - 1], iv_off[n]):
@@ -564,13 +571,13 @@ def sipp_kernel(iv_off, iv_lo, iv_hi, t0, travel, dwell, stop_loss, last_stay, c
             tbest = best[k]
             kbest = k
     if kbest < 0:
-        return False, hold_leave
+        return False, hold_leave, reach
     k = kbest
     for i in range(n - 1, 0, -1):
         if waited[k]:
             hold_leave[i - 1] = left[k]
         k = parent[k]
-    return True, hold_leave
+    return True, hold_leave, reach
 
 
 # --- the speed model's loops (see planner.kinematics) ------------------------------------------------------------

@@ -150,6 +150,8 @@ class Course:
     def xy_to_cell(self, x, y):
         """Course metres (x, y) -> the (row, col) of the cell containing the point (may be outside the grid)."""
         res = self.resolution_m
+        if isinstance(x, (float, int)) and isinstance(y, (float, int)):  # the common case, without numpy's overhead
+            return self.rows - 1 - math.floor(y / res), math.floor(x / res)
         col = np.floor(np.asarray(x, dtype=float) / res).astype(np.int64)
         row = (self.rows - 1 - np.floor(np.asarray(y, dtype=float) / res)).astype(np.int64)
         if col.ndim == 0:

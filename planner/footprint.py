@@ -95,7 +95,8 @@ class PlanningGrid:
     def snap(self, cell: Cell) -> Cell:
         """The nearest reachable (main-network) cell to any (row, col), e.g. a cart's measured position."""
         r, c = int(cell[0]), int(cell[1])
-        if self.grid.inside((r, c)) and self.grid.components[r, c] == self.main_component:
+        rows, cols = self.grid.components.shape
+        if 0 <= r < rows and 0 <= c < cols and self.grid.components[r, c] == self.main_component:
             return (r, c)
         return self.grid.nearest_passable((r, c), component_of=self._main_cell())
 

@@ -142,25 +142,77 @@ def densify(xy: np.ndarray, t_in: np.ndarray, t_out: np.ndarray, step_m: float =
     return out_xy, out_in, out_out
 
 
+BUCKET_M = 16.0  # side of the squares (course metres) by which the table finds the trajectories near a place
+
+
+def _buckets(xy: np.ndarray, grow: int = 0) -> set[tuple[int, int]]:
+    """The BUCKET_M squares holding the points ``xy`` (course metres), grown by ``grow`` squares each way."""
+    keys = np.unique(np.floor(np.asarray(xy, dtype=float).reshape(-1, 2) / BUCKET_M).astype(np.int64), axis=0)
+    if grow:
+        d = np.arange(-grow, grow + 1)
+        dx, dy = np.meshgrid(d, d)
+        keys = np.unique((keys[:, None, :] + np.column_stack([dx.ravel(), dy.ravel()])[None]).reshape(-1, 2), axis=0)
+    return set(map(tuple, keys.tolist()))
+
+
 class ReservationTable:
-    """The fleet's trajectories, one per cart, queried by place: "when is someone else near here?"."""
+    """The fleet's trajectories, one per cart, queried by place: "when is someone else near here?".
+
+    A spatial index (squares of BUCKET_M metres -> the owners with points in them) is kept up to date on every
+    :meth:`put` and :meth:`remove`, so a query looks only at the trajectories near its points. ``version`` goes up
+    on every change, ``owner_version[owner]`` when that owner's entry changes; ``listeners`` are called with each
+    new trajectory (the dispatcher finds idle carts a new route needs to pass)."""
 
     def __init__(self, separation: float | None = None, time_buffer_s: float = 2.0):
         self.separation = separation_m() if separation is None else separation
         self.time_buffer_s = time_buffer_s
         self.trajectories: dict[str, Trajectory] = {}
         self.version = 0  # bumped on every change, so a viewer can tell when to redraw
+        self.owner_version: dict[str, int] = {}
+        self.listeners: list = []
+        self._index: dict[tuple[int, int], set[str]] = {}
+        self._owner_keys: dict[str, set[tuple[int, int]]] = {}
 
     def put(self, traj: Trajectory) -> None:
         xy, t_in, t_out = densify(np.asarray(traj.xy, float), np.asarray(traj.t_in, float),
                                   np.asarray(traj.t_out, float))
-        self.trajectories[traj.owner] = Trajectory(traj.owner, xy, t_in, t_out, traj.halo_xy, traj.halo_in,
-                                                   traj.halo_out)
-        self.version += 1
+        entry = Trajectory(traj.owner, xy, t_in, t_out, traj.halo_xy, traj.halo_in, traj.halo_out)
+        self._unindex(traj.owner)
+        self.trajectories[traj.owner] = entry
+        keys = _buckets(entry._all()[0])
+        self._owner_keys[traj.owner] = keys
+        for key in keys:
+            self._index.setdefault(key, set()).add(traj.owner)
+        self._changed(traj.owner)
+        for listener in self.listeners:
+            listener(entry)
 
     def remove(self, owner: str) -> None:
         if self.trajectories.pop(owner, None) is not None:
-            self.version += 1
+            self._unindex(owner)
+            self._changed(owner)
+
+    def _changed(self, owner: str) -> None:
+        self.version += 1
+        self.owner_version[owner] = self.owner_version.get(owner, 0) + 1
+
+    def _unindex(self, owner: str) -> None:
+        for key in self._owner_keys.pop(owner, ()):
+            owners = self._index.get(key)
+            if owners is not None:
+                owners.discard(owner)
+                if not owners:
+                    del self._index[key]
+
+    def owners_near(self, points: np.ndarray, radius: float) -> set[str]:
+        """Owners with a point (or halo point) possibly within ``radius`` metres of ``points`` (a superset)."""
+        out: set[str] = set()
+        index = self._index
+        for key in _buckets(points, grow=int(math.ceil(radius / BUCKET_M))):
+            owners = index.get(key)
+            if owners:
+                out |= owners
+        return out
 
     def get(self, owner: str) -> Trajectory | None:
         return self.trajectories.get(owner)
@@ -187,35 +239,48 @@ class ReservationTable:
             rmax = float(r.max())
             lo_xy = pts.min(axis=0) - rmax
             hi_xy = pts.max(axis=0) + rmax
-            route_tree = None
+            near = self.owners_near(pts, rmax)
+            gathered: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # (xy, t_in, t_out, index)
+            still: list[bool] = []
             for owner, traj in self.trajectories.items():
-                if owner in skip:
+                if owner in skip or owner not in near:
                     continue
-                t_in, t_out = traj.windows
+                xy_o, t_in, t_out, (box_lo, box_hi) = traj._all()
                 if float(t_out.max()) + buf < t_from:
                     continue  # over before this route starts
-                box_lo, box_hi = traj.box
                 if (box_hi[0] < lo_xy[0] or box_lo[0] > hi_xy[0] or box_hi[1] < lo_xy[1] or box_lo[1] > hi_xy[1]):
                     continue  # nowhere near
-                if route_tree is None:
-                    route_tree = cKDTree(pts)
-                pairs = route_tree.sparse_distance_matrix(traj.tree, rmax, output_type="ndarray")
-                if len(pairs) == 0:
+                idx = np.flatnonzero((t_out + buf >= t_from) & (xy_o[:, 0] >= lo_xy[0]) & (xy_o[:, 0] <= hi_xy[0])
+                                     & (xy_o[:, 1] >= lo_xy[1]) & (xy_o[:, 1] <= hi_xy[1]))
+                if len(idx) == 0:
                     continue
-                i, j, d = pairs["i"], pairs["j"], pairs["v"]
-                keep = (d <= (r_still[i] if len(traj.xy) == 1 and traj.halo_xy is None else r[i])) & (
-                    t_out[j] + buf >= t_from)
-                i, j = i[keep], j[keep]
-                if len(i) == 0:
-                    continue
-                order = np.lexsort((j, i))
-                i, j = i[order], j[order]
-                lo = t_in[j] - buf
-                hi = t_out[j] + buf
-                starts = np.flatnonzero(np.r_[True, (i[1:] != i[:-1]) | (j[1:] != j[:-1] + 1) | (lo[1:] > hi[:-1])])
-                parts.append((i[starts], np.minimum.reduceat(lo, starts), np.maximum.reduceat(hi, starts),
-                              np.full(len(starts), len(owners), dtype=np.int64)))
+                gathered.append((xy_o[idx], t_in[idx], t_out[idx], idx))
+                still.append(len(traj.xy) == 1 and traj.halo_xy is None)
                 owners.append(owner)
+            if gathered:
+                # Every nearby owner's points in one tree: one distance query for the whole route.
+                g_xy = np.concatenate([g[0] for g in gathered])
+                g_in = np.concatenate([g[1] for g in gathered])
+                g_out = np.concatenate([g[2] for g in gathered])
+                g_j = np.concatenate([g[3] for g in gathered])
+                g_own = np.repeat(np.arange(len(gathered), dtype=np.int64), [len(g[3]) for g in gathered])
+                pairs = cKDTree(pts).sparse_distance_matrix(cKDTree(g_xy), rmax, output_type="ndarray")
+                i, g, d = pairs["i"], pairs["j"], pairs["v"]
+                own = g_own[g]
+                keep = d <= (np.where(np.asarray(still)[own], r_still[i], r[i]) if any(still) else r[i])
+                i, g, own = i[keep], g[keep], own[keep]
+                if len(i):
+                    j = g_j[g]
+                    # Sort by (route point, owner, owner's point) through one unique integer key (faster than lexsort).
+                    key = (i.astype(np.int64) * len(gathered) + own) * (int(g_j.max()) + 1) + j
+                    order = np.argsort(key)
+                    i, g, own, j = i[order], g[order], own[order], j[order]
+                    lo = g_in[g] - buf
+                    hi = g_out[g] + buf
+                    starts = np.flatnonzero(np.r_[True, (i[1:] != i[:-1]) | (own[1:] != own[:-1])
+                                                  | (j[1:] != j[:-1] + 1) | (lo[1:] > hi[:-1])])
+                    parts.append((i[starts], np.minimum.reduceat(lo, starts), np.maximum.reduceat(hi, starts),
+                                  own[starts]))
         if not parts:
             e = np.zeros(0)
             return Windows(len(pts), np.zeros(0, dtype=np.int64), e, e, np.zeros(0, dtype=np.int64), owners)
@@ -251,6 +316,15 @@ class Windows:
                        np.r_[self.lo, extra.lo], np.r_[self.hi, extra.hi],
                        np.r_[self.owner, remap[extra.owner] if len(extra.owner) else extra.owner], owners).sorted()
 
+    def blocking(self, i: int) -> tuple[tuple[int, str] | None, float]:
+        """What keeps a route from getting past point ``i``: (i, the owner whose window there lasts longest), and
+        when point i is clear of every window (inf: someone stands there for good)."""
+        k = np.flatnonzero(self.point == i)
+        if len(k) == 0:
+            return None, INF
+        j = int(k[np.argmax(self.hi[k])])
+        return (int(i), self.owners[int(self.owner[j])]), float(self.hi[k].max())
+
     def first_conflict(self, t_in: np.ndarray, t_out: np.ndarray) -> tuple[int, str] | None:
         """The first point (and the cart) whose window overlaps the time the route is there, or None."""
         hit = np.flatnonzero((self.lo < t_out[self.point]) & (self.hi > t_in[self.point]))
@@ -278,6 +352,7 @@ class Schedule:
     conflict: tuple[int, str] | None = None  # (waypoint, owner) that could not be avoided
     iterations: int = 0
     nominal_end: float = 0.0  # arrival at the last waypoint with no holds
+    free_at: float = INF  # when no fit was found: when the conflict's waypoint is clear of others (inf: for good)
 
     @property
     def delay_s(self) -> float:
@@ -363,16 +438,16 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     pad = 0.0
     last = None
     for attempt in range(attempts):
-        ok, leave = sipp_kernel(iv_off, iv_lo, iv_hi, float(t0), travel, dwell_arr, stop_loss + pad, last_stay,
-                                can_hold)
+        ok, leave, reach = sipp_kernel(iv_off, iv_lo, iv_hi, float(t0), travel, dwell_arr, stop_loss + pad,
+                                       last_stay, can_hold)
         if not ok:
-            t_in, t_out = nominal_in, nominal_out
-            conflict = windows.first_conflict(t_in, _parked(t_out, park_s))
-            return Schedule(t_in, _parked(t_out, park_s), {}, False, conflict, attempt, nominal)
+            conflict, free_at = windows.blocking(min(reach + 1, len(xy) - 1))
+            return Schedule(nominal_in, _parked(nominal_out, park_s), {}, False, conflict, attempt, nominal, free_at)
         holds = {int(i): float(leave[i]) for i in np.flatnonzero(~np.isnan(leave))}
         t_in, t_out = time_route(xy, t0, vmax, limits, dwell, holds)
         conflict = windows.first_conflict(t_in, _parked(t_out, park_s))
-        last = Schedule(t_in, _parked(t_out, park_s), holds, conflict is None, conflict, attempt, nominal)
+        free_at = windows.blocking(conflict[0])[1] if conflict is not None else INF
+        last = Schedule(t_in, _parked(t_out, park_s), holds, conflict is None, conflict, attempt, nominal, free_at)
         if conflict is None:
             return last
         pad += 2.0

@@ -82,7 +82,8 @@ def safe_intervals(windows: list[tuple[float, float, str]], t0: float) -> list[t
 
 
 def sipp(windows, t0, travel, dwell, stop_loss, park_s, min_hold_index):
-    """Earliest-arrival pass over (waypoint, safe interval); returns holds {waypoint: leave at} or None."""
+    """Earliest-arrival pass over (waypoint, safe interval); returns (holds {waypoint: leave at} or None, the last
+    waypoint the pass got to, -1 if not even the start)."""
     n = len(windows)
     intervals = [safe_intervals(sorted(w), t0) for w in windows]
     # best[i][k] = (arrival, parent k at i-1, departure from i-1, waited at i-1)
@@ -90,6 +91,7 @@ def sipp(windows, t0, travel, dwell, stop_loss, park_s, min_hold_index):
     for k, (a, b) in enumerate(intervals[0]):
         if a <= t0 < b:
             best[0][k] = (t0, -1, t0, False)
+    reach = 0 if any(best[0]) else -1
     for i in range(n - 1):
         stay = dwell.get(i, 0.0)
         for k, entry in enumerate(best[i]):
@@ -113,11 +115,12 @@ def sipp(windows, t0, travel, dwell, stop_loss, park_s, min_hold_index):
                 old = best[i + 1][k2]
                 if old is None or cand < old[0]:
                     best[i + 1][k2] = (cand, k, leave, waited)
+                    reach = i + 1
     last_stay = dwell.get(n - 1, 0.0) + park_s
     finals = [(e[0], k) for k, e in enumerate(best[n - 1]) if e is not None
               and e[0] + last_stay <= intervals[n - 1][k][1]]
     if not finals:
-        return None
+        return None, reach
     _, k = min(finals)
     holds = {}
     for i in range(n - 1, 0, -1):
@@ -125,6 +128,41 @@ def sipp(windows, t0, travel, dwell, stop_loss, park_s, min_hold_index):
         if waited:
             holds[i - 1] = leave
         k = parent
-    return holds
+    return holds, reach
 
 
+
+
+# --- unsafe windows: the one-trajectory-at-a-time version of planner.traffic.ReservationTable.window_arrays ---------
+def window_arrays(table, points, exclude=None, radius=None, t_from=-INF, still_slack=0.0):
+    """(point, lo, hi, owner name) of every unsafe window, as a sorted list (the table's answer, computed plainly)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    r = np.full(len(pts), table.separation + 1.0) if radius is None else np.broadcast_to(
+        np.asarray(radius, dtype=float), (len(pts),))
+    buf = table.time_buffer_s
+    out = []
+    for owner, traj in table.trajectories.items():
+        if owner in skip:
+            continue
+        t_in, t_out = traj.windows
+        xy = traj._all()[0]
+        still = len(traj.xy) == 1 and traj.halo_xy is None
+        for i, p in enumerate(pts):
+            near = cKDTree(xy).query_ball_point(p, r[i] - (still_slack if still else 0.0))
+            near = sorted(j for j in near if t_out[j] + buf >= t_from)
+            run = None
+            for j in near:
+                lo, hi = t_in[j] - buf, t_out[j] + buf
+                if run is not None and j == run[2] + 1 and lo <= run[3]:
+                    run = (run[0], min(run[1], lo), j, hi, max(run[4], hi))
+                else:
+                    if run is not None:
+                        out.append((i, run[1], run[4], owner))
+                    run = (i, lo, j, hi, hi)
+            if run is not None:
+                out.append((i, run[1], run[4], owner))
+    return sorted(out)

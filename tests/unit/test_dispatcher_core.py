@@ -156,19 +156,36 @@ def test_unreachable_dropoff_is_rejected():
     assert isinstance(snapped, schemas.RideAccepted)
 
 
-def test_cancel_before_boarding_stops_the_cart_and_frees_it():
+def test_cancel_before_boarding_sends_the_cart_off_the_path_and_frees_it():
     f = Fleet({"cart-01": "clubhouse"})
     ride = f.request("d", "a", "r1").ride_id
     f.run_until(lambda: f.ride(ride).state == "to_pickup")
     reply = f.cancel(ride)
     assert reply.ok and reply.message.state == "cancelled"
     last_cart, last_order = f.orders_sent[-1]
-    assert last_cart == "cart-01" and last_order.cancel
+    # Not a bare cancel (it would stop on the path, in everyone's way): a park order to a spot off the path.
+    assert last_cart == "cart-01" and not last_order.cancel and last_order.ride_id is None
+    assert last_order.stops[-1].action == "park"
+    assert f.core.carts["cart-01"].task == "park" and f.core._available(f.core.carts["cart-01"])
+    assert f.run_until(lambda: f.carts["cart-01"].executor.status == "completed", max_s=60)
+    end = f.carts["cart-01"].vehicle
+    assert f.core.traffic.pull_offs.ok[f.course.xy_to_cell(end.x, end.y)]  # it waits off the path
     assert f.core.carts["cart-01"].task is None
-    f.run_until(lambda: f.carts["cart-01"].vehicle.speed == 0.0, max_s=30)
-    assert f.carts["cart-01"].executor.status == "cancelled"
     assert f.states(ride)[-1] == "cancelled"
     assert f.cancel(ride).message.state == "cancelled"  # cancelling again is harmless
+
+
+def test_cancel_where_no_spot_off_the_path_is_near_stops_the_cart():
+    f = Fleet({"cart-01": "clubhouse"})
+    ride = f.request("d", "a", "r1").ride_id
+    f.run_until(lambda: f.ride(ride).state == "to_pickup")
+    f.core.traffic.pull_offs.ok[:] = False  # nowhere to pull off
+    f.core.traffic.pull_offs._cache.clear()
+    assert f.cancel(ride).ok
+    last_cart, last_order = f.orders_sent[-1]
+    assert last_cart == "cart-01" and last_order.cancel
+    f.run_until(lambda: f.carts["cart-01"].vehicle.speed == 0.0, max_s=30)
+    assert f.carts["cart-01"].executor.status == "cancelled" and f.core.carts["cart-01"].task is None
 
 
 def test_only_the_rider_or_an_operator_can_cancel_a_ride():

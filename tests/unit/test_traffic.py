@@ -12,6 +12,7 @@ from planner.traffic import (
     CART_RADIUS_M,
     SAFETY_MARGIN_M,
     ReservationTable,
+    Trajectory,
     min_separation,
     schedule_route,
     separation_m,
@@ -228,7 +229,7 @@ def test_compiled_safe_interval_pass_equals_the_plain_python_one(seed):
     travel = rng.uniform(0.2, 3.0, n - 1)
     dwell = {int(i): float(rng.uniform(0, 10)) for i in rng.choice(n, 2, replace=False)}
     min_hold = int(rng.integers(0, 3))
-    want = sipp(windows, 0.0, travel, dwell, 3.0, 5.0, min_hold)
+    want, want_reach = sipp(windows, 0.0, travel, dwell, 3.0, 5.0, min_hold)
     point = np.array([i for i, w in enumerate(windows) for _ in w], dtype=np.int64)
     lo = np.array([a for w in windows for a, _b, _o in w])
     hi = np.array([b for w in windows for _a, b, _o in w])
@@ -237,10 +238,11 @@ def test_compiled_safe_interval_pass_equals_the_plain_python_one(seed):
     dwell_arr = np.zeros(n)
     for i, v in dwell.items():
         dwell_arr[i] = v
-    ok, leave = sipp_kernel(iv_off, iv_lo, iv_hi, 0.0, travel, dwell_arr, 3.0, dwell_arr[-1] + 5.0,
-                            np.arange(n) >= min_hold)
+    ok, leave, reach = sipp_kernel(iv_off, iv_lo, iv_hi, 0.0, travel, dwell_arr, 3.0, dwell_arr[-1] + 5.0,
+                                   np.arange(n) >= min_hold)
     got = {int(i): float(leave[i]) for i in np.flatnonzero(~np.isnan(leave))} if ok else None
     assert got == want
+    assert reach == want_reach
 
 
 
@@ -266,3 +268,32 @@ def test_pulling_out_may_not_creep_closer_to_a_parked_cart_a_little_at_a_time():
     creep = np.column_stack([r * np.sin(a), 3.0 - r * np.cos(a)])
     s = schedule_route(table, "A", creep, 0.0, {}, park_s=0.0)
     assert not s.ok and s.conflict[1] == "P"
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_tables_unsafe_windows_equal_the_plain_per_trajectory_ones(seed):
+    """The table finds nearby trajectories through its spatial index and queries them all at once: the same
+    windows as looking at every trajectory, point by point."""
+    from .planner_reference import window_arrays
+
+    rng = np.random.default_rng(seed)
+    table = ReservationTable(time_buffer_s=2.0)
+    for k in range(int(rng.integers(1, 12))):
+        if rng.random() < 0.3:
+            x, y = rng.uniform(0, 200, 2)
+            table.put(stationary(f"s{k}", float(x), float(y), float(rng.uniform(0, 50))))
+            continue
+        n = int(rng.integers(2, 40))
+        xy = np.cumsum(rng.normal(0, 6, (n, 2)), axis=0) + rng.uniform(0, 200, 2)
+        t = np.cumsum(rng.uniform(0.2, 3.0, n))
+        t_out = t + np.where(rng.random(n) < 0.1, rng.uniform(0, 20, n), 0.0)
+        table.put(Trajectory(f"m{k}", xy, t, t_out))
+    route = np.cumsum(rng.normal(0, 5, (int(rng.integers(2, 60)), 2)), axis=0) + rng.uniform(0, 200, 2)
+    t_from = float(rng.uniform(-10, 30))
+    w = table.window_arrays(route, exclude="m0", t_from=t_from, still_slack=0.5)
+    got = sorted((int(p), float(lo), float(hi), w.owners[int(o)]) for p, lo, hi, o in zip(w.point, w.lo, w.hi, w.owner,
+                                                                                          strict=True))
+    want = window_arrays(table, route, exclude="m0", t_from=t_from, still_slack=0.5)
+    assert len(got) == len(want)
+    for g, x in zip(got, want, strict=True):
+        assert g[0] == x[0] and g[3] == x[3] and g[1:3] == pytest.approx(x[1:3]), (g, x)
