@@ -20,7 +20,7 @@ import traceback
 
 from .report import DOCS, Section, machine
 
-PARTS = ("planner", "schemas", "cart", "dispatcher", "traffic", "courses", "recovery")
+PARTS = ("planner", "schemas", "cart", "dispatcher", "traffic", "fleetload", "courses", "recovery")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -214,6 +214,7 @@ class Dispatcher:
         self._charger_use: dict[str, str] = {}
         self._work_until = math.inf  # perf_counter deadline of this step's background planning
         self._catching_up: list[str] = []  # carts whose newest report still waits to be acted on after settling
+        self._step_fits = 0  # assignments tried in this step of the loop (the first one is always allowed)
         if recovered:
             self._recover(recovered, now)
 
@@ -280,9 +281,11 @@ class Dispatcher:
         stops after ``budget_s`` of wall time (default ``cfg.work_budget_s``) and goes on in a later step, so that
         the loop comes back to the queries in time. Work that keeps carts apart is never put off."""
         self._work_until = time.perf_counter() + (self.cfg.work_budget_s if budget_s is None else budget_s)
+        self._step_fits = 0
 
     def end_work(self) -> None:
         self._work_until = math.inf
+        self._step_fits = 0
 
     def _done(self, rec: OrderRecord, st: CartState) -> int:
         """How many of the ride's two real stops (pickup, drop-off) are done, by a report of ``rec``: the stops
@@ -901,13 +904,13 @@ class Dispatcher:
         priority = np.array([r.rescue for r in window])
         if not 0.0 <= now - self._fail_window[0] < FAILED_FITS_WINDOW_S:  # (a clock stepped back resets it too)
             self._fail_window = (now, 0)
-        tried = 0
         for ri, ci in match(times, ages, self.cfg.starve_after_s, priority):
             key = (window[ri].ride_id, free[ci].cart_id)
-            if not window[ri].rescue and tried and (self._fail_window[1] >= MAX_FAILED_FITS or not self._budget()):
+            if not window[ri].rescue and self._step_fits and (self._fail_window[1] >= MAX_FAILED_FITS
+                                                              or not self._budget()):
                 self._match_due = True  # bounded work: the others are tried in the next round (a rescue always)
                 continue
-            tried += 1
+            self._step_fits += 1
             try:
                 self._assign(window[ri], free[ci], cells[ci], now)
             except RouteError as exc:
@@ -1317,8 +1320,17 @@ class Dispatcher:
     # --- clock ----------------------------------------------------------------------------------------------
     def tick(self, now: float) -> list:
         """Time passes: catch up after settling, handle losses whose window is over, resend orders the carts have
-        not taken, watch the rides' deadlines, keep traffic, send low carts to charge, assign."""
-        self._work_until = time.perf_counter() + self.cfg.work_budget_s
+        not taken, watch the rides' deadlines, keep traffic, send low carts to charge, assign. The wall time of
+        each part is added to the metrics ``tick_<part>_s``."""
+        self.begin_work()
+        clock = time.perf_counter()
+
+        def spent(part: str) -> None:
+            nonlocal clock
+            t = time.perf_counter()
+            self.metrics[f"tick_{part}_s"] = self.metrics.get(f"tick_{part}_s", 0.0) + (t - clock)
+            clock = t
+
         if not self._settled and not self._settling(now):
             self._settled = True
             self._catching_up = sorted(c.cart_id for c in self.carts.values() if c.online and c.state is not None)
@@ -1332,20 +1344,24 @@ class Dispatcher:
                 cart = self.carts.get(cid)
                 if cart is not None and not cart.online:
                     self._handle_lost(cart, now)
-        if not self._settling(now):
             for cart in self.carts.values():
                 rec = self.orders.get(cart.order_id) if cart.order_id else None
                 if rec is not None and not rec.acked and cart.online and now - rec.sent_ts >= self.cfg.retry_s:
                     self._resend(cart, rec, now)
                 if not cart.online and cart.task is not None and cart.cart_id not in self._pending_lost:
                     self._handle_lost(cart, now)  # e.g. a cart of a journaled ride that never came back
+            spent("losses_resends")
             self._watch_rides(now)
+            spent("deadlines")
             if self.traffic is not None:
                 self.traffic.tick(now, self._budget)
+                spent("traffic")
             if not self._catching_up:
                 self._send_to_charge(now)
+                spent("charging")
                 self._match_if_due(now)
-        self._work_until = math.inf
+                spent("matching")
+        self.end_work()
         return self._take()
 
     def _catch_up(self, now: float) -> None:

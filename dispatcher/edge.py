@@ -165,24 +165,36 @@ class DispatcherNode:
                 commands = []
                 self.core.begin_work()
                 for item in batch:
+                    t = time.perf_counter()
                     commands += self._handle(item, now)
+                    self._spent(f"loop_{item[0]}_s", t)
                 self.core.end_work()
+                t = time.perf_counter()
                 self._drain_poses(poses, now)
+                self._spent("loop_poses_s", t)
                 if time.monotonic() >= next_tick:
                     next_tick += self.tick_s
                     if time.monotonic() - next_tick > 1.0:
                         next_tick = time.monotonic()  # fell far behind: do not try to catch up
+                    t = time.perf_counter()
                     commands += self._guarded("tick", self.core.tick, now)
+                    self._spent("loop_tick_s", t)
                     if self.journal.writes:
                         self.core.metrics["journal_commit_ms_mean"] = self.journal.commit_ms / max(self.journal.batches, 1)
                     self.core.metrics["loop_busy_s"] = self.loop_busy_s
                     if self.viz is not None:
+                        t = time.perf_counter()
                         self._guarded("rerun logging", self.viz.log_tick, self.core, now)
+                        self._spent("loop_rerun_s", t)
                     if self.on_tick is not None:
                         self.on_tick(now)
+                t = time.perf_counter()
                 self._execute(commands)
+                self._spent("loop_journal_publish_s", t)
                 if time.monotonic() - self._snapshot[0] >= SNAPSHOT_S:
+                    t = time.perf_counter()
                     self._take_snapshot()
+                    self._spent("loop_snapshot_s", t)
                 self._busy_since = None
                 self.loop_busy_s += time.perf_counter() - t0
         finally:
@@ -190,6 +202,11 @@ class DispatcherNode:
                 with contextlib.suppress(zenoh.ZError):
                     e.undeclare()
             self._drain_unanswered()
+
+    def _spent(self, metric: str, since: float) -> None:
+        """Add the wall time since ``since`` (perf_counter) to a metric of the main loop's parts (FleetStatus)."""
+        m = self.core.metrics
+        m[metric] = m.get(metric, 0.0) + (time.perf_counter() - since)
 
     def _router_link(self) -> bool:
         """Whether our client session has a router (about a microsecond)."""
