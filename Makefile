@@ -14,35 +14,44 @@ export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
 COURSE ?= default
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
-.PHONY: demo test unit integration bench lint courses clean venv
+.PHONY: demo test unit integration bench lint courses clean venv browser screenshots
 
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
 	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "fairway needs Python >= 3.11; set PYTHON=/path/to/python3.11"; exit 1; }
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test]'
 	@mkdir -p $(VENV)/xdg
 	@touch $(STAMP)
 
 $(BENCH_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,bench]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test,bench]'
 	@touch $(BENCH_STAMP)
 
 demo: $(STAMP)
+	@echo "The rider page is served while the demo runs: watch for 'rider page: http://127.0.0.1:PORT/' below."
 	$(VENV)/bin/fleet-demo $(DEMO_ARGS) --course $(COURSE)
 	@echo
 	@echo "Open the recording with:  $(VENV)/bin/rerun demo.rrd"
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m ruff check .
 	$(PY) -m pytest tests/unit tests/integration
 
 unit: $(STAMP)
 	$(PY) -m pytest tests/unit
 
-integration: $(STAMP)
+integration: $(STAMP) browser
 	$(PY) -m pytest tests/integration
+
+# Debian's chromium for the rider page's browser tests (installed where possible, else they are skipped).
+browser:
+	@sh tests/ensure-chromium.sh
+
+# Regenerate the rider page's screenshots in docs/images (phone and kiosk), from the browser tests.
+screenshots: $(STAMP) browser
+	FAIRWAY_SCREENSHOTS=1 $(PY) -m pytest tests/integration/test_web.py -k "arrival or kiosk"
 
 bench: $(BENCH_STAMP)
 	$(PY) -m bench.run

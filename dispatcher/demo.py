@@ -32,7 +32,7 @@ from planner import CourseError, load_course
 from schemas import Location, RideEvent
 from schemas.transport import session_settings
 
-from .launch import Process, free_port, wait_until
+from .launch import Process, free_port, port_free, wait_until
 from .ride_cli import Client, Refused, Unavailable
 
 log = logging.getLogger("fleet-demo")
@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workdir", default=".demo", help="logs and the ride journal go here (recreated)")
     p.add_argument("--timeout-s", type=float, default=1200.0, help="give up after this many wall seconds")
     p.add_argument("--planner", default="guided")
+    p.add_argument("--web-port", type=int, default=8080, help="the rider page's port on 127.0.0.1 (a free one if "
+                   "taken; 0: no page, riders use Zenoh directly)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     if not (1 <= args.carts <= 100 and 1 <= args.rides <= 10000 and 0.1 <= args.speedup <= 100):
@@ -192,9 +194,10 @@ def main(argv: list[str] | None = None) -> int:
                                  args.course, "--start", starts[i % len(starts)], "--speedup", speed,
                                  "--battery", battery, "--wait"], work / f"{cid}.log")
             procs.append(cart)
+        riders = start_web(args, endpoint, work, procs, starts[0]) if args.web_port else None
         session = open_session(session_settings("client", connect=[endpoint], lease_ms=None, wait=True))
         try:
-            return run_rides(args, session, procs, rng, t_start, names)
+            return run_rides(args, session, procs, rng, t_start, names, riders)
         finally:
             session.close()
     except (TimeoutError, RuntimeError) as exc:
@@ -214,8 +217,25 @@ def main(argv: list[str] | None = None) -> int:
             log.info("all %d processes stopped cleanly", len(procs))
 
 
-def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: float, names) -> int:
+def start_web(args, endpoint: str, work: Path, procs: list[Process], kiosk: str):
+    """fleet-web on 127.0.0.1; the demo's riders ask through it, so a browser given their link sees them."""
+    from .web.rider import WebRider
+
+    port = args.web_port if port_free(args.web_port) else free_port()
+    web = Process("fleet-web", ["fleet-web", "--site", "demo", "--course", args.course, "--connect", endpoint,
+                                "--http", f"127.0.0.1:{port}", "--speedup", str(args.speedup), "--max-rides", "1000"],
+                  work / "fleet-web.log")
+    procs.append(web)
+    web.wait_log("READY", 60)
+    riders = WebRider(f"http://127.0.0.1:{port}")
+    log.info("rider page: http://127.0.0.1:%d/  (a kiosk: http://127.0.0.1:%d/?kiosk=%s)", port, port, kiosk)
+    log.info("watch the demo's riders there (link valid once, for 10 min): %s", riders.join_link())
+    return riders
+
+
+def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: float, names, riders=None) -> int:
     client = Client(session, "demo", timeout=10.0, sender="fleet-demo")
+    riders = riders or client  # the page's riders (fleet-web) or plain Zenoh riders
     events = EventLog()
     _sub = session.declare_subscriber(client.keys.all_ride_events, events)
     wait_until(lambda: sum(c.online for c in client.fleet().carts) >= args.carts, 120,
@@ -240,7 +260,7 @@ def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: 
         if i < len(plan) and now >= next_request:
             pickup, dropoff = plan[i]
             try:
-                acc = client.request(Location(place=pickup), Location(place=dropoff), request_id=f"demo-{args.seed}-{i}")
+                acc = riders.request(Location(place=pickup), Location(place=dropoff), request_id=f"demo-{args.seed}-{i}")
             except (Refused, Unavailable) as exc:
                 log.error("request %d (%s -> %s) failed: %s", i, pickup, dropoff, exc)
                 return 1
@@ -254,7 +274,7 @@ def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: 
             if now >= when:
                 del cancel_at[ride_id]
                 try:
-                    client.cancel(ride_id, "changed plans")
+                    riders.cancel(ride_id, "changed plans")
                     cancelled.add(ride_id)
                 except Refused as exc:
                     log.info("cancel of %s refused (%s): the rider kept the ride", ride_id, exc.msg.code)

@@ -28,6 +28,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def port_free(port: int) -> bool:
+    """Whether nothing listens on 127.0.0.1:``port`` right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
 def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.05):
     """Poll ``predicate`` until it returns something truthy; raise TimeoutError naming ``what`` after ``timeout``."""
     deadline = time.monotonic() + timeout

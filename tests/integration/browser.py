@@ -1,0 +1,88 @@
+"""A real browser for the page's tests: Debian's chromium, driven by Playwright (never ``playwright install``).
+
+Chromium comes from the system (``apt-get install -y chromium``; ``tests/ensure-chromium.sh``, run by ``make test``,
+installs it where it can). Where it cannot be had the browser tests are skipped with the reason, unless
+``FAIRWAY_REQUIRE_BROWSER=1`` (set by ``.ci/run``) makes that a failure.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+# Flags for a headless chromium on a machine with no network but loopback (see /work/.library notes in the brief):
+# without the background-networking ones chromium keeps trying to reach Google's hosts.
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+PHONE = {"width": 390, "height": 844}
+KIOSK = {"width": 1920, "height": 1080}
+SCREENSHOTS = Path(__file__).resolve().parents[2] / "docs" / "images"
+
+
+def chromium_path() -> str | None:
+    for candidate in (os.environ.get("FAIRWAY_CHROMIUM"), shutil.which("chromium"), "/usr/bin/chromium"):
+        if candidate and Path(candidate).exists():
+            return candidate
+    return None
+
+
+def need_browser():
+    """(playwright sync API module, chromium path), or skip (fail under FAIRWAY_REQUIRE_BROWSER) saying why."""
+    why = None
+    try:
+        from playwright import sync_api
+    except ImportError as exc:
+        sync_api, why = None, (f"the playwright package is not installed ({exc}); `make venv` installs it from "
+                               f"pyproject.toml's test extra")
+    path = chromium_path()
+    if why is None and path is None:
+        why = ("Debian's chromium is not installed (no `chromium` on PATH, no /usr/bin/chromium): install it with "
+               "`apt-get install -y chromium` as root (`tests/ensure-chromium.sh` does it when it can), or set "
+               "FAIRWAY_CHROMIUM=/path/to/chromium")
+    if why is not None:
+        if os.environ.get("FAIRWAY_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"browser tests cannot run and FAIRWAY_REQUIRE_BROWSER=1: {why}")
+        pytest.skip(f"browser tests skipped: {why}")
+    return sync_api, path
+
+
+def screenshot(page, tmp_path: Path, name: str) -> Path:
+    """Save a screenshot in the test's temp dir, and in docs/images when FAIRWAY_SCREENSHOTS=1."""
+    out = tmp_path / name
+    page.screenshot(path=str(out))
+    if os.environ.get("FAIRWAY_SCREENSHOTS") == "1":
+        SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out, SCREENSHOTS / name)
+    return out
+
+
+# Records, in the page, every state a ride card shows, every headline, and every position of a cart marker
+# (course metres), so that a test sees what a rider saw even when states pass quickly.
+RECORDER = """
+window.__seen = {states: {}, headlines: {}, carts: {}, etas: []};
+new MutationObserver((muts) => {
+  for (const m of muts) {
+    const t = m.target.nodeType === 1 ? m.target : m.target.parentElement;
+    if (!t) continue;
+    const card = t.closest && t.closest('.ride');
+    if (card && m.type === 'attributes' && m.attributeName === 'data-state' && t === card) {
+      const l = (window.__seen.states[card.dataset.ride] ||= []);
+      if (l[l.length - 1] !== card.dataset.state) l.push(card.dataset.state);
+    }
+    if (card && t.classList && t.classList.contains('headline')) {
+      const l = (window.__seen.headlines[card.dataset.ride] ||= []);
+      if (t.textContent && l[l.length - 1] !== t.textContent) l.push(t.textContent);
+    }
+    if (card && t.classList && t.classList.contains('eta') && !t.hidden && t.textContent) {
+      window.__seen.etas.push(t.textContent);
+    }
+    if (t.classList && t.classList.contains('cart') && m.attributeName === 'transform') {
+      (window.__seen.carts[t.dataset.ride] ||= []).push([Number(t.dataset.px), Number(t.dataset.py)]);
+    }
+  }
+}).observe(document, {subtree: true, attributes: true, childList: true, characterData: true,
+                      attributeFilter: ['data-state', 'transform', 'hidden']});
+"""
