@@ -77,6 +77,8 @@ class Ride:
     updated_ts: float = 0.0
     ended_at: float | None = None
     needs_status: bool = False  # an event was missed (gap) or the site came back: ask api/ride/status
+    via: str = "accepted"  # what told us the current state: accepted (the reply), event, status
+    event_ts: float | None = None  # the dispatcher's unix time of the last ride event applied
 
     @property
     def ended(self) -> bool:
@@ -228,6 +230,7 @@ class Book:
             ride.needs_status = True  # missed one: the history will say what
         self._transition(ride, ev.state, ev.event_index, ev.cart_id, ev.reason, now)
         self._set_eta(ride, ev.eta_s, now)
+        ride.via, ride.event_ts = "event", ev.ts
         return ride
 
     def on_status(self, st: RideStatus) -> Ride | None:
@@ -239,6 +242,8 @@ class Book:
         index = len(st.history) - 1 if st.history else ride.event_index
         ride.needs_status = False
         if index >= ride.event_index:
+            if index > ride.event_index:
+                ride.via = "status"
             self._transition(ride, st.state, index, st.cart_id, st.reason, now)
             self._set_eta(ride, st.eta_s, now)
         return ride
@@ -314,6 +319,7 @@ class Book:
                 "dropoff": self.map.location_json(ride.dropoff), "passengers": ride.passengers,
                 "cancellable": ride.cancellable, "ended": ride.ended, "reason": ride.reason,
                 "queue_position": ride.queue_position, "updated_ts": ride.updated_ts, "created_ts": ride.created_ts,
+                "event_index": ride.event_index, "via": ride.via, "event_ts": ride.event_ts,
                 "pose": pose.to_json(ride.cart_id) if pose else None}
 
     @staticmethod
