@@ -182,7 +182,12 @@ class OrderExecutor:
                  "applied as update" if is_update else "accepted", len(order.waypoints), len(order.stops))
 
     def _nearest_index(self, order: Order) -> int:
+        """The waypoint where the cart joins an update: the one nearest to it, up to the update's first pickup or
+        drop-off. A route that doubles back (to a pickup and back along the same path) passes the cart twice, and
+        the way back may be nearer: joining there would skip the pickup and leave the rider behind."""
         pts = np.asarray(order.waypoints)
+        first = next((st.index for st in order.stops if st.action in ("pickup", "dropoff")), len(pts) - 1)
+        pts = pts[: first + 1]
         p = self.vehicle.pose()
         return int(np.argmin(np.hypot(pts[:, 0] - p.x, pts[:, 1] - p.y)))
 

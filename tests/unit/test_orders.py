@@ -213,3 +213,23 @@ def test_a_waypoint_due_in_hours_stops_the_cart_where_it_is():
     x = s.vehicle.x
     s.run(60)
     assert s.vehicle.x == pytest.approx(x, abs=1e-6) and s.ex.status == "active"
+
+
+def test_an_update_on_a_route_that_doubles_back_keeps_the_pickup():
+    """A route to a pickup and back along the same path passes the cart twice; an update joins it on the way to
+    the pickup, not on the way back (which skipped the pickup: the rider was never collected)."""
+    out = tuple((0.0, float(y)) for y in range(0, 42, 2))  # north to the pickup at (0, 40)
+    back = tuple((0.2, float(y)) for y in range(39, -22, -2))  # south again beside it, points between
+    route = out + back
+    stops = (Stop(index=len(out) - 1, action="pickup", dwell_s=2.0), Stop(index=len(route) - 1, action="dropoff"))
+    s = Sim(0.0, 0.0)
+    s.vehicle.heading = np.pi / 2
+    s.ex.receive(order("o1", 0, waypoints=route, stops=stops), s.now)
+    assert s.run(60, until=lambda s: s.vehicle.y >= 11.0)
+    assert min(np.hypot(x - s.vehicle.x, y - s.vehicle.y) for x, y in back) < \
+        min(np.hypot(x - s.vehicle.x, y - s.vehicle.y) for x, y in out)  # the way back is nearer here
+    s.ex.receive(order("o1", 1, waypoints=route, stops=stops), s.now)  # e.g. a late replan, same route
+    assert s.run(200, until=lambda s: s.ex.mode == "dwelling")
+    assert s.ex.last_action == "pickup" and s.vehicle.y == pytest.approx(40.0, abs=1.0)
+    assert s.run(200, until=lambda s: s.ex.status == "completed")
+    assert s.ex.stops_done == 2
