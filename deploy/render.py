@@ -8,6 +8,8 @@ Writes into DIR:
     dispatcher.json5      the dispatcher's client config
     cart-<id>.json5       one client config per cart
     kiosk.json5           a rider terminal (fleet-ride): may query api/* and follow ride events, nothing else
+    web.json5             the riders' web page (fleet-web), with [web] in the site file: the riders' queries, ride
+                          events, the carts' poses and the dispatcher's presence, nothing else
     credentials.txt       the router's user:password file
     fairway.env           the EnvironmentFile of the systemd units
     systemd/*.service     the units of deploy/systemd with this site's install paths and user
@@ -97,6 +99,7 @@ class Site:
     log: str = "warn"
     dispatcher_args: list[str] = field(default_factory=list)
     cart_args: list[str] = field(default_factory=list)
+    web: str | None = None  # fleet-web's id, when the site serves the riders' page
 
     @property
     def keys(self) -> Keys:
@@ -104,7 +107,7 @@ class Site:
 
     @property
     def identities(self) -> list[str]:
-        return [self.dispatcher, *self.carts, self.kiosk]
+        return [self.dispatcher, *self.carts, self.kiosk, *([self.web] if self.web else [])]
 
     @property
     def listen_endpoint(self) -> str:
@@ -132,6 +135,7 @@ TABLES = {
     "dispatcher": {"id", "args"},
     "carts": {"ids", "args"},
     "kiosk": {"id"},
+    "web": {"id"},
     "tls": {"ca", "dir"},
     "auth": {"credentials"},
     "install": {"venv", "config_dir", "user", "log"},
@@ -175,6 +179,7 @@ def load_site(path: str | Path) -> Site:
         raise SiteError(f"{path}: cannot read the site file: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise SiteError(f"{path}: not valid TOML: {exc}") from None
+    has_web = "web" in data  # a [web] table, even empty: the site serves the riders' page
     unknown = set(data) - set(TABLES)
     if unknown:
         raise SiteError(f"{path}: unknown tables {', '.join(sorted(unknown))}; known: {', '.join(TABLES)}")
@@ -214,6 +219,7 @@ def load_site(path: str | Path) -> Site:
         log=_str(inst, "log", "install", "warn"),
         dispatcher_args=_strlist(data["dispatcher"], "args", "dispatcher"),
         cart_args=_strlist(data["carts"], "args", "carts"),
+        web=check_id(data["web"].get("id", "web"), "[web] id") if has_web else None,
     )
     seen: set[str] = set()
     for ident in site.identities:
@@ -278,6 +284,19 @@ def access_control(site: Site) -> dict:
         {"id": "policy-every-cart", "subjects": list(site.carts), "rules": [r["id"] for r in every_cart]},
         {"id": f"policy-{kiosk}", "subjects": [kiosk], "rules": [r["id"] for r in rider]},
     ]
+    if site.web:  # fleet-web: a rider's rights, plus each followed cart's pose and the dispatcher's presence
+        w = site.web
+        web = [
+            rule(f"{w}-api-query", "ingress", ["query"], k.api),
+            rule(f"{w}-api-replies", "egress", ["reply"], k.api),
+            rule(f"{w}-subscribe", "ingress", ["declare_subscriber"], [k.all_ride_events, k.all_poses]),
+            rule(f"{w}-receive", "egress", ["put"], [k.all_ride_events, k.all_poses]),
+            rule(f"{w}-dispatcher-alive-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                 [k.dispatcher_alive]),
+            rule(f"{w}-dispatcher-alive-receive", "egress", ["liveliness_token"], [k.dispatcher_alive]),
+        ]
+        rules += web
+        policies.append({"id": f"policy-{w}", "subjects": [w], "rules": [r["id"] for r in web]})
     for c in site.carts:
         own = [
             rule(f"{c}-publish", "ingress", ["put"], [k.pose(c), k.state(c)]),
@@ -439,6 +458,9 @@ def render(site: Site, out: Path, passwords: dict[str, str], site_file: str = "t
         "kiosk.json5": (json5(client_config(site, site.kiosk, passwords[site.kiosk], wait=False),
                               f"fairway site {site.name}: the kiosk {site.kiosk} (fleet-ride)", site_file), True),
         "credentials.txt": ("".join(f"{i}:{passwords[i]}\n" for i in site.identities), True),
+        **({"web.json5": (json5(client_config(site, site.web, passwords[site.web], wait=True),
+                                f"fairway site {site.name}: the riders' web page {site.web} (fleet-web)", site_file),
+                          True)} if site.web else {}),
         "fairway.env": (environment(site, site_file), False),
     }
     for c in site.carts:
@@ -489,7 +511,8 @@ def main(argv: list[str] | None = None) -> int:
     if site.listen in ("0.0.0.0", "::"):
         print("warning: the router listens on every interface; prefer the LAN address", file=sys.stderr)
     print("install: router.json5 credentials.txt dispatcher.json5 fairway.env -> the router/dispatcher host; "
-          "cart-<id>.json5 fairway.env -> each cart; kiosk.json5 -> the kiosk (see deploy/README.md)")
+          "cart-<id>.json5 fairway.env -> each cart; kiosk.json5 -> the kiosk; web.json5 -> the host of fleet-web "
+          "(see deploy/README.md)")
     return 0
 
 

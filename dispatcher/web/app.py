@@ -55,6 +55,7 @@ COOKIE = "fairway_rider"
 COOKIE_MAX_AGE = 2 * 86400
 MAX_BODY = 8192
 KEEPALIVE_S = 15.0
+MAX_PENDING_STATES = 8
 STATIC = Path(str(resources.files(__package__) / "static"))
 SECURITY_HEADERS = {
     "content-security-policy": "default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
@@ -77,18 +78,25 @@ class WebConfig:
 
 
 class Stream:
-    """One open event stream (a browser tab): what is waiting to be sent to it, newest only."""
+    """One open event stream (a browser tab): what is waiting to be sent to it. Positions and views of a ride in
+    the same state keep only the newest; each new state of a ride is sent (a rider may see every step even when
+    the dispatcher emits several at once), at most :data:`MAX_PENDING_STATES` per ride."""
 
     def __init__(self, session: Session):
         self.session = session
-        self.rides: dict[str, dict] = {}
+        self.rides: dict[str, list[dict]] = {}
         self.poses: dict[str, dict] = {}
         self.site: dict | None = None
         self.wake = asyncio.Event()
 
     def push(self, kind: str, key: str, data: dict) -> None:
         if kind == "ride":
-            self.rides[key] = data
+            pending = self.rides.setdefault(key, [])
+            if pending and pending[-1]["state"] == data["state"]:
+                pending[-1] = data
+            else:
+                pending.append(data)
+                del pending[:-MAX_PENDING_STATES]
             self.poses.pop(key, None)  # the view carries the pose
         elif kind == "pose":
             self.poses[key] = data
@@ -98,7 +106,7 @@ class Stream:
 
     def drain(self) -> list[tuple[str, dict]]:
         out = [("site", self.site)] if self.site is not None else []
-        out += [("ride", v) for v in self.rides.values()]
+        out += [("ride", v) for views in self.rides.values() for v in views]
         out += [("pose", v) for v in self.poses.values()]
         self.site = None
         self.rides = {}

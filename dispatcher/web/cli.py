@@ -61,7 +61,7 @@ class Server(uvicorn.Server):
             print(f"READY http://{shown}:{port}/", flush=True)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fleet-web", description="Serve the riders' web page of a fairway site.")
     p.add_argument("--site", default="demo")
     p.add_argument("--course", default="default", help="built-in course name or path to a course TOML (the "
@@ -79,6 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trusted-proxy", action="append", default=[], help="address of a reverse proxy whose "
                    "X-Forwarded-For/-Proto headers are believed (repeatable; default 127.0.0.1)")
     p.add_argument("--log-level", default="info")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = parser()
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stdout, format="%(asctime)s %(name)s %(message)s",
                         datefmt="%H:%M:%S")

@@ -63,18 +63,21 @@ def screenshot(page, tmp_path: Path, name: str) -> Path:
 # (course metres), so that a test sees what a rider saw even when states pass quickly.
 RECORDER = """
 window.__seen = {states: {}, headlines: {}, carts: {}, etas: []};
+const __push = (store, key, v) => { const l = (store[key] ||= []); if (v && l[l.length - 1] !== v) l.push(v); };
 new MutationObserver((muts) => {
+  // several changes may come in one batch: each record's old value in order, then the values now
+  const states = new Set(), heads = new Set();
   for (const m of muts) {
     const t = m.target.nodeType === 1 ? m.target : m.target.parentElement;
     if (!t) continue;
     const card = t.closest && t.closest('.ride');
     if (card && m.type === 'attributes' && m.attributeName === 'data-state' && t === card) {
-      const l = (window.__seen.states[card.dataset.ride] ||= []);
-      if (l[l.length - 1] !== card.dataset.state) l.push(card.dataset.state);
+      __push(window.__seen.states, card.dataset.ride, m.oldValue);
+      states.add(card);
     }
-    if (card && t.classList && t.classList.contains('headline')) {
-      const l = (window.__seen.headlines[card.dataset.ride] ||= []);
-      if (t.textContent && l[l.length - 1] !== t.textContent) l.push(t.textContent);
+    if (card && t.classList && t.classList.contains('headline') && m.type === 'childList') {
+      for (const n of m.removedNodes) __push(window.__seen.headlines, card.dataset.ride, n.textContent);
+      heads.add(card);
     }
     if (card && t.classList && t.classList.contains('eta') && !t.hidden && t.textContent) {
       window.__seen.etas.push(t.textContent);
@@ -83,6 +86,8 @@ new MutationObserver((muts) => {
       (window.__seen.carts[t.dataset.ride] ||= []).push([Number(t.dataset.px), Number(t.dataset.py)]);
     }
   }
-}).observe(document, {subtree: true, attributes: true, childList: true, characterData: true,
-                      attributeFilter: ['data-state', 'transform', 'hidden']});
+  for (const c of states) __push(window.__seen.states, c.dataset.ride, c.dataset.state);
+  for (const c of heads) __push(window.__seen.headlines, c.dataset.ride, c.querySelector('.headline').textContent);
+}).observe(document, {subtree: true, attributes: true, attributeOldValue: true, childList: true,
+                      characterData: true, attributeFilter: ['data-state', 'transform', 'hidden']});
 """

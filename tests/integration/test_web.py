@@ -156,7 +156,7 @@ def test_a_ride_through_the_page_from_request_to_arrival(web, tmp_path, dump_on_
     moved = max(math.dist(track[0], p) for p in track)
     assert moved > 30.0, track
     dists = [math.dist(p, pickup_xy) for p in track]
-    assert min(dists) < 25.0 and min(dists) < dists[0] - 20.0, dists
+    assert min(dists) < 25.0 and min(dists) < dists[0] - 20.0, (dists, track, states, heads)
     etas = page.evaluate("window.__seen.etas")
     assert any(re.match(r"At Clubhouse in \d", e) for e in etas), etas[:10]
     assert web.site.states(ride_id)[-1] == "completed"
@@ -189,7 +189,8 @@ def test_cancel_a_ride_that_another_browser_cannot_cancel(web, dump_on_failure):
 
 
 def test_a_mistyped_place_gets_the_dispatchers_suggestion(web, dump_on_failure):
-    page = web.page()
+    page = web.page(path="/?pickup=parking")  # a QR code on a sign fills in the pickup
+    assert page.get_by_label("Pickup", exact=True).input_value() == "Parking"
     page.get_by_label("Pickup", exact=True).fill("clubhous")
     page.keyboard.press("Escape")
     choose(page, "Drop-off", "tee 2", "Tee 2")

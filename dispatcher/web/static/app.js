@@ -745,6 +745,16 @@ function kioskDefaults() {
   }
 }
 
+function pickupFromLink() {
+  // a QR code on a tee sign opens the page with ?pickup=tee-7
+  const name = params.get("pickup");
+  const p = name && !KIOSK ? state.byName.get(name) : null;
+  if (p) {
+    choose("pickup", {kind: "place", name: p.name, label: p.label});
+    setTapTarget("dropoff");
+  }
+}
+
 // --- start --------------------------------------------------------------------------------------------------------
 async function start() {
   if (KIOSK) {
@@ -771,6 +781,7 @@ async function start() {
     }
   }
   kioskDefaults();
+  pickupFromLink();
   renderQuick();
   connect();
   setInterval(tick, 1000);
