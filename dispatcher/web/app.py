@@ -145,6 +145,13 @@ class Hub:
     def count(self) -> int:
         return sum(len(g) for g in self.streams.values())
 
+    def close(self) -> None:
+        """End every stream now (the server is stopping: open streams would hold it up)."""
+        self.closing.set()
+        for group in self.streams.values():
+            for stream in group:
+                stream.wake.set()
+
 
 class Web:
     """The server's state: the book of sessions and rides, the site link, the open streams."""
@@ -155,6 +162,7 @@ class Web:
         self.book = book
         self.site_factory = site_factory  # (loop, on_event, on_presence) -> SiteLink (or a test double)
         self.site = None
+        self.loop: asyncio.AbstractEventLoop | None = None
         self.hub: Hub | None = None
         self.up = False
         self.up_since = time.time()
@@ -205,7 +213,7 @@ class Web:
 
     # --- background work --------------------------------------------------------------------------------------
     async def start(self) -> None:
-        loop = asyncio.get_running_loop()
+        loop = self.loop = asyncio.get_running_loop()
         self.hub = Hub()
         if self.cfg.state_path is not None and self.cfg.state_path.exists():
             try:
@@ -220,7 +228,7 @@ class Web:
         self._spawn(self._upkeep_loop())
 
     async def stop(self) -> None:
-        self.hub.closing.set()
+        self.hub.close()
         for task in list(self.tasks):
             task.cancel()
         for task in list(self.tasks):

@@ -46,8 +46,8 @@ class Server(uvicorn.Server):
         self.web = web
 
     def handle_exit(self, sig, frame) -> None:
-        if self.web.hub is not None:
-            self.web.hub.closing.set()
+        if self.web.hub is not None and self.web.loop is not None:  # (a signal handler: go through the loop)
+            self.web.loop.call_soon_threadsafe(self.web.hub.close)
         super().handle_exit(sig, frame)
         self._captured_signals.clear()
 
