@@ -76,8 +76,8 @@ def machine() -> list[str]:
         pass
     load = os.getloadavg() if hasattr(os, "getloadavg") else (0, 0, 0)
     versions = []
-    for pkg in ("numpy", "numba", "scipy", "eclipse-zenoh", "msgpack", "rerun-sdk", "starlette", "uvicorn", "pyastar2d", "pathfinding",
-                "networkx"):
+    for pkg in ("numpy", "numba", "scipy", "eclipse-zenoh", "msgpack", "rerun-sdk", "starlette", "uvicorn",
+                "pyastar2d", "pathfinding", "networkx"):
         with contextlib.suppress(metadata.PackageNotFoundError):
             versions.append(f"{pkg} {metadata.version(pkg)}")
     try:

@@ -1,8 +1,8 @@
 """fleet-web: riders' pages connected at once, live updates streaming; the server's CPU and the update latency.
 
-Real processes on loopback: ``fleet-dispatcher --no-traffic`` (the site router; traffic planning is not what is
-measured here and would take the machine's cores), one ``fleet-cart --fleet 200`` process (200 simulated carts,
-poses at 10 Hz, speed-up 1) and ``fleet-web`` (cart positions to each page at 4 Hz, its default). Each rider is
+Real processes on loopback: `fleet-dispatcher --no-traffic` (the site router; traffic planning is not what is
+measured here and would take the machine's cores), one `fleet-cart --fleet 200` process (200 simulated carts,
+poses at 10 Hz, speed-up 1) and `fleet-web` (cart positions to each page at 4 Hz, its default). Each rider is
 one browser session without the browser: it asks for a ride through the page's API (far from the clubhouse,
 where the carts start, so every cart drives for minutes), then keeps the page's event stream open (server-sent
 events over HTTP/1.1, read by an asyncio client in this process).
@@ -232,7 +232,7 @@ def run(quick: bool) -> list[Section]:
 
 def report(results: list[dict], health: dict, quick: bool) -> list[Section]:
     s = Section("fleet-web: riders' pages connected at once")
-    s.add(__doc__.split("\n\n", 1)[1].replace("\n", " ").strip())
+    s.add(" ".join(__doc__.split("\n\n", 1)[1].split()))
     s.add()
     rows = []
     for r in results:

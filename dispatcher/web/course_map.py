@@ -61,8 +61,10 @@ KIND_ORDER = {"clubhouse": 0, "parking": 1, "tee": 3, "green": 4}  # other kinds
 
 
 def _sort_key(p: PlaceInfo):
-    m = re.search(r"(\d+)$", p.name)
-    return (KIND_ORDER.get(p.kind, 2), p.name.rstrip("0123456789"), int(m.group(1)) if m else -1, p.name)
+    """Clubhouse, parking, other places, tees, greens; numbers in number order (tee-2, tee-2b, tee-10)."""
+    m = re.fullmatch(r"(\D*)(\d+)(.*)", p.name)
+    parts = (m.group(1), int(m.group(2)), m.group(3)) if m else (p.name, -1, "")
+    return (KIND_ORDER.get(p.kind, 2), *parts)
 
 
 class CourseMap:
@@ -88,7 +90,8 @@ class CourseMap:
     def info(self) -> dict:
         """The course for the page: size in metres, places, and how the map image maps onto course metres."""
         w_px, h_px = self.image_size()
-        return {"name": self.course.name, "description": self.course.description,
+        title = "Fairway demo course" if self.course.name == "default" else place_label(self.course.name)
+        return {"name": self.course.name, "title": title, "description": self.course.description,
                 "width_m": self.width_m, "height_m": self.height_m,
                 "map": {"url": "course.png", "width_px": w_px, "height_px": h_px, "px_per_m": self.px_per_m},
                 "places": [p.to_json() for p in self.places]}

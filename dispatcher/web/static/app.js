@@ -90,7 +90,8 @@ async function loadCourse() {
   state.course = course;
   state.places = course.places;
   for (const p of course.places) state.byName.set(p.name, p);
-  $("#course-name").textContent = "· " + (course.name === "default" ? "Fairway demo course" : course.name);
+  $("#course-name").textContent = "· " + course.title;
+  document.title = `Call a cart · ${course.title}`;
   const m = $("#map");
   const img = $("#map-image");
   img.addEventListener("load", () => { m.dataset.ready = "1"; }, {once: true});
