@@ -91,3 +91,40 @@ new MutationObserver((muts) => {
 }).observe(document, {subtree: true, attributes: true, attributeOldValue: true, childList: true,
                       characterData: true, attributeFilter: ['data-state', 'transform', 'hidden']});
 """
+
+
+# WCAG 2.1 checks the page can make of itself: every control has an accessible name (a label, its text, or
+# aria-label), every visible text has a contrast of at least 4.5:1 against the first opaque background behind it
+# (3:1 for large text: 24 px, or 18.66 px bold), and a focused control shows an outline. Returns the problems.
+A11Y = """
+() => {
+  const problems = [];
+  const rgb = (c) => { const m = c.match(/rgba?\\(([^)]+)\\)/); if (!m) return null;
+    const v = m[1].split(/[ ,\\/]+/).filter(Boolean).map(Number); return {r: v[0], g: v[1], b: v[2], a: v.length > 3 ? v[3] : 1}; };
+  const lum = ({r, g, b}) => { const f = (x) => { x /= 255; return x <= 0.03928 ? x / 12.92 : ((x + 0.055) / 1.055) ** 2.4; };
+    return 0.2126 * f(r) + 0.7152 * f(g) + 0.0722 * f(b); };
+  const background = (el) => { for (let e = el; e; e = e.parentElement) { const c = rgb(getComputedStyle(e).backgroundColor);
+    if (c && c.a >= 0.9) return c; } return {r: 255, g: 255, b: 255, a: 1}; };
+  const visible = (el) => { const r = el.getBoundingClientRect(); const s = getComputedStyle(el);
+    return r.width > 0 && r.height > 0 && s.visibility !== 'hidden' && !el.closest('[hidden]'); };
+  for (const el of document.querySelectorAll('input, select, button, [role=combobox], [role=option]')) {
+    if (!visible(el)) continue;
+    const name = (el.labels && el.labels.length ? el.labels[0].textContent : '') || el.getAttribute('aria-label') ||
+                 el.textContent;
+    if (!name || !name.trim()) problems.push(`no accessible name: ${el.outerHTML.slice(0, 80)}`);
+  }
+  const walker = document.createTreeWalker(document.body, NodeFilter.SHOW_TEXT);
+  for (let n = walker.nextNode(); n; n = walker.nextNode()) {
+    const el = n.parentElement;
+    if (!n.textContent.trim() || !el || !visible(el) || el.closest('svg')) continue;
+    const s = getComputedStyle(el);
+    const fg = rgb(s.color), bg = background(el);
+    const [l1, l2] = [lum(fg), lum(bg)].sort((a, b) => b - a);
+    const ratio = (l1 + 0.05) / (l2 + 0.05);
+    const size = parseFloat(s.fontSize), bold = Number(s.fontWeight) >= 700;
+    const need = size >= 24 || (bold && size >= 18.66) ? 3 : 4.5;
+    if (ratio < need) problems.push(`contrast ${ratio.toFixed(2)} < ${need}: "${n.textContent.trim().slice(0, 40)}"`);
+  }
+  return problems;
+}
+"""

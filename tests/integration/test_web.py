@@ -17,7 +17,7 @@ from dispatcher.web.rider import WebRider
 from planner import load_course
 from schemas import Location
 
-from .browser import CHROMIUM_ARGS, KIOSK, PHONE, RECORDER, need_browser, screenshot
+from .browser import A11Y, CHROMIUM_ARGS, KIOSK, PHONE, RECORDER, need_browser, screenshot
 from .harness import Probe, Processes, Site, free_port, wait_until
 
 SPEEDUP = 10.0
@@ -115,6 +115,15 @@ def card_state(page, ride_id: str) -> str | None:
 
 def seen(page, what: str, ride_id: str) -> list:
     return page.evaluate(f"(id) => window.__seen.{what}[id] || []", ride_id)
+
+
+def tab_to(page, element_id: str, limit: int = 60) -> None:
+    """Press Tab until the element with this id has the focus (at most ``limit`` times)."""
+    for _ in range(limit):
+        if page.evaluate("document.activeElement.id") == element_id:
+            return
+        page.keyboard.press("Tab")
+    raise AssertionError(f"#{element_id} never got the focus with Tab")
 
 
 def in_order(sequence: list, wanted: list) -> bool:
@@ -270,6 +279,35 @@ def test_the_demos_riders_show_up_through_a_join_link(web, dump_on_failure):
     assert ride_id == acc.ride_id
     card.get_by_role("button", name="Cancel ride").click()
     wait_until(lambda: card_state(page, ride_id) == "cancelled", 30, "the joined ride to be cancelled")
+    page.context.close()
+
+
+@pytest.mark.parametrize("viewport,path", [(PHONE, "/"), (KIOSK, "/?kiosk=clubhouse")], ids=["phone", "kiosk"])
+def test_the_page_is_accessible_labels_contrast_keyboard(web, viewport, path, dump_on_failure):
+    page = web.page(viewport=viewport, path=path)
+    assert page.evaluate(A11Y) == []
+    # by keyboard alone: Tab to the pickup, type, pick with the arrows, on to the drop-off, and ask
+    page.keyboard.press("Tab")  # the skip link
+    page.keyboard.press("Tab")
+    focused = page.evaluate("document.activeElement.id")
+    assert focused == "pickup", focused
+    outline = page.evaluate("getComputedStyle(document.activeElement).outlineStyle")
+    assert outline != "none", "the focused field shows no outline"
+    page.keyboard.type("green 1")
+    page.keyboard.press("ArrowDown")
+    page.keyboard.press("Enter")
+    assert page.get_by_label("Pickup", exact=True).input_value() == "Green 1"
+    tab_to(page, "dropoff")
+    page.keyboard.type("tee 2")
+    page.keyboard.press("ArrowDown")
+    page.keyboard.press("Enter")
+    tab_to(page, "ask-button")
+    page.keyboard.press("Enter")
+    card, ride_id = ride_card(page)
+    assert page.evaluate(A11Y) == []  # the ride's card too
+    card.get_by_role("button", name="Cancel ride").focus()
+    page.keyboard.press("Enter")
+    wait_until(lambda: card_state(page, ride_id) == "cancelled", 30, "the ride cancelled by keyboard")
     page.context.close()
 
 

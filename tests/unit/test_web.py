@@ -220,6 +220,12 @@ class FakeDispatcher:
     def request(self, pickup, dropoff, passengers=1, request_id=None, rider=None, secret=None):
         if self.down:
             raise Unavailable("no dispatcher answered")
+        if dropoff.x is not None and dropoff.x > 900:
+            raise Refused(RideRejected(code="unreachable", message="no cart route reaches (950.0, 50.0): it is on "
+                                       "ground no cart path reaches"))
+        if passengers == 7:
+            raise Refused(RideRejected(code="no_capacity", message="the site already has 1000 open rides; try "
+                                       "again in a few minutes"))
         for loc in (pickup, dropoff):
             if loc.place is not None and loc.place not in self.map.course.places:
                 raise Refused(RideRejected(code="invalid_location", message=f"no place {loc.place!r} on course "
@@ -337,6 +343,18 @@ def test_refusals_as_the_dispatcher_explains_them(api):
     fake.down = True
     r = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": "tee-7"})
     assert r.status_code == 503 and r.json()["error"]["code"] == "site_unreachable"
+
+
+def test_every_refusal_keeps_the_dispatchers_own_words(api):
+    alice, _, _, _ = api
+    r = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": {"x": 950.0, "y": 50.0}})
+    err = r.json()["error"]
+    assert r.status_code == 422 and err["code"] == "unreachable" and err["title"] == "No cart can get there."
+    assert err["message"] == "No cart route reaches (950.0, 50.0): it is on ground no cart path reaches."
+    r = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": "tee-7", "passengers": 7})
+    err = r.json()["error"]
+    assert err["code"] == "no_capacity" and "try again in a few minutes" in err["message"]
+    assert err["suggestions"] == [] and err["field"] is None
 
 
 def test_posts_from_another_site_are_refused(api):
