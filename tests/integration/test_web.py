@@ -213,7 +213,9 @@ def test_a_mistyped_place_gets_the_dispatchers_suggestion(web, dump_on_failure):
     assert page.get_by_label("Pickup", exact=True).input_value() == "Clubhouse"
     assert err.is_hidden()
     assert page.locator("#ride-list .ride").count() == 0
-    assert web.site.client.fleet().counter("rejected_invalid_location") >= 1
+    # (the dispatcher answers fleet status from a snapshot that may be a moment old)
+    wait_until(lambda: web.site.client.fleet().counter("rejected_invalid_location") >= 1, 10,
+               "the dispatcher to count the refusal")
     page.context.close()
 
 
@@ -273,12 +275,17 @@ def test_kiosk_mode_large_targets_own_place_and_reset_after_the_ride(web, tmp_pa
 
 def test_the_demos_riders_show_up_through_a_join_link(web, dump_on_failure):
     rider = WebRider(web.base)
-    acc = rider.request(Location(place="parking"), Location(place="tee-9"), request_id="demo-rider-1")
+    acc = rider.request(Location(place="tee-6"), Location(place="green-6"), request_id="demo-rider-1")
     page = web.page(path=rider.join_link().removeprefix(web.base))
     card, ride_id = ride_card(page)
-    assert ride_id == acc.ride_id
-    card.get_by_role("button", name="Cancel ride").click()
-    wait_until(lambda: card_state(page, ride_id) == "cancelled", 30, "the joined ride to be cancelled")
+    assert ride_id == acc.ride_id and card.locator(".from").inner_text() == "Tee 6"
+    # the joined browser controls the ride too (if a cart was already at the pickup, the rider is boarding)
+    if card_state(page, ride_id) in ("queued", "assigned", "to_pickup"):
+        card.get_by_role("button", name="Cancel ride").click()
+        wait_until(lambda: card_state(page, ride_id) == "cancelled", 30, "the joined ride to be cancelled")
+    else:
+        assert card_state(page, ride_id) in ("boarding", "to_dropoff", "completed")
+    assert WebRider(web.base).rides() == []  # a browser without the link sees nothing of it
     page.context.close()
 
 
