@@ -301,7 +301,11 @@ class Web:
     async def _refresh(self, ride_id: str) -> None:
         try:
             self.counters["status_queries"] += 1
-            st = await asyncio.to_thread(self.site.client.status, ride_id)
+            client = self.site.client
+            ride = self.book.rides.get(ride_id)
+            if ride is not None:  # the client shows a ride's secret with its queries (a status may need it)
+                client.secrets.setdefault(ride_id, ride.secret)
+            st = await asyncio.to_thread(client.status, ride_id)
             ride = self.book.on_status(st)
         except Refused as exc:
             ride = None

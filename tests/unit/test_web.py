@@ -214,6 +214,7 @@ class FakeDispatcher:
         self.rides: dict[str, dict] = {}
         self.by_request: dict[tuple[str, str], str] = {}
         self.cancels: list[tuple[str, str | None]] = []
+        self.secrets: dict[str, str] = {}  # as ride_cli.Client
         self.down = False
         self.lock = threading.Lock()
 
