@@ -258,6 +258,7 @@ def test_kiosk_mode_large_targets_own_place_and_reset_after_the_ride(web, tmp_pa
     page.get_by_role("button", name="Call a cart").click()
     _card, ride_id = ride_card(page)
     wait_until(lambda: card_state(page, ride_id) not in ("requested", "queued"), 60, "a cart for the kiosk")
+    page.locator("#carts-layer .cart").wait_for(timeout=20_000)  # its marker on the map
     screenshot(page, tmp_path, "web-kiosk-ride.png")
     wait_until(lambda: card_state(page, ride_id) in ("boarding", "to_dropoff", "completed"), 120,
                "the kiosk's rider to board")

@@ -156,7 +156,9 @@ function autoFit() {
   let x0 = Math.min(...xs) - pad, x1 = Math.max(...xs) + pad, y0 = Math.min(...ys) - pad, y1 = Math.max(...ys) + pad;
   const r = $("#map").getBoundingClientRect();
   const aspect = r.width && r.height ? r.width / r.height : 1.4;
-  let w = Math.max(x1 - x0, 240), h = Math.max(y1 - y0, 240 / aspect);
+  // at least 240 m across, and never magnified past 1.25 screen pixels per image pixel (the map would blur)
+  const minW = Math.max(240, (r.width || 0) / (state.course.map.px_per_m * 1.25));
+  let w = Math.max(x1 - x0, minW), h = Math.max(y1 - y0, minW / aspect);
   if (w / h > aspect) h = w / aspect; else w = h * aspect;
   const cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
   setView([cx - w / 2, cy - h / 2, w, h]);
