@@ -170,7 +170,20 @@ def main(argv: list[str] | None = None) -> int:
         if viz is not None:
             viz.close()
         journal.close()
+        log.info("stopped")
+
+
+def run() -> None:
+    """The console script: ``main``, then leave at once. Everything that must outlive the process was written and
+    closed by then (the journal committed and closed, the Zenoh session closed, the recording flushed); the
+    interpreter's own teardown would only free hundreds of MB of objects one by one, which takes seconds on a busy
+    machine (long enough for a supervisor to kill the process as hung)."""
+    code = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()

@@ -2,8 +2,8 @@
 
 All decisions are the core's (:mod:`dispatcher.core`); this module only moves bytes. Zenoh callbacks run on
 their own threads and only enqueue; one main loop decodes, calls the core, writes the journal (committed before
-anything else of the batch leaves), then publishes orders and ride events (BLOCK) and replies. Poses come through
-a ring channel (only the newest matter). A malformed or hostile payload is rejected, logged and counted; nothing
+anything else of the batch leaves), then publishes orders and ride events (BLOCK) and replies. Poses are taken in
+by their own callback (only the newest matters, and it decides nothing by itself). A malformed or hostile payload is rejected, logged and counted; nothing
 a client sends can raise out of the loop or stall it (the event queue is bounded; when it is full, queries are
 answered "unavailable" at once).
 """
@@ -33,7 +33,6 @@ MAX_QUEUE = 5000
 SNAPSHOT_S = 0.5  # (wall) how often the fleet status that plain fleet queries are answered from is refreshed
 SNAPSHOT_MAX_AGE_S = 5.0  # (wall) an older snapshot is not served: the query waits for the loop
 BUSY_S = 0.2  # (wall) a loop step longer than this so far: plain fleet queries are answered from the snapshot
-POSE_RING = 4096
 QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery,
                "ops_cancel": RideCancel}
 
@@ -135,8 +134,7 @@ class DispatcherNode:
                 entities.append(s.declare_queryable(key, self._on_query(kind)))
             entities.append(s.liveliness().declare_subscriber(self.keys.all_carts_alive, self._on_alive, history=True))
             entities.append(s.declare_subscriber(self.keys.all_states, self._on_state))
-            poses = s.declare_subscriber(self.keys.all_poses, zenoh.handlers.RingChannel(POSE_RING))
-            entities.append(poses)
+            entities.append(s.declare_subscriber(self.keys.all_poses, self._on_pose))
             log.info("dispatcher %s serving site %s", self.core.cfg.dispatcher_id, self.keys.site)
             print("READY", flush=True)
             next_tick = time.monotonic()
@@ -169,9 +167,6 @@ class DispatcherNode:
                     commands += self._handle(item, now)
                     self._spent(f"loop_{item[0]}_s", t)
                 self.core.end_work()
-                t = time.perf_counter()
-                self._drain_poses(poses, now)
-                self._spent("loop_poses_s", t)
                 if time.monotonic() >= next_tick:
                     next_tick += self.tick_s
                     if time.monotonic() - next_tick > 1.0:
@@ -226,19 +221,28 @@ class DispatcherNode:
             self.core.count("internal_errors")
             return []
 
-    def _drain_poses(self, channel, now: float) -> None:
-        for _ in range(POSE_RING):
-            sample = channel.try_recv()
-            if sample is None:
-                return
-            try:
-                pose = schemas.decode(sample.payload.to_bytes(), expect=Pose)
-                if pose.cart_id != self.keys.cart_of(str(sample.key_expr)):
-                    raise schemas.SchemaError("cart_id does not match the key it was published on", "cart_id")
-            except schemas.SchemaError as exc:
-                self._count_bad("pose", exc)
-                continue
-            self.core.cart_pose(pose, now)
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        """A pose is validated and taken in right here, in its Zenoh callback, not queued for the main loop: only
+        the newest pose matters and it decides nothing by itself (the core reads it when it plans), so the
+        dispatcher's view of a cart stays fresh even while its loop is busy planning (a pose replaces a cart's
+        immutable Pose object and a float: safe against the loop, which only reads them)."""
+        t = time.perf_counter()
+        try:
+            size = len(sample.payload)
+            if size > schemas.MAX_PAYLOAD:
+                raise schemas.SchemaError(f"{size} bytes is over the {schemas.MAX_PAYLOAD} byte limit")
+            pose = schemas.decode(sample.payload.to_bytes(), expect=Pose)
+            if pose.cart_id != self.keys.cart_of(str(sample.key_expr)):
+                raise schemas.SchemaError("cart_id does not match the key it was published on", "cart_id")
+        except schemas.SchemaError as exc:
+            self._count_bad("pose", exc)
+            return
+        try:
+            self.core.cart_pose(pose, time.time())
+        except Exception:  # a bug must not silence the poses: log it, count it, go on
+            log.exception("internal error taking in a pose")
+            self.core.count("internal_errors")
+        self._spent("loop_poses_s", t)
 
     def _count_bad(self, what: str, exc, count: bool = True) -> None:
         self.rejected += 1
