@@ -1,5 +1,5 @@
 # fairway: two commands set everything up on a fresh machine.
-#   make demo   - a live local fleet on the built-in course (creates .venv when missing)
+#   make demo   - a live local fleet on a built-in course (COURSE=default|crescent-hill; creates .venv when missing)
 #   make test   - the whole test suite                      (creates .venv when missing)
 #   make bench  - benchmarks, written to docs/benchmarks.md
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
@@ -15,16 +15,17 @@ export RERUN_ANALYTICS := false
 export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
 export FAIRWAY_CACHE ?= $(CURDIR)/$(VENV)/cache
 
+COURSE ?= default
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
-.PHONY: demo test unit integration bench lint courses clean venv
+.PHONY: demo test unit integration bench lint courses clean venv browser screenshots
 
 venv: $(STAMP) $(KERNELS_STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
 	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "fairway needs Python >= 3.11; set PYTHON=/path/to/python3.11"; exit 1; }
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test]'
 	@mkdir -p $(VENV)/xdg
 	@touch $(STAMP)
 
@@ -34,23 +35,32 @@ $(KERNELS_STAMP): $(STAMP) $(wildcard planner/*.py)
 	@touch $(KERNELS_STAMP)
 
 $(BENCH_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,bench]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test,bench]'
 	@touch $(BENCH_STAMP)
 
 demo: $(STAMP) $(KERNELS_STAMP)
-	$(VENV)/bin/fleet-demo $(DEMO_ARGS)
+	@echo "The rider page is served while the demo runs: watch for 'rider page: http://127.0.0.1:PORT/' below."
+	$(VENV)/bin/fleet-demo $(DEMO_ARGS) --course $(COURSE)
 	@echo
 	@echo "Open the recording with:  $(VENV)/bin/rerun demo.rrd"
 
-test: $(STAMP) $(KERNELS_STAMP)
+test: $(STAMP) $(KERNELS_STAMP) browser
 	$(PY) -m ruff check .
 	$(PY) -m pytest tests/unit tests/integration
 
 unit: $(STAMP) $(KERNELS_STAMP)
 	$(PY) -m pytest tests/unit
 
-integration: $(STAMP) $(KERNELS_STAMP)
+integration: $(STAMP) $(KERNELS_STAMP) browser
 	$(PY) -m pytest tests/integration
+
+# Debian's chromium for the rider page's browser tests (installed where possible, else they are skipped).
+browser:
+	@sh tests/ensure-chromium.sh
+
+# Regenerate the rider page's screenshots in docs/images (phone and kiosk), from the browser tests.
+screenshots: $(STAMP) $(KERNELS_STAMP) browser
+	FAIRWAY_SCREENSHOTS=1 $(PY) -m pytest tests/integration/test_web.py -k "arrival or kiosk"
 
 bench: $(BENCH_STAMP) $(KERNELS_STAMP)
 	$(PY) -m bench.run
@@ -58,7 +68,8 @@ bench: $(BENCH_STAMP) $(KERNELS_STAMP)
 lint: $(STAMP)
 	$(PY) -m ruff check .
 
-# Regenerate the built-in courses (deterministic; the result is committed as package data).
+# Regenerate the built-in courses (deterministic; the result is committed as package data): the generated ones,
+# and crescent-hill imported from its OpenStreetMap extract (planner/data/osm).
 courses: $(STAMP)
 	$(PY) -m planner.generator --out planner/data
 

@@ -60,6 +60,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--boarding-s", type=float, default=20.0, help="dwell at a pickup (simulated seconds)")
     p.add_argument("--alighting-s", type=float, default=15.0, help="dwell at a drop-off (simulated seconds)")
     p.add_argument("--battery-reserve", type=float, default=0.25, help="below this charge a cart goes to charge")
+    p.add_argument("--rescue-after-s", type=float, default=20.0, help="a cart lost with its rider aboard has this "
+                   "long to come back before a rescue is sent (wall seconds)")
     p.add_argument("--no-warmup", action="store_true", help="skip preparing the landmark heuristic and the travel "
                    "times to named places (the block graph of the guided planner is still prepared)")
     p.add_argument("--cache-dir", help="where the planner's precomputed tables are kept (default $FAIRWAY_CACHE, "
@@ -74,7 +76,7 @@ def parser() -> argparse.ArgumentParser:
 def build_core(args, course, now: float, journal: Journal) -> Dispatcher:
     cfg = Config(site=args.site, dispatcher_id=args.id, speedup=args.speedup, battery_reserve=args.battery_reserve,
                  boarding_s=args.boarding_s, alighting_s=args.alighting_s, grace_s=args.grace_s,
-                 settle_s=args.settle_s, traffic=not args.no_traffic)
+                 settle_s=args.settle_s, traffic=not args.no_traffic, rescue_after_s=args.rescue_after_s)
     cache = None if args.no_cache else TableCache(args.cache_dir)
     planner = RoutePlanner(course, method=args.planner, segments=args.segments, cache=cache)
     return Dispatcher(cfg, planner, journal.load(), now=now)
@@ -104,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
             listen = args.listen or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
             zsettings = session_settings("router", listen=listen, lease_ms=args.lease_ms)
         course = load_course(args.course)
+        if not course.places_of_kind("charger"):
+            log.warning("course %s has no place of kind 'charger': carts low on battery cannot be sent to charge "
+                        "(see docs/courses.md, 'Chargers')", course.name)
     except (ConfigError, TransportConfigError, CourseError, schemas.SchemaError) as exc:
         print(f"fleet-dispatcher: {exc}", file=sys.stderr)
         return 2
@@ -146,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda signum, _f: (log.info("received %s: stopping", signal.Signals(signum).name),
                                                    stop.set()))
-        node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz, on_serving=warm_up)
+        node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz, client=bool(args.connect),
+                              on_serving=warm_up)
         node.run(stop)
         if node.fatal:
             print(f"fleet-dispatcher: {node.fatal}", file=sys.stderr)
@@ -160,7 +166,20 @@ def main(argv: list[str] | None = None) -> int:
         if viz is not None:
             viz.close()
         journal.close()
+        log.info("stopped")
+
+
+def run() -> None:
+    """The console script: ``main``, then leave at once. Everything that must outlive the process was written and
+    closed by then (the journal committed and closed, the Zenoh session closed, the recording flushed); the
+    interpreter's own teardown would only free hundreds of MB of objects one by one, which takes seconds on a busy
+    machine (long enough for a supervisor to kill the process as hung)."""
+    code = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()

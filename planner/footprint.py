@@ -22,6 +22,9 @@ from .grid import Cell, CostGrid
 
 log = logging.getLogger(__name__)
 
+CART_HALF_WIDTH_M = 0.6  # half the width of a cart, metres (planning grids use it unless told otherwise)
+CART_MARGIN_M = 0.3  # safety margin kept between a cart's side and impassable ground, metres
+
 
 def inflate(cost: np.ndarray, radius_m: float, resolution_m: float = 1.0) -> np.ndarray:
     """Return a copy of ``cost`` where cells with clearance below ``radius_m`` metres are impassable (inf).
@@ -47,7 +50,8 @@ class PlanningGrid:
     (row, col) to plan to. ``snapped``: name -> (drawn cell, snapped cell, distance in metres) for places moved.
     """
 
-    def __init__(self, course, half_width_m: float = 0.6, margin_m: float = 0.3, cache=None):
+    def __init__(self, course, half_width_m: float = CART_HALF_WIDTH_M, margin_m: float = CART_MARGIN_M,
+                 cache=None):
         if half_width_m < 0 or margin_m < 0:
             raise CourseError("cart half-width and margin must be >= 0 metres")
         self.course = course
@@ -120,7 +124,8 @@ class PlanningGrid:
     def snap(self, cell: Cell) -> Cell:
         """The nearest reachable (main-network) cell to any (row, col), e.g. a cart's measured position."""
         r, c = int(cell[0]), int(cell[1])
-        if self.grid.inside((r, c)) and self.grid.components[r, c] == self.main_component:
+        rows, cols = self.grid.components.shape
+        if 0 <= r < rows and 0 <= c < cols and self.grid.components[r, c] == self.main_component:
             return (r, c)
         return self.grid.nearest_passable((r, c), component_of=self._main_cell())
 
