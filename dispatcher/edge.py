@@ -141,11 +141,13 @@ class DispatcherNode:
             if self.on_serving is not None:
                 self.on_serving()
             next_tick = time.monotonic()
-            last_wall, last_cpu = time.monotonic(), time.thread_time()
+            last_wall, last_cpu = time.monotonic(), time.process_time()
             while not stop.is_set() and self.fatal is None:
                 # Not running although not waiting either (wall time passed, no CPU time, beyond the queue wait):
-                # frozen (SIGSTOP) or starved; what came and went meanwhile needs re-learning.
-                wall, cpu = time.monotonic(), time.thread_time()
+                # frozen (SIGSTOP) or starved; what came and went meanwhile needs re-learning. The whole process's
+                # CPU time: a loop that waits for the planner's warm-up thread (an import it is running, the GIL)
+                # is not frozen, the process works meanwhile.
+                wall, cpu = time.monotonic(), time.process_time()
                 gap = (wall - last_wall) - (cpu - last_cpu)
                 last_wall, last_cpu = wall, cpu
                 if gap > FREEZE_S + 0.2:

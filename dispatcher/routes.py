@@ -92,12 +92,14 @@ class RoutePlanner:
         except Exception:  # never leave the dispatcher without planning: it falls back to exact A*
             log.exception("planner: preparing the tables failed; routes are planned by exact A*")
             self.method = "exact"
+        # What assignment, pull-offs and traffic import on first use: loaded here, before the loop matches rides
+        # (an import another thread has under way makes the loop wait for it).
+        for module in ("scipy.ndimage", "scipy.optimize", "scipy.spatial"):
+            importlib.import_module(module)
         self.ready_s = time.perf_counter() - t0
         self.ready = True
         log.info("planner ready in %.1f s (cache: %s)", self.ready_s,
                  f"{self.cache.hits} tables read, {self.cache.misses} built" if self.cache else "off")
-        for module in ("scipy.ndimage", "scipy.optimize", "scipy.spatial"):  # what assignment, pull-offs and
-            importlib.import_module(module)  # traffic import on first use: loaded here rather than on a ride
         if places:
             names = sorted(self.course.places)
             for i, name in enumerate(names, 1):
