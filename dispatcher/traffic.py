@@ -692,6 +692,11 @@ class TrafficPolicy:
                     and rec.status == "active" and owner not in self.held):
                 self.replan_or_hold(other, rec, now, why)
 
+    @staticmethod
+    def holding(rec) -> bool:
+        """Whether an order (an OrderRecord) has its cart stopped short: its schedule ends in an endless wait."""
+        return bool(rec is not None and rec.status == "active" and rec.schedule and rec.schedule[-1] >= HOLD_S)
+
     def released(self, cart_id: str) -> bool:
         """A new order or a replan replaces a stop short: True if the cart was held."""
         return self.held.pop(cart_id, None) is not None
@@ -887,6 +892,12 @@ class TrafficPolicy:
                     if (other and other.online and other.xy and rec is not None and rec.status == "active"
                             and owner not in self.held):
                         self.replan_or_hold(other, rec, now, f"{cart.cart_id} cannot leave its spot")
+        for cart in online:
+            # A cart whose order ends in an endless wait is held, whatever happened since it was told to stop
+            # short (it went offline and came back, the dispatcher restarted): it is retried like any held cart.
+            if cart.cart_id not in self.held and cart.order_id and self.holding(core.orders.get(cart.order_id)):
+                self.held[cart.cart_id] = now - 3 * core.cfg.retry_s
+                self._held_since.setdefault(cart.cart_id, now)
         for cid, since in list(self.held.items()):
             cart = core.carts.get(cid)
             rec = core.orders.get(cart.order_id) if cart and cart.order_id else None

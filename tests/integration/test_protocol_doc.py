@@ -790,17 +790,36 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
             with cart.lock:
                 return [o for o in cart.received if o["cancel"]]
 
+        def pull_offs() -> list[dict]:
+            with cart.lock:
+                after = next(i for i, o in enumerate(cart.received) if o["order_id"] == order2["order_id"])
+                return [o for o in cart.received[after:] if not o["cancel"] and o["ride_id"] is None
+                        and o["order_id"] != order2["order_id"]]
+
+        # §7.3/§10: the cart is taken off the ride either by a cancel of its order (it brakes and stands), or, with
+        # traffic on and a free spot beside it, by a new park order to that spot, which replaces the ride's order
+        # at once (it pulls off the path instead of stopping in everyone's way).
         order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
-        cancel = wait_until(lambda: next((o for o in cancels() if o["order_id"] == order2["order_id"]), None), 10,
-                            "the cancel order at the cart")
-        assert cancel["cart_id"] == "cart-01" and cancel["order_update_id"] > order2["order_update_id"], cancel
-        wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
-                   "the cart to end the cancelled order")
-        last = cart.last_published()
-        # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
-        # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
-        cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
-        assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
+        taken_off = wait_until(lambda: next((o for o in cancels() if o["order_id"] == order2["order_id"]), None)
+                               or next(iter(pull_offs()), None), 10, "the cancel order or the pull-off at the cart")
+        assert taken_off["cart_id"] == "cart-01", taken_off
+        if taken_off["cancel"]:
+            assert taken_off["order_update_id"] > order2["order_update_id"], taken_off
+            wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
+                       "the cart to end the cancelled order")
+            last = cart.last_published()
+            # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
+            # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
+            cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
+            assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
+        else:
+            parks = [s for s in taken_off["stops"] if s["action"] == "park"]
+            assert len(parks) == 1 and parks[0]["index"] == len(taken_off["waypoints"]) - 1, taken_off
+            assert not any(s["action"] in ("pickup", "dropoff") for s in taken_off["stops"]), taken_off
+            spot = taken_off["waypoints"][-1]
+            last = wait_until(lambda: (s := cart.last_published()) and s["order_id"] == taken_off["order_id"]
+                              and s["order_status"] == "completed" and s, 30, "the cart to end its pull-off")
+            assert last["mode"] == "idle" and math.hypot(last["x"] - spot[0], last["y"] - spot[1]) < 1.0, last
         wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None, 10,
                    "the cart to be free after the cancel")
         ok, st2 = rider.status(ride2)

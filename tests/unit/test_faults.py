@@ -289,3 +289,22 @@ def test_13_a_frozen_dispatcher_re_learns_the_carts_instead_of_reassigning_their
     f.step(5.0)
     assert f.ride(ride).cart_id == cart and "queued" not in f.states(ride)[2:]
     assert not f.core.counters.get("mass_losses")
+
+
+def test_14_a_cart_stopped_short_that_drops_off_the_network_is_still_released_when_it_is_back():
+    # The chaos soak: a cart with its rider aboard was stopped short (no clear route), the dispatcher lost sight of
+    # it for a moment, and it was never retried again: it waited at its endless hold for good.
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"})
+    ride = f.request("clubhouse", "d", "r1").ride_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_dropoff")
+    f.step(2.0)
+    cart = f.core.carts[f.ride(ride).cart_id]
+    rec = f.core.orders[cart.order_id]
+    assert f.core.traffic.hold(cart, rec, f.t, "a test: no clear route")
+    f.apply(f.core._take())
+    assert rec.schedule[-1] >= 1e6  # an endless wait
+    f.take_offline(cart.cart_id, cut_off=False)  # at once, only the dispatcher lost sight of it for a moment
+    f.bring_online(cart.cart_id)
+    assert f.run_until(lambda: f.done(ride), max_s=300), (f.states(ride), f.core.traffic.held)
+    assert f.states(ride)[-1] == "completed"
+    assert not lifecycle_errors(f.states(ride))
