@@ -341,6 +341,7 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
 
 
 # --- the dispatcher's traffic policy ----------------------------------------------------------------------------
+OFF_RESERVATION_M = 1.5  # a held cart this far from every point of its reservation is reserved where it is
 HOLD_S = 1.0e6  # (sim) schedule time of a stop-short wait: it ends only when a replan releases the cart
 STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
 TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4 s), plus slowing and pulling away
@@ -387,6 +388,8 @@ class TrafficPolicy:
         # (wall) how much later than the dispatcher a cut-off cart may notice that it is cut off (both sides drop a
         # dead link after the same lease; keep-alives every quarter lease make them differ by up to 0.5 s)
         self.lost_skew_s = lost_skew_s
+        # (wall) how late a stop-short update may reach a moving cart, beyond what the stopping point allows for
+        self.late_update_s = 0.5
         self.manager = TrafficManager(core.cfg.speedup, now, late_margin_s=core.cfg.late_margin_s)
         # Far enough off the paths that a cart turning round on a path (a sweep of 2 turning radii) passes clear.
         self.clear_m = self.manager.separation + 1.5 + 2 * TURN_RADIUS_M
@@ -646,14 +649,21 @@ class TrafficPolicy:
         core._apply_built(rec, built, cart, now)
         rec.update_id += 1
         core._persist_order(rec)
-        self.manager.hold(cart.cart_id, wp[: k + 1], now)
+        # Reserved beyond the stopping point by the braking distance again: an update that reaches the cart later
+        # than planned finds it past its wait, and it stops as soon as it can, a few metres further on (§9).
+        speed = cart.pose.speed if cart.pose else 0.0
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
+        extra = speed * speed / (2.0 * self.manager.limits.max_decel_mps2) + speed * self.late_update_s * \
+            core.cfg.speedup + 1.0
+        k_res = int(min(np.searchsorted(along, along[k] + extra), len(wp) - 1)) if speed > 0.3 else k
+        self.manager.hold(cart.cart_id, wp[: k_res + 1], now)
         self.held[cart.cart_id] = now
         self._held_since.setdefault(cart.cart_id, now)
         core._count("traffic_hold_short")
         core._notice(now, "warning", f"{cart.cart_id} stops short and waits: no route clear of the other carts "
                      f"({why}); retried every {3 * core.cfg.retry_s:.0f} s")
         core._publish_order(rec)
-        self.clear_way(cart.cart_id, np.vstack([[cart.xy], wp[: k + 1]]), now, f"{cart.cart_id} waits in its way")
+        self.clear_way(cart.cart_id, np.vstack([[cart.xy], wp[: k_res + 1]]), now, f"{cart.cart_id} waits in its way")
         return True
 
     def stop_short_index(self, cart, rec, wp: np.ndarray, now: float) -> int:
@@ -905,11 +915,18 @@ class TrafficPolicy:
                 self.held.pop(cid, None)
                 continue
             traj = self.table.get(cid)
-            if (cart.online and cart.pose is not None and cart.pose.speed < 0.05 and traj is not None
-                    and len(traj.xy) > 0 and math.dist(traj.xy[-1], cart.xy) > 0.3
-                    and cart.state is not None and cart.state.mode == "waiting"):
-                # It has stopped at its wait (not at a pickup on the way): reserve where it really stands.
-                self.manager.hold(cid, np.array([cart.xy]), now)
+            if cart.online and cart.xy is not None and traj is not None and len(traj.xy) > 0:
+                off = float(np.min(np.hypot(traj.xy[:, 0] - cart.xy[0], traj.xy[:, 1] - cart.xy[1])))
+                if off > OFF_RESERVATION_M:
+                    # It is where its reservation does not reach (its update came late, it stopped further on):
+                    # reserve that too, and plan again the routes that pass there.
+                    self.manager.hold(cid, np.vstack([traj.xy, [cart.xy]]), now)
+                    core._count("traffic_off_reservation")
+                    self.clear_way(cid, np.array([cart.xy]), now, f"{cid} stopped beyond its reserved way")
+                elif (cart.pose is not None and cart.pose.speed < 0.05 and math.dist(traj.xy[-1], cart.xy) > 0.3
+                        and cart.state is not None and cart.state.mode == "waiting"):
+                    # It has stopped at its wait (not at a pickup on the way): reserve where it really stands.
+                    self.manager.hold(cid, np.array([cart.xy]), now)
             if cart.online and cart.xy is not None and now - since >= 3 * core.cfg.retry_s and budget():
                 self.held[cid] = now
                 if (not core._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since

@@ -308,3 +308,37 @@ def test_14_a_cart_stopped_short_that_drops_off_the_network_is_still_released_wh
     assert f.run_until(lambda: f.done(ride), max_s=300), (f.states(ride), f.core.traffic.held)
     assert f.states(ride)[-1] == "completed"
     assert not lifecycle_errors(f.states(ride))
+
+
+def test_15_a_stop_short_that_reaches_the_cart_late_is_reserved_where_the_cart_really_stops():
+    # The head-on run in real processes on a loaded machine: the stop-short update reached a cart at full speed
+    # 0.4 s after it was sent; the cart stopped beyond the reserved way, and another cart was planned through there.
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"})
+    ride = f.request("clubhouse", "d", "r1").ride_id
+    cid = f.ride(ride).cart_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_dropoff")
+    assert f.run_until(lambda: f.carts[cid].vehicle.pose().speed > 4.5, max_s=60)
+    late: list = []
+    real_apply = f.apply
+
+    def slow_network(commands):  # orders to the cart arrive 0.8 s late (8 simulated seconds: about 40 m)
+        keep = [c for c in commands if isinstance(c, PublishOrder) and c.cart_id == cid]
+        late.extend((f.t + 0.8, c) for c in keep)
+        return real_apply([c for c in commands if c not in keep])
+
+    f.apply = slow_network
+    cart = f.core.carts[cid]
+    assert f.core.traffic.hold(cart, f.core.orders[cart.order_id], f.t, "a test: no clear route")
+    f.apply(f.core._take())
+    while late:
+        f.step(0.1)
+        for due, c in [x for x in late if x[0] <= f.t]:
+            late.remove((due, c))
+            real_apply([c])
+    f.apply = real_apply
+    assert f.run_until(lambda: f.carts[cid].vehicle.pose().speed < 0.01, max_s=30)
+    f.step(1.0)
+    v = f.carts[cid].vehicle
+    traj = f.core.traffic.table.get(cid)
+    off = float(np.min(np.hypot(traj.xy[:, 0] - v.x, traj.xy[:, 1] - v.y)))
+    assert off < 1.5, f"the cart stands {off:.1f} m from every point reserved for it"
