@@ -97,3 +97,22 @@ def test_a_local_repair_goes_round_a_cart_standing_on_the_path():
     tracks = f.track_arrays()
     d = np.hypot(tracks["cart-01"][1][:, 0] - 100.5, tracks["cart-01"][1][:, 1] - 100.0)
     assert d.min() >= f.core.traffic.separation, d.min()
+
+
+def test_two_carts_standing_too_close_can_pull_away_from_each_other_but_not_into_each_other():
+    """The head-on run in real processes: a cart stopped short 3.6 m from an idle cart that could not make way,
+    and neither could ever be planned again (every route from there conflicted at its first point)."""
+    from dispatcher.traffic import TrafficManager
+
+    m = TrafficManager(speedup=1.0, epoch_wall=0.0)
+    m.stand("idle", (3.0, 0.0), 0.0)  # closer than the separation (3.68 m) to "me", standing at the origin
+    away = lane(0.0, -60.0, step=-1.0)
+    assert m.plan("me", away, [{"index": len(away) - 1, "action": "park", "dwell_s": 0.0}], 0.0).ok
+    m.forget("me")
+    through = lane(0.0, 60.0, step=1.0)  # drives into the idle cart
+    assert not m.plan("me", through, [{"index": len(through) - 1, "action": "park", "dwell_s": 0.0}], 0.0).ok
+    back = np.vstack([lane(0.0, -20.0, step=-1.0), lane(-20.0, 0.0, step=1.0)[1:], [[0.0, 8.0]]])
+    # leads away, then comes back past the idle cart: kept clear of it as usual
+    assert m.close_behind("me", back) == ()
+    sideways = np.column_stack([np.zeros(40), np.linspace(0.0, 39.0, 40)])  # abreast of it, then away
+    assert m.close_behind("me", sideways) == ("idle",)
