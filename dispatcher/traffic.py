@@ -135,7 +135,7 @@ class TrafficManager:
                 sweeps.setdefault(j, []).extend(c for c in sweeps[i] if c not in sweeps.get(j, []))
                 j += 1
         turns = set(sweeps)
-        ignore = (*ignore, *self.close_behind(cart_id, wp))
+        ignore = (*ignore, *self.close_behind(cart_id, wp, sweeps))
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
                                ignore=ignore, sweeps=sweeps)
         self.plans += 1
@@ -174,13 +174,16 @@ class TrafficManager:
         arrival = tuple(float(max(0.0, v - t0)) for v in sched.t_in)
         return Plan(wp, out_stops, schedule, wall, True, sched.delay_s, len(sched.holds), arrival=arrival)
 
-    def close_behind(self, cart_id: str, waypoints: np.ndarray) -> tuple[str, ...]:
+    def close_behind(self, cart_id: str, waypoints: np.ndarray, sweeps=None) -> tuple[str, ...]:
         """Standing carts (a one-point reservation) already within the separation of the route's start that the
         route leads away from: it never comes closer to them than it starts (less 0.3 m for the spacing of its
         points) and, once clear of them, never comes back within the separation. Every route from where two
         carts stand too close together would conflict at its first point; these are not kept clear of, so that
-        either can pull away (a cart that stopped short beside an idle one, a pull-off beside a held cart)."""
+        either can pull away (a cart that stopped short beside an idle one, a pull-off beside a held cart).
+        ``sweeps`` (waypoint index -> [(centre, radius)], as in :meth:`plan`): a turn whose circle comes closer
+        to the standing cart than the start does is not leading away."""
         wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        circles = [(c, r) for group in (sweeps or {}).values() for c, r in group]
         reach = self.separation + 1.0
         out = []
         for owner in self.table.owners_near(wp[:1], reach):
@@ -193,6 +196,8 @@ class TrafficManager:
             clear = np.nonzero(d >= reach)[0]
             first_clear = int(clear[0]) if len(clear) else len(d)
             if first_clear == len(d) or np.any(d[first_clear:] < reach) or np.min(d[:first_clear]) < d[0] - 0.3:
+                continue
+            if any(math.dist(c, traj.xy[0]) - r < d[0] - 0.3 for c, r in circles):
                 continue
             out.append(owner)
         return tuple(out)
