@@ -175,8 +175,8 @@ class TrafficManager:
         return Plan(wp, out_stops, schedule, wall, True, sched.delay_s, len(sched.holds), arrival=arrival)
 
     def close_behind(self, cart_id: str, waypoints: np.ndarray, sweeps=None) -> tuple[str, ...]:
-        """Standing carts (a one-point reservation) already within the separation of the route's start that the
-        route leads away from: it never comes closer to them than it starts (less 0.3 m for the spacing of its
+        """Carts standing for good (a reservation without end: idle, held, or the stretch a lost cart may stand on)
+        already within the separation of the route's start that the route leads away from: it never comes closer to them than it starts (less 0.3 m for the spacing of its
         points) and, once clear of them, never comes back within the separation. Every route from where two
         carts stand too close together would conflict at its first point; these are not kept clear of, so that
         either can pull away (a cart that stopped short beside an idle one, a pull-off beside a held cart).
@@ -188,16 +188,18 @@ class TrafficManager:
         out = []
         for owner in self.table.owners_near(wp[:1], reach):
             traj = self.table.get(owner)
-            if owner == cart_id or traj is None or len(traj.xy) != 1:
-                continue
-            d = np.hypot(wp[:, 0] - traj.xy[0, 0], wp[:, 1] - traj.xy[0, 1])
+            if owner == cart_id or traj is None or not np.isinf(traj.windows[1]).all():
+                continue  # only carts that stay where they are (or within a stretch they may stand on) for good
+            d = traj.tree.query(wp)[0] if len(traj.xy) > 1 else np.hypot(wp[:, 0] - traj.xy[0, 0],
+                                                                          wp[:, 1] - traj.xy[0, 1])
             if d[0] >= reach:
                 continue
             clear = np.nonzero(d >= reach)[0]
             first_clear = int(clear[0]) if len(clear) else len(d)
             if first_clear == len(d) or np.any(d[first_clear:] < reach) or np.min(d[:first_clear]) < d[0] - 0.3:
                 continue
-            if any(math.dist(c, traj.xy[0]) - r < d[0] - 0.3 for c, r in circles):
+            if circles and np.min(traj.tree.query([c for c, _r in circles])[0]
+                                  - np.array([r for _c, r in circles])) < d[0] - 0.3:
                 continue
             out.append(owner)
         return tuple(out)
@@ -382,6 +384,7 @@ MAX_REPAIRS = 3  # local repairs of one route (each around the next conflict) be
 DETOUR_BEFORE_M = 30.0  # a local repair leaves the route this far before it comes near the cart in the way
 DETOUR_AFTER_M = 20.0  # and joins it again this far past
 DETOUR_MARGIN_M = 40.0  # within this much room around that stretch
+WIDE_MARGIN_M = 200.0  # round a cart standing for good where no local repair exists: the leg within this much room
 BRAKE_M = 11.0  # braking distance from 5.5 m/s at 1.5 m/s^2 (10.1 m), rounded up
 
 
@@ -494,6 +497,10 @@ class TrafficPolicy:
             # of the cart in the way where there is room (alongside a path, on the rough); then the next conflict.
             repairs += 1
             detour = self.local_detour(cart, built, plan)
+            if detour is None and self._for_good(plan.blocker):
+                # No way round near it: a cart standing for good (lost on the path, held) is gone round from the
+                # stop before it to the stop after, over the whole leg if need be.
+                detour = self.local_detour(cart, built, plan, wide=True)
             if detour is None:
                 break
             detour["stops"] = self.with_turn(cart, detour["wp"], detour["stops"])
@@ -515,10 +522,16 @@ class TrafficPolicy:
         self.lost_carts.discard(cart.cart_id)
         return built
 
-    def local_detour(self, cart, built: dict, plan: Plan) -> dict | None:
+    def _for_good(self, owner: str | None) -> bool:
+        """Whether ``owner``'s reservation has no end (a cart standing, held, or lost where it may stand)."""
+        traj = self.table.get(owner) if owner else None
+        return traj is not None and bool(np.isinf(traj.windows[1]).all())
+
+    def local_detour(self, cart, built: dict, plan: Plan, wide: bool = False) -> dict | None:
         """The route with its stretch past the cart in the way (``plan.blocker``) planned again in a window around
         it: from ``DETOUR_BEFORE_M`` before the route comes near that cart to ``DETOUR_AFTER_M`` past, within
-        ``DETOUR_MARGIN_M`` of that stretch (no stop in between), on a copy of that window only with standing
+        ``DETOUR_MARGIN_M`` of that stretch (no stop in between; ``wide``: from the stop before to the stop after,
+        within ``WIDE_MARGIN_M``), on a copy of that window only with standing
         carts blocked out and the blocker's route made dearer (see :func:`blocked_grid`). None when no such
         repair exists (a stop lies where the blocker is, or there is no way round in the window)."""
         core = self.core
@@ -543,12 +556,15 @@ class TrafficPolicy:
         along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
         k1 = max(int(np.searchsorted(along, along[a] - DETOUR_BEFORE_M)), prev)
         k2 = min(int(np.searchsorted(along, along[b] + DETOUR_AFTER_M)), nxt)
+        margin = DETOUR_MARGIN_M
+        if wide:
+            k1, k2, margin = prev, nxt, WIDE_MARGIN_M
         if k2 <= k1 + 1:
             return None
         course, planner = core.course, core.planner
         seg = wp[k1 : k2 + 1]
-        lo = course.xy_to_cell(*(seg.min(axis=0) - DETOUR_MARGIN_M))
-        hi = course.xy_to_cell(*(seg.max(axis=0) + DETOUR_MARGIN_M))
+        lo = course.xy_to_cell(*(seg.min(axis=0) - margin))
+        hi = course.xy_to_cell(*(seg.max(axis=0) + margin))
         rows, cols = planner.grid.cost.shape
         window = (max(min(lo[0], hi[0]), 0), min(max(lo[0], hi[0]) + 1, rows),
                   max(min(lo[1], hi[1]), 0), min(max(lo[1], hi[1]) + 1, cols))

@@ -342,3 +342,28 @@ def test_15_a_stop_short_that_reaches_the_cart_late_is_reserved_where_the_cart_r
     traj = f.core.traffic.table.get(cid)
     off = float(np.min(np.hypot(traj.xy[:, 0] - v.x, traj.xy[:, 1] - v.y)))
     assert off < 1.5, f"the cart stands {off:.1f} m from every point reserved for it"
+
+
+def test_16_a_ride_given_away_by_a_cart_lost_on_the_path_goes_round_the_stretch_it_may_stand_on():
+    # test_fleet's hung cart, on the default course at speed-up 20: the cart hung 2 s into a 900 m trip and was
+    # noticed 2 s later, so the stretch where it may stand covers 220 m of the path out; the only free cart could
+    # not be routed round it within a local repair's window, and the ride waited for good.
+    from planner import load_course
+
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "parking"}, speedup=20.0, on_course=load_course("default"))
+    ride = f.request("green-6", "tee-7", "r1").ride_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_pickup")
+    hung = f.ride(ride).cart_id
+    f.step(2.0)
+    f.freeze(hung)
+    f.step(2.0)  # the lease runs out
+    f.take_offline(hung, cut_off=False)
+    stretch = f.core.traffic.table.get(hung)
+    assert len(stretch.xy) > 100  # metres of path it may stand on
+    assert f.run_until(lambda: f.ride(ride).cart_id not in (None, hung), max_s=10), f.states(ride)
+    other = f.ride(ride).cart_id
+    route = np.asarray(f.core.orders[f.core.carts[other].order_id].waypoints)
+    gap = stretch.tree.query(route)[0].min()
+    assert gap >= f.core.traffic.separation, f"the new route passes {gap:.1f} m from where {hung} may stand"
+    assert f.run_until(lambda: f.done(ride), max_s=120)
+    assert f.states(ride)[-1] == "completed" and boarded_by(f, ride) == {other}
