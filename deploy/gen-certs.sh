@@ -3,16 +3,19 @@
 # certificate per identity). Needs only openssl. Keys are ECDSA P-256 (PKCS#8 PEM), which Zenoh's TLS
 # (rustls) accepts.
 #
-#   deploy/gen-certs.sh DIR [--san IP:ADDR|DNS:NAME]... [--days N] [--renew] [ID...]
+#   deploy/gen-certs.sh DIR [--site NAME] [--san IP:ADDR|DNS:NAME]... [--days N] [--renew] [ID...]
 #
 #   DIR        where the files go (created, mode 700): ca.pem ca.key router.pem router.key ID.pem ID.key
+#   --site N   the site's name, written into the CA's name when the CA is created: every CA gets its own name,
+#              "fairway CA N XXXXXXXX" (8 random hex digits), so that no two sites' CAs can be mistaken for each
+#              other (a certificate from another site is then refused as UnknownIssuer)
 #   --san X    a subjectAltName of the router certificate, e.g. --san IP:192.168.10.2 --san DNS:clubhouse.lan.
 #              The address the carts use in their endpoint (tls/ADDRESS:PORT) must be one of these.
 #              Needed when router.pem is (re)issued; repeat for several names.
 #   --days N   validity of the router and client certificates (default 825); the CA gets 10 years
 #   --renew    issue a new key and certificate even where one exists (rotation). Applies to the router
 #              (when --san is given) and to every ID listed. Without it existing files are kept.
-#   ID...      client identities: the dispatcher id, each cart id, the kiosk id. The certificate's
+#   ID...      client identities: the dispatcher id, each cart id, each kiosk and operator id. The certificate's
 #              common name (CN) is the id; the router's access control matches it.
 #
 # The CA is created once and reused: adding a cart later is `gen-certs.sh DIR cart-07`.
@@ -23,11 +26,12 @@ umask 077
 usage() { awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0" >&2; exit 2; }
 die() { echo "gen-certs.sh: $1" >&2; exit "${2:-2}"; }
 
-DIR="" DAYS=825 RENEW=0
+DIR="" DAYS=825 RENEW=0 SITE="site"
 SANS=() IDS=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --san) [ $# -ge 2 ] || usage; SANS+=("$2"); shift 2 ;;
+    --site) [ $# -ge 2 ] || usage; SITE="$2"; shift 2 ;;
     --days) [ $# -ge 2 ] || usage; DAYS="$2"; shift 2 ;;
     --renew) RENEW=1; shift ;;
     -h|--help) usage ;;
@@ -46,6 +50,7 @@ for id in "${IDS[@]+"${IDS[@]}"}"; do
   [[ "$id" =~ $ID_RE ]] || die "'$id' is not a usable id (A-Z a-z 0-9 . - only, starting with a letter or digit)"
   [ "$id" != "router" ] && [ "$id" != "ca" ] || die "'$id' is reserved (a file name of the router or the CA)"
 done
+[[ "$SITE" =~ $ID_RE ]] || die "--site '$SITE' is not a usable site name (A-Z a-z 0-9 . - only)"
 for san in "${SANS[@]+"${SANS[@]}"}"; do
   [[ "$san" =~ ^(IP|DNS):[A-Za-z0-9.:-]+$ ]] || die "--san $san: use IP:ADDR or DNS:NAME"
 done
@@ -65,10 +70,11 @@ quiet() { "$@" >"$TMP/out" 2>&1 || { cat "$TMP/out" >&2; echo "gen-certs.sh: fai
 # 1. the site CA (once)
 if [ ! -s ca.pem ] || [ ! -s ca.key ]; then
   [ ! -e ca.pem ] && [ ! -e ca.key ] || die "only one of ca.pem and ca.key exists in $DIR; refusing to replace the CA" 1
+  CA_CN="fairway CA $SITE $(openssl rand -hex 4)"  # unique per CA: no two sites share an issuer name
   quiet openssl req -x509 -newkey ec -pkeyopt ec_paramgen_curve:P-256 -sha256 -nodes -days 3650 \
-    -keyout ca.key -out ca.pem -subj "/CN=fairway site CA" \
+    -keyout ca.key -out ca.pem -subj "/CN=$CA_CN" \
     -addext "basicConstraints=critical,CA:TRUE" -addext "keyUsage=critical,keyCertSign,cRLSign"
-  echo "created the CA: $DIR/ca.pem (keep $DIR/ca.key safe and off the course computers)"
+  echo "created the CA \"$CA_CN\": $DIR/ca.pem (keep $DIR/ca.key safe and off the course computers)"
 fi
 
 # issue NAME CN EKU SAN: a key and a certificate signed by the CA

@@ -7,16 +7,20 @@ Writes into DIR:
     router.json5          the site router: TLS listener, mutual TLS, user/password, access control (default deny)
     dispatcher.json5      the dispatcher's client config
     cart-<id>.json5       one client config per cart
-    kiosk.json5           a rider terminal (fleet-ride): may query api/* and follow ride events, nothing else
-    web.json5             the riders' web page (fleet-web), with [web] in the site file: the riders' queries, ride
-                          events, the carts' poses and the dispatcher's presence, nothing else
+    kiosk-<id>.json5      one per rider terminal (fleet-ride): may ask for, follow and cancel its rides and see the
+                          fleet summary, nothing else; each kiosk has its own password and certificate
+    operator-<id>.json5   one per operator (fleet-ride --operator): a kiosk's rights plus the full fleet status and
+                          every operators' key (api/ops/**)
+    web.json5             the riders' web page (fleet-web), with [web] in the site file: a rider's rights, the full
+                          fleet status (queue positions), the carts' poses and the dispatcher's presence, nothing else
     credentials.txt       the router's user:password file
     fairway.env           the EnvironmentFile of the systemd units
     systemd/*.service     the units of deploy/systemd with this site's install paths and user
 
 Passwords: kept from ``--credentials FILE`` (default: DIR/credentials.txt when it exists), so rendering again
 does not change them; new identities get a random one; ``--new-password ID`` replaces one (rotation or
-revocation). Identities removed from the site file are dropped from credentials.txt, so they can no longer log in.
+revocation). Identities removed from the site file are dropped from credentials.txt, so they can no longer log in
+(revoking one kiosk leaves every other kiosk's files as they are).
 Files holding secrets are written with mode 600.
 
 Key expressions are those of ``schemas/keys.py`` (``fairway/{site}/...``); ``tests/integration/test_deploy.py``
@@ -59,8 +63,14 @@ class Keys:
         self.ride_cancel = f"{p}/api/ride/cancel"
         self.ride_status = f"{p}/api/ride/status"
         self.fleet_status = f"{p}/api/fleet/status"
-        self.api = [self.ride_request, self.ride_cancel, self.ride_status, self.fleet_status]
+        self.fleet_summary = f"{p}/api/fleet/summary"
+        self.ops = f"{p}/api/ops/**"
+        self.rider_api = [self.ride_request, self.ride_cancel, self.ride_status, self.fleet_summary]
+        self.operator_api = [self.fleet_status, self.ops]
+        self.api = self.rider_api + self.operator_api  # every queryable of the dispatcher
         self.all_ride_events = f"{p}/ride/*/event"
+        self.all_ride_events_advanced = f"{p}/ride/*/event/@adv/**"  # history, heartbeats (zenoh.ext)
+        self.dispatcher_clash = f"{p}/dispatcher/clash"
         self.all_orders = f"{p}/cart/*/order"
         self.all_poses = f"{p}/cart/*/pose"
         self.all_states = f"{p}/cart/*/state"
@@ -89,7 +99,7 @@ class Site:
     port: int
     dispatcher: str
     carts: list[str]
-    kiosk: str
+    kiosks: list[str]
     ca: str
     cert_dir: str
     credentials: str
@@ -99,6 +109,7 @@ class Site:
     log: str = "warn"
     dispatcher_args: list[str] = field(default_factory=list)
     cart_args: list[str] = field(default_factory=list)
+    operators: list[str] = field(default_factory=list)
     web: str | None = None  # fleet-web's id, when the site serves the riders' page
 
     @property
@@ -107,7 +118,7 @@ class Site:
 
     @property
     def identities(self) -> list[str]:
-        return [self.dispatcher, *self.carts, self.kiosk, *([self.web] if self.web else [])]
+        return [self.dispatcher, *self.carts, *self.kiosks, *self.operators, *([self.web] if self.web else [])]
 
     @property
     def listen_endpoint(self) -> str:
@@ -134,7 +145,9 @@ TABLES = {
     "router": {"listen", "address", "port"},
     "dispatcher": {"id", "args"},
     "carts": {"ids", "args"},
-    "kiosk": {"id"},
+    "kiosk": {"id"},  # one kiosk (older site files); [kiosks] ids lists several
+    "kiosks": {"ids"},
+    "operators": {"ids"},
     "web": {"id"},
     "tls": {"ca", "dir"},
     "auth": {"credentials"},
@@ -169,6 +182,18 @@ def _path(value: str, base: Path) -> str:
     """Absolute paths as given; relative ones relative to the site file (the services start in /)."""
     p = Path(value)
     return str(p if p.is_absolute() else (base / p).resolve())
+
+
+def kiosk_ids(data: dict) -> list[str]:
+    """``[kiosks] ids`` (one credential per kiosk), or the single ``[kiosk] id`` of older site files."""
+    if data["kiosks"] and data["kiosk"]:
+        raise SiteError("use [kiosks] ids = [...] (one id per kiosk) or the older [kiosk] id, not both")
+    if data["kiosks"]:
+        ids = data["kiosks"].get("ids")
+        if not isinstance(ids, list) or not ids:
+            raise SiteError('[kiosks] ids must list at least one kiosk id, e.g. ids = ["kiosk-1", "kiosk-2"]')
+        return [check_id(k, "kiosk id") for k in ids]
+    return [check_id(data["kiosk"].get("id", "kiosk"), "[kiosk] id")]
 
 
 def load_site(path: str | Path) -> Site:
@@ -209,7 +234,8 @@ def load_site(path: str | Path) -> Site:
         port=port,
         dispatcher=check_id(data["dispatcher"].get("id", "dispatcher"), "[dispatcher] id"),
         carts=[check_id(c, "cart id") for c in carts],
-        kiosk=check_id(data["kiosk"].get("id", "kiosk"), "[kiosk] id"),
+        kiosks=kiosk_ids(data),
+        operators=[check_id(o, "operator id") for o in _strlist(data["operators"], "ids", "operators")],
         ca=_path(_str(data["tls"], "ca", "tls"), base),
         cert_dir=_path(_str(data["tls"], "dir", "tls"), base),
         credentials=_path(_str(data["auth"], "credentials", "auth"), base),
@@ -226,7 +252,7 @@ def load_site(path: str | Path) -> Site:
         if ident in RESERVED:
             raise SiteError(f"the id {ident!r} is reserved (the router's and the CA's file names); pick another")
         if ident in seen:
-            raise SiteError(f"the id {ident!r} is used twice: the dispatcher, every cart and the kiosk each need "
+            raise SiteError(f"the id {ident!r} is used twice: the dispatcher, every cart, kiosk and operator each need "
                             f"their own id (it is their user name and certificate name)")
         seen.add(ident)
     for host, what in ((site.listen, "listen"), (site.address, "address")):
@@ -243,24 +269,32 @@ def rule(rid: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict
 
 
 def access_control(site: Site) -> dict:
-    """Default deny; one subject per identity (user name AND certificate CN); per-identity allow rules.
+    """Default deny; one subject per identity (user name AND certificate CN); allow rules per role and identity.
 
     Flows are seen from the router: ingress = what the client sends in, egress = what the router sends to it.
     Receiving a publication needs ``declare_subscriber`` ingress and ``put`` egress; a token needs
     ``liveliness_token`` ingress at its owner and egress at its watchers; a query needs ``declare_queryable``
     ingress, ``query`` egress and ``reply`` ingress at the queryable and ``query`` ingress and ``reply`` egress at
-    the querier. A declaration on a wider key than a rule's is refused, so the keys below are the exact ones the
-    programs use. fairway publishes with ``session.put`` (no declared publishers), so no ``declare_subscriber``
-    egress rules are needed.
+    the querier. A *declared* publisher (``declare_publisher``, and every advanced publisher) also needs
+    ``declare_subscriber`` egress on the subscribers' key expressions: the router tells it who subscribes, and a
+    publisher that was never told sends nothing after its first sample. A declaration on a wider key than a rule's
+    is refused, so the keys below are the exact ones the programs use; ``@adv/**`` is the suffix under which
+    Zenoh's advanced publishers keep their history and send heartbeats (``*`` and ``**`` never match an ``@``
+    chunk). Roles: the dispatcher; every cart (and each cart its own keys); riders (every kiosk); operators (a
+    rider's rights, plus the full fleet status and every operators' key ``api/ops/**``); fleet-web (a rider's rights,
+    plus the full fleet status for queue positions, the carts' poses and the dispatcher's presence).
     """
     k = site.keys
-    d, kiosk = site.dispatcher, site.kiosk
+    d = site.dispatcher
+    adv = k.all_ride_events_advanced
     dispatcher = [
-        rule(f"{d}-publish", "ingress", ["put"], [k.all_orders, k.all_ride_events]),
+        rule(f"{d}-publish", "ingress", ["put"], [k.all_orders, k.all_ride_events, adv, k.dispatcher_clash]),
+        rule(f"{d}-publishers-learn", "egress", ["declare_subscriber"], [k.all_ride_events, adv]),
         rule(f"{d}-alive", "ingress", ["liveliness_token"], [k.dispatcher_alive]),
-        rule(f"{d}-api-declare", "ingress", ["declare_queryable"], k.api),
-        rule(f"{d}-api-queries", "egress", ["query"], k.api),
-        rule(f"{d}-api-replies", "ingress", ["reply"], k.api),
+        rule(f"{d}-api-declare", "ingress", ["declare_queryable"], [*k.api, adv]),
+        rule(f"{d}-api-queries", "egress", ["query"], [*k.api, adv]),
+        # a history reply carries the event's own key (ride/ID/event), not the @adv key it was asked on
+        rule(f"{d}-api-replies", "ingress", ["reply"], [*k.api, adv, k.all_ride_events]),
         rule(f"{d}-telemetry-subscribe", "ingress", ["declare_subscriber"], [k.all_poses, k.all_states]),
         rule(f"{d}-telemetry-receive", "egress", ["put"], [k.all_poses, k.all_states]),
         rule(f"{d}-carts-alive-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
@@ -271,26 +305,39 @@ def access_control(site: Site) -> dict:
         rule("carts-dispatcher-alive-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
              [k.dispatcher_alive]),
         rule("carts-dispatcher-alive-receive", "egress", ["liveliness_token"], [k.dispatcher_alive]),
+        # a cart that declares publishers on its pose and state keys must be told of the dispatcher's subscribers
+        rule("carts-publishers-learn", "egress", ["declare_subscriber"], [k.all_poses, k.all_states]),
     ]
-    rider = [
-        rule(f"{kiosk}-api-query", "ingress", ["query"], k.api),
-        rule(f"{kiosk}-api-replies", "egress", ["reply"], k.api),
-        rule(f"{kiosk}-events-subscribe", "ingress", ["declare_subscriber"], [k.all_ride_events]),
-        rule(f"{kiosk}-events-receive", "egress", ["put"], [k.all_ride_events]),
+    riders = [
+        rule("riders-api-query", "ingress", ["query"], k.rider_api),
+        rule("riders-api-replies", "egress", ["reply"], k.rider_api),
+        rule("riders-events-subscribe", "ingress", ["declare_subscriber"], [k.all_ride_events, adv]),
+        rule("riders-events-receive", "egress", ["put"], [k.all_ride_events, adv]),
+        rule("riders-history-query", "ingress", ["query"], [adv]),
+        rule("riders-history-replies", "egress", ["reply"], [adv, k.all_ride_events]),
     ]
-    rules = dispatcher + every_cart + rider
+    operators = [
+        rule("operators-api-query", "ingress", ["query"], k.operator_api),
+        rule("operators-api-replies", "egress", ["reply"], k.operator_api),
+    ]
+    rules = dispatcher + every_cart + riders
     policies = [
         {"id": f"policy-{d}", "subjects": [d], "rules": [r["id"] for r in dispatcher]},
         {"id": "policy-every-cart", "subjects": list(site.carts), "rules": [r["id"] for r in every_cart]},
-        {"id": f"policy-{kiosk}", "subjects": [kiosk], "rules": [r["id"] for r in rider]},
+        {"id": "policy-riders", "subjects": [*site.kiosks, *site.operators, *([site.web] if site.web else [])],
+         "rules": [r["id"] for r in riders]},
     ]
-    if site.web:  # fleet-web: a rider's rights, plus each followed cart's pose and the dispatcher's presence
+    if site.operators:
+        rules += operators
+        policies.append({"id": "policy-operators", "subjects": list(site.operators),
+                         "rules": [r["id"] for r in operators]})
+    if site.web:  # fleet-web: a rider's rights, the full fleet status, each followed cart's pose, the dispatcher's presence
         w = site.web
         web = [
-            rule(f"{w}-api-query", "ingress", ["query"], k.api),
-            rule(f"{w}-api-replies", "egress", ["reply"], k.api),
-            rule(f"{w}-subscribe", "ingress", ["declare_subscriber"], [k.all_ride_events, k.all_poses]),
-            rule(f"{w}-receive", "egress", ["put"], [k.all_ride_events, k.all_poses]),
+            rule(f"{w}-fleet-query", "ingress", ["query"], [k.fleet_status]),  # queue positions of waiting rides
+            rule(f"{w}-fleet-replies", "egress", ["reply"], [k.fleet_status]),
+            rule(f"{w}-poses-subscribe", "ingress", ["declare_subscriber"], [k.all_poses]),
+            rule(f"{w}-poses-receive", "egress", ["put"], [k.all_poses]),
             rule(f"{w}-dispatcher-alive-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                  [k.dispatcher_alive]),
             rule(f"{w}-dispatcher-alive-receive", "egress", ["liveliness_token"], [k.dispatcher_alive]),
@@ -309,8 +356,8 @@ def access_control(site: Site) -> dict:
     ids = [r["id"] for r in rules]
     pids = [p["id"] for p in policies]
     if len(ids) != len(set(ids)) or len(pids) != len(set(pids)):  # zenoh would refuse to start
-        raise SiteError("two access-control rules or policies got the same id (an id like 'every-cart' or "
-                        "'dispatcher-publish'); rename the dispatcher, the kiosk or that cart")
+        raise SiteError("two access-control rules or policies got the same id (an id like 'every-cart', 'riders' or "
+                        "'dispatcher-publish'); rename the dispatcher or that cart")
     subjects = [{"id": i, "usernames": [i], "cert_common_names": [i]} for i in site.identities]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
@@ -338,6 +385,8 @@ def router_config(site: Site) -> dict:
             "auth": {"usrpwd": {"dictionary_file": site.credentials}},
             "shared_memory": {"enabled": False},  # every byte goes through TLS, even between local processes
         },
+        # fleet-router reads its own admin space (who holds a session id); the access control keeps clients out
+        "adminspace": {"enabled": True, "permissions": {"read": True, "write": False}},
         "access_control": access_control(site),
     }
 
@@ -455,8 +504,6 @@ def render(site: Site, out: Path, passwords: dict[str, str], site_file: str = "t
                          False),
         "dispatcher.json5": (json5(client_config(site, site.dispatcher, passwords[site.dispatcher], wait=True),
                                    f"fairway site {site.name}: the dispatcher {site.dispatcher}", site_file), True),
-        "kiosk.json5": (json5(client_config(site, site.kiosk, passwords[site.kiosk], wait=False),
-                              f"fairway site {site.name}: the kiosk {site.kiosk} (fleet-ride)", site_file), True),
         "credentials.txt": ("".join(f"{i}:{passwords[i]}\n" for i in site.identities), True),
         **({"web.json5": (json5(client_config(site, site.web, passwords[site.web], wait=True),
                                 f"fairway site {site.name}: the riders' web page {site.web} (fleet-web)", site_file),
@@ -466,16 +513,24 @@ def render(site: Site, out: Path, passwords: dict[str, str], site_file: str = "t
     for c in site.carts:
         files[f"cart-{c}.json5"] = (json5(client_config(site, c, passwords[c], wait=True),
                                           f"fairway site {site.name}: cart {c} (fleet-cart)", site_file), True)
+    for kiosk in site.kiosks:
+        files[f"kiosk-{kiosk}.json5"] = (json5(client_config(site, kiosk, passwords[kiosk], wait=False),
+                                               f"fairway site {site.name}: kiosk {kiosk} (fleet-ride)", site_file), True)
+    for op in site.operators:
+        files[f"operator-{op}.json5"] = (json5(client_config(site, op, passwords[op], wait=False),
+                                               f"fairway site {site.name}: operator {op} (fleet-ride --operator)",
+                                               site_file), True)
     for template in sorted((HERE / "systemd").glob("*.service")):
         files[f"systemd/{template.name}"] = (unit(template.read_text(encoding="utf-8"), site), False)
     written = []
     for name, (text, secret) in files.items():
         write(out / name, text, secret)
         written.append(out / name)
-    for stale in sorted(out.glob("cart-*.json5")):  # carts removed from the site file
-        if stale.name not in files:
-            stale.unlink()
-            print(f"removed {stale} (not a cart of this site any more)")
+    stale = [*out.glob("cart-*.json5"), *out.glob("kiosk-*.json5"), *out.glob("operator-*.json5"), out / "kiosk.json5"]
+    for path in sorted(stale):  # carts, kiosks and operators removed from the site file (kiosk.json5: before 1.2)
+        if path.exists() and path.name not in files:
+            path.unlink()
+            print(f"removed {path} (not an id of this site any more)")
     return written
 
 
@@ -511,8 +566,8 @@ def main(argv: list[str] | None = None) -> int:
     if site.listen in ("0.0.0.0", "::"):
         print("warning: the router listens on every interface; prefer the LAN address", file=sys.stderr)
     print("install: router.json5 credentials.txt dispatcher.json5 fairway.env -> the router/dispatcher host; "
-          "cart-<id>.json5 fairway.env -> each cart; kiosk.json5 -> the kiosk; web.json5 -> the host of fleet-web "
-          "(see deploy/README.md)")
+          "cart-<id>.json5 fairway.env -> each cart; kiosk-<id>.json5 -> that kiosk; operator-<id>.json5 -> that "
+          "operator; web.json5 -> the host of fleet-web (see deploy/README.md)")
     return 0
 
 

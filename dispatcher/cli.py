@@ -4,7 +4,8 @@
                      [--rrd fleet.rrd] [--rerun-grpc 127.0.0.1:9876] [--connect tcp/HOST:PORT] [--speedup K]
 
 With ``--listen`` (the default) the dispatcher is the site's router; with ``--connect`` it is a client of
-existing routers (``fleet-router``). Exit status: 0 after a clean stop, 2 bad settings, 3 Zenoh endpoint
+existing routers (``fleet-router``), over two sessions (one for the carts, one for riders), each with a fresh random
+id and opened again with a new one when it is locked out (:mod:`dispatcher.sessions`). Exit status: 0 after a clean stop, 2 bad settings, 3 Zenoh endpoint
 unusable, 4 the ride journal cannot be used.
 """
 
@@ -28,6 +29,7 @@ from .edge import DispatcherNode
 from .errors import ConfigError, JournalError, RouteError
 from .journal import Journal
 from .routes import METHODS, RoutePlanner
+from .sessions import DEFAULT_LOCKOUT_S, Link, fresh_zid
 
 log = logging.getLogger("dispatcher")
 
@@ -49,6 +51,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--id", default="dispatcher", help="this dispatcher's id (sender of its messages)")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS, credentials, access control)")
     p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, help="Zenoh lease in ms (default 2000)")
+    p.add_argument("--lockout-s", type=float, default=DEFAULT_LOCKOUT_S, help="with --connect: a session that has "
+                   "had no router this long is opened again with a fresh id (its id may be held by another client; "
+                   "default 3 wall seconds)")
     p.add_argument("--grace-s", type=float, default=10.0, help="after a mass loss of carts wait this long before "
                    "reassigning (wall seconds)")
     p.add_argument("--settle-s", type=float, default=3.0, help="after start, wait this long for carts to report")
@@ -97,6 +102,32 @@ def warm_up(core: Dispatcher, enabled: bool) -> None:
     log.info("planner ready in %.1f s", time.perf_counter() - t0)
 
 
+def open_links(settings: list, config_file: str | None, client: bool, lockout_s: float) -> list[Link]:
+    """The dispatcher's sessions, each with a fresh random id: as a client of a router, a fleet and a rider
+    session that are opened again (with new ids) when locked out; as the router, its one router session."""
+
+    def opener(what: str, first: bool):
+        def open_one():
+            extra = [("id", fresh_zid())]
+            if not first:
+                extra.append(("connect/timeout_ms", 2000))  # a re-open must not wait for a router that is down
+            return open_session(settings + extra, config_file, what=what)
+        return open_one
+
+    if not client:
+        return [Link("fleet", opener("the Zenoh endpoint", True)())]
+    links: list[Link] = []
+    try:
+        for name in ("fleet", "rider"):
+            session = opener("the Zenoh endpoint", True)()
+            links.append(Link(name, session, opener(f"the Zenoh endpoint ({name} session)", False), lockout_s))
+    except SessionError:
+        for link in links:
+            link.close()
+        raise
+    return links
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
@@ -111,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--speedup must be between 0.01 and 1000, got {args.speedup}")
         if args.rerun_grpc and not args.rerun_grpc.rpartition(":")[2].isdigit():
             raise ConfigError(f"--rerun-grpc {args.rerun_grpc!r}: use HOST:PORT, e.g. 127.0.0.1:9876")
+        if not 0.5 <= args.lockout_s <= 3600:
+            raise ConfigError(f"--lockout-s must be between 0.5 and 3600 seconds, got {args.lockout_s}")
         if args.zenoh_config and not args.connect and not args.listen:
             raise ConfigError("with --zenoh-config say how to join the site: --connect tls/ROUTER:PORT (a client of "
                               "the router, as the deploy/ files are written) or --listen ENDPOINT (be the router)")
@@ -148,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
 
             viz = FleetViz(course, rrd_path=args.rrd, grpc=args.rerun_grpc)
         try:
-            session = open_session(zsettings, args.zenoh_config, what="the Zenoh endpoint")
+            links = open_links(zsettings, args.zenoh_config, client=bool(args.connect), lockout_s=args.lockout_s)
         except SessionError as exc:
             print(f"fleet-dispatcher: {exc}", file=sys.stderr)
             return 3
@@ -158,10 +191,12 @@ def main(argv: list[str] | None = None) -> int:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, lambda signum, _f: (log.info("received %s: stopping", signal.Signals(signum).name),
                                                        stop.set()))
-            node = DispatcherNode(session, schemas.Keys(args.site), core, journal, viz=viz, client=bool(args.connect))
+            node = DispatcherNode(links[0], schemas.Keys(args.site), core, journal, viz=viz, rider=links[-1],
+                                  client=bool(args.connect))
             node.run(stop)
         finally:
-            session.close()
+            for link in links:
+                link.close()
         if node.fatal:
             print(f"fleet-dispatcher: {node.fatal}", file=sys.stderr)
             return 4

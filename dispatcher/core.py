@@ -36,6 +36,8 @@ from schemas import (
     CartSummary,
     FleetStatus,
     FleetStatusQuery,
+    FleetSummary,
+    FleetSummaryQuery,
     HistoryItem,
     Order,
     Pose,
@@ -431,10 +433,17 @@ class Dispatcher:
         self._reply(token, self._status(ride))
         return self._take()
 
-    def ride_status(self, msg: RideStatusQuery, token, now: float) -> list:
+    def ride_status(self, msg: RideStatusQuery, token, now: float, operator: bool = False) -> list:
+        """A ride's status, for its rider (a ride requested with a secret only with that secret) or, with
+        ``operator`` (the operators' key), for anyone. A wrong secret is answered like an unknown ride."""
         ride = self.rides.get(msg.ride_id)
         if ride is None:
             self._reject(token, "unknown_ride", f"no ride {msg.ride_id!r} on site {self.cfg.site}", ride_id=msg.ride_id)
+        elif not operator and ride.secret_hash is not None and not ride.owned_by(msg.secret):
+            self._count("status_refused")
+            self._reject(token, "unknown_ride", f"no ride {msg.ride_id!r} for this secret: a ride requested with a "
+                         f"secret shows its status only with that secret (operators: api/ops/ride/status)",
+                         ride_id=msg.ride_id)
         else:
             self._reply(token, self._status(ride))
         return self._take()
@@ -446,12 +455,46 @@ class Dispatcher:
                           history=tuple(HistoryItem(state=s, ts=t) for s, t in ride.history[-200:]))
 
     def fleet_status(self, msg: FleetStatusQuery, token, now: float) -> list:
-        self._reply(token, self.fleet_snapshot(include_finished=msg.include_finished))
+        self._reply(token, self.fleet_snapshot(include_finished=msg.include_finished, now=now))
         return self._take()
 
-    def fleet_snapshot(self, include_finished: bool = False, snapshot: bool = False) -> FleetStatus:
+    def settling_s(self, now: float) -> float:
+        """Wall seconds until the dispatcher acts on cart reports and assigns rides again (0: it does now; while it
+        has no link to the carts, at least a settle time)."""
+        wait = max(0.0, max(self.settle_until, self.grace_until) - now)
+        return max(wait, self.cfg.settle_s) if self.blind else wait
+
+    def fleet_summary(self, msg: FleetSummaryQuery, token, now: float) -> list:
+        """A rider's view: counts, and how soon the nearest free cart could reach ``msg.pickup``."""
+        eta = None
+        if msg.pickup is not None:
+            try:
+                x, y, _ = resolve_location(self.course, self.grid, msg.pickup)
+            except LocationError as exc:
+                self._reject(token, exc.code, str(exc), suggestions=exc.suggestions)
+                return self._take()
+            stranded = self._stranded_carts()
+            free = [c for c in self.carts.values() if self._available(c, stranded) and c.xy is not None]
+            if free:
+                times = self.planner.travel_times_to(self.planner.cell_of_xy(x, y),
+                                                     [self.planner.cell_of_xy(*c.xy) for c in free])
+                best = float(np.min(times))
+                eta = min(best, 1.0e7) if math.isfinite(best) else None
+        open_rides = self.open_rides.values()
+        stranded = self._stranded_carts()
+        self._reply(token, FleetSummary(
+            carts_online=sum(1 for c in self.carts.values() if c.online),
+            carts_available=sum(1 for c in self.carts.values() if self._available(c, stranded)),
+            rides_open=len(self.open_rides),
+            rides_waiting=sum(1 for r in open_rides if r.state in ("queued", "stranded") and r.cart_id is None),
+            pickup_eta_s=eta, settling_s=self.settling_s(now)))
+        return self._take()
+
+    def fleet_snapshot(self, include_finished: bool = False, snapshot: bool = False,
+                       now: float | None = None) -> FleetStatus:
         """The fleet as it stands. ``snapshot``: made to be served for a while (the edge answers plain fleet
-        queries from it while its loop works): its ``metrics`` carry ``snapshot_ts``, when it was made."""
+        queries from it while its loop works): its ``metrics`` carry ``snapshot_ts``, when it was made. ``now``:
+        for ``settling_s`` (0 without it)."""
         carts = []
         stranded = self._stranded_carts()
         for c in sorted(self.carts.values(), key=lambda c: c.cart_id):
@@ -484,12 +527,15 @@ class Dispatcher:
             metrics["planning_ms_p95"] = float(np.percentile(ms, 95))
             metrics["planning_ms_max"] = float(np.max(ms))
         return FleetStatus(carts=tuple(carts), rides=summaries, incidents=incidents,
-                           counters=tuple(sorted(counters.items())), metrics=tuple(sorted(metrics.items())))
+                           counters=tuple(sorted(counters.items())), metrics=tuple(sorted(metrics.items())),
+                           settling_s=0.0 if now is None else min(self.settling_s(now), 1.0e7))
 
-    def bad_request(self, token, text: str, now: float) -> list:
-        """A query whose payload is not a valid message of the right type."""
+    def bad_request(self, token, text: str, now: float, request_id: str | None = None,
+                    ride_id: str | None = None) -> list:
+        """A query whose payload is not a valid message of the right type (``request_id``, ``ride_id``: what
+        could still be read of it, echoed in the rejection)."""
         self._count("bad_messages")
-        self._reject(token, "bad_request", text)
+        self._reject(token, "bad_request", text, request_id=request_id, ride_id=ride_id)
         return self._take()
 
     # --- carts ----------------------------------------------------------------------------------------------

@@ -6,6 +6,15 @@ anything else of the batch leaves), then publishes orders and ride events (BLOCK
 a ring channel (only the newest matter). A malformed or hostile payload is rejected, logged and counted; nothing
 a client sends can raise out of the loop or stall it (the event queue is bounded; when it is full, queries are
 answered "unavailable" at once).
+
+Two roles, on one session or two (:mod:`dispatcher.sessions`): the *fleet* role talks to the carts (orders,
+states, poses, liveliness), the *rider* role answers the queryables and publishes ride events. A session that
+is locked out (no router for a while although the router is up: its id is held by someone else) is replaced by a
+new one with a fresh id; its entities are declared again on it and the router is told (``dispatcher/clash``).
+
+Ride events go out through one Zenoh *advanced publisher* per ride (``zenoh.ext``): it keeps the ride's last
+events for late subscribers (history), numbers them and sends a heartbeat so that an advanced subscriber notices
+and recovers what it missed. To plain subscribers they are ordinary puts on ``ride/{ride_id}/event``.
 """
 
 from __future__ import annotations
@@ -18,13 +27,25 @@ import time
 from collections.abc import Callable
 
 import zenoh
+import zenoh.ext as zext
 
 import schemas
-from schemas import CartState, FleetStatusQuery, Pose, RideCancel, RideRejected, RideRequest, RideStatusQuery
+from schemas import (
+    CartState,
+    FleetStatusQuery,
+    FleetSummaryQuery,
+    Pose,
+    RideCancel,
+    RideRejected,
+    RideRequest,
+    RideStatusQuery,
+    SessionClash,
+)
 
 from .core import FREEZE_S, Dispatcher, Persist, PublishEvent, PublishOrder, Reply
 from .errors import JournalError
 from .journal import Journal
+from .sessions import Link
 
 log = logging.getLogger(__name__)
 
@@ -34,17 +55,34 @@ SNAPSHOT_S = 0.5  # (wall) how often the fleet status that plain fleet queries a
 SNAPSHOT_MAX_AGE_S = 5.0  # (wall) an older snapshot is not served: the query waits for the loop
 BUSY_S = 0.2  # (wall) a loop step longer than this so far: plain fleet queries are answered from the snapshot
 POSE_RING = 4096
-QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery,
-               "ops_cancel": RideCancel}
+# query kind -> (key attribute of schemas.Keys, message type expected)
+QUERIES = {"request": ("ride_request", RideRequest), "cancel": ("ride_cancel", RideCancel),
+           "status": ("ride_status", RideStatusQuery), "fleet": ("fleet_status", FleetStatusQuery),
+           "summary": ("fleet_summary", FleetSummaryQuery), "ops_cancel": ("ops_ride_cancel", RideCancel),
+           "ops_status": ("ops_ride_status", RideStatusQuery)}
+NO_PAYLOAD_OK = {"fleet": FleetStatusQuery, "summary": FleetSummaryQuery}  # an empty query means the defaults
+EVENT_CACHE = 64  # events an advanced ride publisher keeps for late or cut-off subscribers (a ride has ~7)
+EVENT_HEARTBEAT_S = 1.0  # how often it tells subscribers its last event number (they notice what they missed)
+EVENT_LINGER_S = 300.0  # a ride's publisher (and its history) stays this long after the ride ended
+MAX_EVENT_PUBLISHERS = 3000
+WATCH_S = 0.5  # how often the sessions are checked for a lock-out
 
 
 class DispatcherNode:
-    """Runs the core over an open session until ``stop`` is set. ``viz`` (optional) gets a snapshot per tick."""
+    """Runs the core over open sessions until ``stop`` is set. ``viz`` (optional) gets a snapshot per tick.
 
-    def __init__(self, session: zenoh.Session, keys: schemas.Keys, core: Dispatcher, journal: Journal,
+    ``session`` is the fleet session; ``rider`` (default: the same) the riders' one. Each may be a
+    :class:`~dispatcher.sessions.Link` (re-opened with a fresh id when locked out) or a bare session. ``client``:
+    a client of the site router (not the router itself): the fleet session's link to it is watched."""
+
+    def __init__(self, session: zenoh.Session | Link, keys: schemas.Keys, core: Dispatcher, journal: Journal,
                  viz=None, tick_s: float = 0.1, on_tick: Callable[[float], None] | None = None,
-                 client: bool = False):
-        self.session = session
+                 rider: zenoh.Session | Link | None = None, client: bool = False):
+        self.fleet = session if isinstance(session, Link) else Link("fleet", session)
+        if rider is None:
+            self.rider = self.fleet
+        else:
+            self.rider = rider if isinstance(rider, Link) else Link("rider", rider)
         self.keys = keys
         self.core = core
         self.journal = journal
@@ -56,11 +94,25 @@ class DispatcherNode:
         self.rejected = 0
         self.fatal: str | None = None
         self.loop_busy_s = 0.0
-        self.client = client  # a client of the site router (not the router itself): watch our own link to it
+        self.client = client
         # A plain fleet-status query is answered from the latest snapshot (taken after the journal commit of the
         # loop step it describes), in the Zenoh callback, so it is answered at once even while the loop works.
         self._snapshot: tuple[float, bytes | None] = (-1e18, None)
         self._busy_since: float | None = None  # monotonic start of the loop step under way (None: waiting)
+        self._entities: dict[str, list] = {"fleet": [], "rider": []}
+        self._poses = None
+        self._event_pubs: dict[str, object] = {}  # ride id -> its advanced publisher (insertion order = age)
+        self._event_ended: dict[str, float] = {}  # ride id -> monotonic time its last (terminal) event went out
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The fleet session (orders, carts)."""
+        return self.fleet.session
+
+    def _links(self) -> list[tuple[Link, tuple[str, ...]]]:
+        if self.rider is self.fleet:
+            return [(self.fleet, ("fleet", "rider"))]
+        return [(self.fleet, ("fleet",)), (self.rider, ("rider",))]
 
     # --- callbacks (zenoh threads): enqueue only ------------------------------------------------------------
     def _enqueue(self, item) -> bool:
@@ -72,7 +124,7 @@ class DispatcherNode:
 
     def _take_snapshot(self) -> None:
         try:
-            payload = schemas.encode(self.stamp(self.core.fleet_snapshot(snapshot=True)))
+            payload = schemas.encode(self.stamp(self.core.fleet_snapshot(snapshot=True, now=time.time())))
         except Exception:  # never let the snapshot stop the loop; queries then go through the loop
             log.exception("could not take the fleet snapshot")
             payload = None
@@ -87,6 +139,8 @@ class DispatcherNode:
         taken, payload = self._snapshot
         if payload is None or time.monotonic() - taken > SNAPSHOT_MAX_AGE_S:
             return False
+        if any(not k.startswith("_") for k in dict(query.parameters)):
+            return False  # the loop refuses it (bad_request)
         data = query.payload
         if data is not None and len(data) > 0:
             try:
@@ -123,23 +177,74 @@ class DispatcherNode:
         payload = sample.payload.to_bytes() if size <= schemas.MAX_PAYLOAD else None
         self._enqueue(("state", str(sample.key_expr), payload, size))
 
-    # --- main loop ----------------------------------------------------------------------------------------
-    def run(self, stop: threading.Event) -> None:
-        s = self.session
-        entities = []
-        try:
+    # --- declarations -------------------------------------------------------------------------------------
+    def _declare(self, role: str, s: zenoh.Session) -> None:
+        """Declare a role's entities on session ``s`` (again after it was re-opened)."""
+        entities = self._entities[role] = []
+        if role == "fleet":
             entities.append(s.liveliness().declare_token(self.keys.dispatcher_alive))
-            for kind, key in (("request", self.keys.ride_request), ("cancel", self.keys.ride_cancel),
-                              ("status", self.keys.ride_status), ("fleet", self.keys.fleet_status),
-                              ("ops_cancel", self.keys.ops_ride_cancel)):
-                entities.append(s.declare_queryable(key, self._on_query(kind)))
             entities.append(s.liveliness().declare_subscriber(self.keys.all_carts_alive, self._on_alive, history=True))
             entities.append(s.declare_subscriber(self.keys.all_states, self._on_state))
-            poses = s.declare_subscriber(self.keys.all_poses, zenoh.handlers.RingChannel(POSE_RING))
-            entities.append(poses)
-            log.info("dispatcher %s serving site %s", self.core.cfg.dispatcher_id, self.keys.site)
+            self._poses = s.declare_subscriber(self.keys.all_poses, zenoh.handlers.RingChannel(POSE_RING))
+            entities.append(self._poses)
+        else:
+            for kind, (attr, _) in QUERIES.items():
+                entities.append(s.declare_queryable(getattr(self.keys, attr), self._on_query(kind)))
+            self._event_pubs.clear()  # they belonged to the old session (closing it undeclares them)
+            self._event_ended.clear()
+
+    def _undeclare(self, role: str) -> None:
+        for e in reversed(self._entities[role]):
+            with contextlib.suppress(zenoh.ZError):
+                e.undeclare()
+        self._entities[role] = []
+        if role == "rider":
+            for pub in self._event_pubs.values():
+                with contextlib.suppress(zenoh.ZError):
+                    pub.undeclare()
+            self._event_pubs.clear()
+
+    def _watch_links(self) -> None:
+        """Replace a locked-out session by a fresh one (its entities declared again) and tell the router."""
+        for link, roles in self._links():
+            new = link.watch()
+            if new is None:
+                continue
+            for role in roles:
+                self._undeclare(role)
+            try:
+                for role in roles:
+                    self._declare(role, new)
+            except zenoh.ZError as exc:
+                log.warning("%s session: declaring on the new session failed (%s); keeping the old one", link.name, exc)
+                for role in roles:
+                    self._undeclare(role)
+                with contextlib.suppress(zenoh.ZError):
+                    new.close()
+                for role in roles:
+                    self._declare(role, link.session)
+                continue
+            old_id, new_id, down = link.adopt(new)
+            self.core.count("sessions_reopened")
+            log.warning("%s session %s had no router for %.1f s while the router took a new session at once: its id "
+                        "is probably held by another client (the router's log names it); now serving as %s",
+                        link.name, old_id, down, new_id)
+            report = self.stamp(SessionClash(session=link.name, old_id=old_id, new_id=new_id,
+                                             locked_out_s=min(down, 1.0e7)))
+            self._put(self.keys.dispatcher_clash, schemas.encode(report))
+
+    # --- main loop ----------------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        try:
+            for link, roles in self._links():
+                for role in roles:
+                    self._declare(role, link.session)
+            log.info("dispatcher %s serving site %s (fleet session %s%s)", self.core.cfg.dispatcher_id, self.keys.site,
+                     self.fleet.session.info.zid(),
+                     "" if self.rider is self.fleet else f", rider session {self.rider.session.info.zid()}")
             print("READY", flush=True)
             next_tick = time.monotonic()
+            next_watch = next_tick + WATCH_S
             last_wall, last_cpu = time.monotonic(), time.thread_time()
             while not stop.is_set() and self.fatal is None:
                 # Not running although not waiting either (wall time passed, no CPU time, beyond the queue wait):
@@ -149,8 +254,8 @@ class DispatcherNode:
                 last_wall, last_cpu = wall, cpu
                 if gap > FREEZE_S + 0.2:
                     self._execute(self.core.resumed(time.time(), gap))
-                if self.client:
-                    self._execute(self.core.set_blind(not self._router_link(), time.time()))
+                if self.client:  # our own (fleet) session's link to the router: blind while it is down
+                    self._execute(self.core.set_blind(not self.fleet.connected(), time.time()))
                 timeout = max(0.0, next_tick - time.monotonic())
                 batch = []
                 try:
@@ -170,7 +275,7 @@ class DispatcherNode:
                     self._spent(f"loop_{item[0]}_s", t)
                 self.core.end_work()
                 t = time.perf_counter()
-                self._drain_poses(poses, now)
+                self._drain_poses(self._poses, now)
                 self._spent("loop_poses_s", t)
                 if time.monotonic() >= next_tick:
                     next_tick += self.tick_s
@@ -195,25 +300,21 @@ class DispatcherNode:
                     t = time.perf_counter()
                     self._take_snapshot()
                     self._spent("loop_snapshot_s", t)
+                if time.monotonic() >= next_watch:
+                    next_watch = time.monotonic() + WATCH_S
+                    self._guarded("session watch", self._watch_links)
+                    self._expire_event_publishers()
                 self._busy_since = None
                 self.loop_busy_s += time.perf_counter() - t0
         finally:
-            for e in reversed(entities):
-                with contextlib.suppress(zenoh.ZError):
-                    e.undeclare()
+            self._undeclare("rider")
+            self._undeclare("fleet")
             self._drain_unanswered()
 
     def _spent(self, metric: str, since: float) -> None:
         """Add the wall time since ``since`` (perf_counter) to a metric of the main loop's parts (FleetStatus)."""
         m = self.core.metrics
         m[metric] = m.get(metric, 0.0) + (time.perf_counter() - since)
-
-    def _router_link(self) -> bool:
-        """Whether our client session has a router (about a microsecond)."""
-        try:
-            return bool(self.session.info.routers_zid())
-        except zenoh.ZError:
-            return False
 
     def _guarded(self, what: str, fn, *args):
         """Run a periodic step; a bug in it is logged and counted, and the site keeps running."""
@@ -284,27 +385,41 @@ class DispatcherNode:
 
     def _handle_query(self, kind: str, query: zenoh.Query, now: float) -> list:
         payload = query.payload
-        expected = QUERY_KINDS[kind]
+        expected = QUERIES[kind][1]
         if payload is not None and len(payload) == 0:
             payload = None  # an empty payload (some clients send one with an encoding) is no payload
+        raw = payload.to_bytes() if payload is not None and len(payload) <= schemas.MAX_PAYLOAD else None
+        ids = schemas.readable_ids(raw) if raw is not None else {}
+        unused = sorted(k for k in dict(query.parameters) if not k.startswith("_"))  # _x: Zenoh's own
+        if unused:
+            self._count_bad("query", f"selector parameters {unused}", count=False)
+            return self.core.bad_request(query, f"selector parameters are not used ({', '.join(unused)[:200]}): query "
+                                         f"the plain key and put every field in the {expected.TYPE} payload", now,
+                                         **ids)
         if payload is None:
-            if kind == "fleet":
-                return self.core.fleet_status(FleetStatusQuery(), query, now)
+            if kind in NO_PAYLOAD_OK:
+                return self._dispatch_query(kind, NO_PAYLOAD_OK[kind](), query, now)
             self._count_bad("query", "empty payload", count=False)  # core.bad_request counts it
             return self.core.bad_request(query, f"empty query: send a msgpack {expected.TYPE} message", now)
-        size = len(payload)
-        if size > schemas.MAX_PAYLOAD:
+        if raw is None:
+            size = len(payload)
             self._count_bad("query", f"{size} bytes", count=False)
             return self.core.bad_request(query, f"payload of {size} bytes is over the {schemas.MAX_PAYLOAD} limit", now)
         try:
-            msg = schemas.decode(payload.to_bytes(), expect=expected)
+            msg = schemas.decode(raw, expect=expected)
         except schemas.SchemaError as exc:
             self._count_bad("query", exc, count=False)
-            return self.core.bad_request(query, f"not a valid {expected.TYPE} message: {exc}", now)
-        if kind == "ops_cancel":  # the site's access control lets only operators query this key
+            return self.core.bad_request(query, f"not a valid {expected.TYPE} message: {exc}", now, **ids)
+        return self._dispatch_query(kind, msg, query, now)
+
+    def _dispatch_query(self, kind: str, msg, query, now: float) -> list:
+        # api/ops/** is reserved to operators by the site's access control (deploy/): no secret is checked there
+        if kind == "ops_cancel":
             return self.core.cancel(msg, query, now, operator=True)
+        if kind == "ops_status":
+            return self.core.ride_status(msg, query, now, operator=True)
         handler = {"request": self.core.request, "cancel": self.core.cancel, "status": self.core.ride_status,
-                   "fleet": self.core.fleet_status}[kind]
+                   "fleet": self.core.fleet_status, "summary": self.core.fleet_summary}[kind]
         return handler(msg, query, now)
 
     # --- output -------------------------------------------------------------------------------------------
@@ -324,17 +439,68 @@ class DispatcherNode:
             if isinstance(c, PublishOrder):
                 self._put(self.keys.order(c.cart_id), schemas.encode(c.order))
             elif isinstance(c, PublishEvent):
-                self._put(self.keys.ride_event(c.event.ride_id), schemas.encode(c.event))
+                self._publish_event(c.event)
                 if self.viz is not None:
                     self.viz.event(c.event, time.time())
             elif isinstance(c, Reply):
                 self._reply(c.token, c.message, c.ok)
 
-    def _put(self, key: str, payload: bytes) -> None:
+    def _put(self, key: str, payload: bytes, session: zenoh.Session | None = None) -> None:
         try:
-            self.session.put(key, payload, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
+            (session or self.session).put(key, payload, encoding=ENCODING,
+                                          congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as exc:
             log.warning("could not publish on %s: %s", key, exc)
+
+    # --- ride events ----------------------------------------------------------------------------------------
+    def _event_publisher(self, ride_id: str):
+        pub = self._event_pubs.get(ride_id)
+        if pub is None:
+            block = zenoh.CongestionControl.BLOCK
+            try:
+                pub = zext.declare_advanced_publisher(
+                    self.rider.session, self.keys.ride_event(ride_id), encoding=ENCODING, congestion_control=block,
+                    cache=zext.CacheConfig(EVENT_CACHE, replies_config=zext.RepliesConfig(congestion_control=block)),
+                    sample_miss_detection=zext.MissDetectionConfig(heartbeat=EVENT_HEARTBEAT_S,
+                                                                   sporadic_heartbeat=None))
+            except zenoh.ZError as exc:
+                log.warning("could not declare the event publisher of %s (%s): plain puts instead", ride_id, exc)
+                return None
+            self._event_pubs[ride_id] = pub
+            while len(self._event_pubs) > MAX_EVENT_PUBLISHERS:
+                self._drop_event_publisher(next(iter(self._event_ended), None) or next(iter(self._event_pubs)))
+        return pub
+
+    def _publish_event(self, event: schemas.RideEvent) -> None:
+        payload = schemas.encode(event)
+        pub = self._event_publisher(event.ride_id)
+        if pub is None:
+            self._put(self.keys.ride_event(event.ride_id), payload, self.rider.session)
+        else:
+            try:
+                pub.put(payload, encoding=ENCODING)
+            except zenoh.ZError as exc:
+                log.warning("could not publish the %s event of %s: %s", event.state, event.ride_id, exc)
+        if event.state in schemas.TERMINAL_RIDE_STATES:
+            self._event_ended.pop(event.ride_id, None)
+            self._event_ended[event.ride_id] = time.monotonic()
+        else:
+            self._event_ended.pop(event.ride_id, None)
+
+    def _drop_event_publisher(self, ride_id: str) -> None:
+        self._event_ended.pop(ride_id, None)
+        pub = self._event_pubs.pop(ride_id, None)
+        if pub is not None:
+            with contextlib.suppress(zenoh.ZError):
+                pub.undeclare()
+
+    def _expire_event_publishers(self) -> None:
+        """A ride's publisher (and the history it keeps) goes EVENT_LINGER_S after the ride ended."""
+        limit = time.monotonic() - EVENT_LINGER_S
+        for ride_id, ended in list(self._event_ended.items()):
+            if ended > limit:
+                break  # in the order the rides ended
+            self._drop_event_publisher(ride_id)
 
     def _reply(self, query: zenoh.Query, msg: schemas.Message, ok: bool) -> None:
         try:

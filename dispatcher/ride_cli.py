@@ -1,9 +1,10 @@
 """``fleet-ride``: ask for, follow, cancel and inspect rides from a terminal (what a kiosk does).
 
     fleet-ride request --from clubhouse --to tee-7 [--passengers 2] [--wait]
+    fleet-ride follow RIDE
     fleet-ride cancel RIDE [--secret S] [--operator]
-    fleet-ride status [RIDE]
-    fleet-ride fleet
+    fleet-ride status [RIDE] [--operator]
+    fleet-ride fleet [--at PLACE] [--operator]
 
 Locations are place names, ``x,y`` in course metres, or ``geo:LAT,LON``. Exit status: 0 done, 1 the dispatcher
 refused (the reason is printed), 2 bad usage, 3 no dispatcher answered.
@@ -11,8 +12,14 @@ refused (the reason is printed), 2 bad usage, 3 no dispatcher answered.
 Every ride is requested with a fresh random secret (protocol 1.1): only whoever shows it may cancel the ride.
 ``fleet-ride`` keeps the secrets of the rides it asked for in a small JSON file (``--secrets``, default
 ``$XDG_STATE_HOME/fairway/ride-secrets.json``, i.e. ``~/.local/state/fairway/ride-secrets.json``), so that a later
-``fleet-ride cancel RIDE`` finds it; ``--operator`` cancels through the operators' key instead (the site's access
-control lets only operator credentials use it).
+``fleet-ride cancel RIDE`` (and ``status RIDE``: a ride's details are shown only with its secret) finds it.
+``--operator`` uses the operators' keys instead (the site's access control lets only operator credentials use
+them): cancel or show any ride, and the full fleet table; without it ``fleet`` shows the riders' summary (counts
+and how soon a cart could be at ``--at PLACE``).
+
+Events are followed with a Zenoh advanced subscriber (protocol 1.2, §7.2): the events published before it
+subscribed come from the dispatcher's history, and events missed while cut off are recovered; what Zenoh reports
+as lost is filled in from the ride's status.
 """
 
 from __future__ import annotations
@@ -30,12 +37,15 @@ import uuid
 from pathlib import Path
 
 import zenoh
+import zenoh.ext as zext
 
 import schemas
 from cart_agent.zenoh_session import SessionError, open_session
 from schemas import (
     FleetStatus,
     FleetStatusQuery,
+    FleetSummary,
+    FleetSummaryQuery,
     Location,
     RideAccepted,
     RideCancel,
@@ -48,6 +58,7 @@ from schemas import (
 from schemas.transport import TransportConfigError, session_settings
 
 ENCODING = "application/msgpack"
+HISTORY = 64  # events asked of a ride's history (the dispatcher keeps 64 per ride)
 
 
 class Unavailable(Exception):
@@ -64,12 +75,16 @@ class Refused(Exception):
 
 def parse_location(text: str) -> Location:
     """A place name, ``x,y`` course metres, or ``geo:lat,lon`` WGS84 degrees."""
-    if text.startswith("geo:"):
-        lat, lon = (float(v) for v in text[4:].split(","))
-        return Location(lat=lat, lon=lon)
-    if "," in text:
-        x, y = (float(v) for v in text.split(","))
-        return Location(x=x, y=y)
+    try:
+        if text.startswith("geo:"):
+            lat, lon = (float(v) for v in text[4:].split(","))
+            return Location(lat=lat, lon=lon)
+        if "," in text:
+            x, y = (float(v) for v in text.split(","))
+            return Location(x=x, y=y)
+    except ValueError:
+        raise ValueError(f"{text!r} is not a place: use a place name (e.g. tee-7), x,y in course metres (e.g. "
+                         f"500.5,77.5) or geo:LAT,LON in degrees") from None
     return Location(place=text)
 
 
@@ -100,6 +115,10 @@ class SecretStore:
 
     def get(self, ride_id: str) -> str | None:
         return self._load().get(ride_id)
+
+    def rides(self) -> list[str]:
+        """The rides this client asked for, oldest first."""
+        return [k for k in self._load() if not k.startswith("request:")]
 
     def put(self, ride_id: str, secret: str) -> None:
         data = self._load()
@@ -143,7 +162,9 @@ class Client:
             except schemas.SchemaError:
                 raise Unavailable(f"error reply: {data[:200]!r}") from None
         raise Unavailable(f"no dispatcher answered on {key} within {self.timeout:.0f} s: is fleet-dispatcher running "
-                          f"for site {self.keys.site!r}?")
+                          f"for site {self.keys.site!r}? (A site's access control drops a query this credential may "
+                          f"not make without a word, which looks the same: only operators may ask for the full fleet "
+                          f"status or use the operators' keys.)")
 
     def request(self, pickup: Location, dropoff: Location, passengers: int = 1, request_id: str | None = None,
                 rider: str | None = None, secret: str | None = None) -> RideAccepted:
@@ -168,11 +189,58 @@ class Client:
         secret = secret or (None if operator else self.secrets.get(ride_id))
         return self.call(key, RideCancel(ride_id=ride_id, reason=reason, secret=secret), RideStatus)
 
-    def status(self, ride_id: str) -> RideStatus:
-        return self.call(self.keys.ride_status, RideStatusQuery(ride_id=ride_id), RideStatus)
+    def status(self, ride_id: str, secret: str | None = None, operator: bool = False) -> RideStatus:
+        """A ride's status: as its rider (a ride requested with a secret shows itself only with it) or, with
+        ``operator``, any ride on the operators' key."""
+        if operator:
+            return self.call(self.keys.ops_ride_status, RideStatusQuery(ride_id=ride_id), RideStatus)
+        secret = secret or self.secrets.get(ride_id)
+        return self.call(self.keys.ride_status, RideStatusQuery(ride_id=ride_id, secret=secret), RideStatus)
 
     def fleet(self, include_finished: bool = False) -> FleetStatus:
+        """The full fleet status (every cart's position: operators only where the site has access control)."""
         return self.call(self.keys.fleet_status, FleetStatusQuery(include_finished=include_finished), FleetStatus)
+
+    def summary(self, pickup: Location | None = None) -> FleetSummary:
+        """The riders' view of the fleet: counts, and how soon a free cart could be at ``pickup``."""
+        return self.call(self.keys.fleet_summary, FleetSummaryQuery(pickup=pickup), FleetSummary)
+
+    def follow(self, ride_id: str, on_event, on_miss=None):
+        """Follow one ride's events: ``on_event(RideEvent)`` for each (from the dispatcher's history first, so
+        subscribing after the request misses nothing; duplicates are possible, de-duplicate by ``event_index``),
+        ``on_miss(n)`` when Zenoh reports ``n`` events it could not recover (ask :meth:`status` then). Returns the
+        advanced subscriber: keep it referenced, ``undeclare()`` it when done. Callbacks run on Zenoh threads."""
+        key = self.keys.ride_event(ride_id)
+
+        def sample(s: zenoh.Sample) -> None:
+            try:
+                ev = schemas.decode(s.payload.to_bytes(), expect=RideEvent)
+            except schemas.SchemaError:
+                return
+            if ev.ride_id == ride_id:
+                on_event(ev)
+
+        # No late-publisher detection: with it, zenoh 1.10 drops the history when a live event overtakes it
+        # (measured: 13 of 60 fresh subscriptions lost their first events; 0 of 60 without it).
+        sub = zext.declare_advanced_subscriber(
+            self.session, key, sample, history=zext.HistoryConfig(detect_late_publishers=False, max_samples=HISTORY),
+            recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True))
+        listener = sub.sample_miss_listener(lambda miss: on_miss(miss.nb)) if on_miss is not None else None
+        return RideFollower(sub, listener)
+
+
+class RideFollower:
+    """What :meth:`Client.follow` declared; ``undeclare()`` ends it."""
+
+    def __init__(self, subscriber, miss_listener=None):
+        self.subscriber = subscriber
+        self.miss_listener = miss_listener
+
+    def undeclare(self) -> None:
+        for entity in (self.miss_listener, self.subscriber):
+            if entity is not None:
+                with contextlib.suppress(zenoh.ZError):
+                    entity.undeclare()
 
 
 def _fmt_eta(eta):
@@ -191,36 +259,84 @@ def print_fleet(fs: FleetStatus) -> None:
             print(f"INCIDENT {inc.incident_id}: {inc.text}")
 
 
-def follow(session, client: Client, ride_id: str, events: queue.Queue, seen: set[int]) -> int:
-    """Print every event of ``ride_id`` until it ends; return the exit status."""
-    while True:
-        try:
-            ev: RideEvent = events.get(timeout=30.0)
-        except queue.Empty:
-            st = client.status(ride_id)  # still alive? also catches events missed while not subscribed
-            print(f"{time.strftime('%H:%M:%S')} {ride_id} {st.state} (no event for 30 s){_fmt_eta(st.eta_s)}")
-            if st.state in schemas.TERMINAL_RIDE_STATES:
-                return 0 if st.state == "completed" else 1
-            continue
-        if ev.ride_id != ride_id or ev.event_index in seen:
-            continue
-        seen.add(ev.event_index)
+def print_summary(fs: FleetSummary, at: str | None = None) -> None:
+    print(f"carts online {fs.carts_online}, free {fs.carts_available}; rides open {fs.rides_open}, waiting for a "
+          f"cart {fs.rides_waiting}")
+    if at:
+        print(f"a free cart could be at {at} in about {fs.pickup_eta_s:.0f} s" if fs.pickup_eta_s is not None
+              else f"no free cart for {at} right now: a ride would wait in the queue")
+    if fs.settling_s > 0:
+        print(f"the dispatcher assigns rides again in {fs.settling_s:.0f} s (it has just started or lost many carts)")
+
+
+def follow(client: Client, ride_id: str, quiet_s: float = 30.0, grace_s: float = 0.5) -> int:
+    """Print every event of ``ride_id``, in order, until it ends; return the exit status (0 completed, 1 not).
+
+    Events come from :meth:`Client.follow` (history, then live, recovered after a cut). An event that comes
+    before the one it follows waits up to ``grace_s`` for it; what is still missing then, what Zenoh reports as
+    lost, and ``quiet_s`` without any event are filled in from the ride's status history."""
+    events: queue.Queue = queue.Queue()
+    follower = client.follow(ride_id, events.put, events.put)  # a RideEvent, or the number of events lost
+    pending: dict[int, RideEvent] = {}
+    n = 0  # events 0 .. n-1 are printed
+    gap_since: float | None = None
+
+    def show(index: int, state: str, text: str) -> int | None:
+        print(f"{time.strftime('%H:%M:%S')} {ride_id} {state}{text}", flush=True)
+        if state in schemas.TERMINAL_RIDE_STATES:
+            return 0 if state == "completed" else 1
+        return None
+
+    def show_event(ev: RideEvent) -> int | None:
         extra = f" cart {ev.cart_id}" if ev.cart_id else ""
-        print(f"{time.strftime('%H:%M:%S')} {ride_id} {ev.state}{extra}{_fmt_eta(ev.eta_s)}"
-              f"{' - ' + ev.reason if ev.reason else ''}", flush=True)
-        if ev.state in schemas.TERMINAL_RIDE_STATES:
-            return 0 if ev.state == "completed" else 1
+        return show(ev.event_index, ev.state, f"{extra}{_fmt_eta(ev.eta_s)}{' - ' + ev.reason if ev.reason else ''}")
+
+    try:
+        while True:
+            while n in pending:
+                done = show_event(pending.pop(n))
+                n += 1
+                if done is not None:
+                    return done
+            gap_since = (gap_since or time.monotonic()) if pending else None
+            wait = quiet_s if gap_since is None else max(0.0, gap_since + grace_s - time.monotonic())
+            try:
+                item = events.get(timeout=wait)
+            except queue.Empty:
+                item = None
+            if isinstance(item, RideEvent):
+                if item.event_index >= n:
+                    pending[item.event_index] = item
+                continue
+            why = (f"{item} event(s) lost" if isinstance(item, int) else "events missed" if pending
+                   else f"no event for {quiet_s:.0f} s")
+            st = client.status(ride_id)
+            if len(st.history) <= n and not pending:
+                print(f"{time.strftime('%H:%M:%S')} {ride_id} {st.state} ({why}){_fmt_eta(st.eta_s)}", flush=True)
+            for i in range(n, len(st.history)):
+                ev = pending.pop(i, None)
+                done = show_event(ev) if ev else show(i, st.history[i].state, f" ({why}: from the ride's history)")
+                n = i + 1
+                if done is not None:
+                    return done
+            pending = {i: ev for i, ev in pending.items() if i >= n}
+            gap_since = None
+    finally:
+        follower.undeclare()
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="fleet-ride", description="Request, follow and cancel golf-cart rides.")
     p.add_argument("--site", default="demo")
-    p.add_argument("--connect", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", help="router endpoint (default tcp/127.0.0.1:7447, or the "
+                   "endpoints of --zenoh-config)")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 client config (TLS, credentials)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the dispatcher")
     p.add_argument("--json", action="store_true", help="print replies as JSON")
     p.add_argument("--secrets", type=Path, default=None, help="where the secrets of your rides are kept (default "
                    "$XDG_STATE_HOME/fairway/ride-secrets.json)")
+    ops = argparse.ArgumentParser(add_help=False)
+    ops.add_argument("--operator", action="store_true", help="use the operators' keys (needs operator credentials)")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("request", help="ask for a ride")
     r.add_argument("--from", dest="pickup", required=True, help="place name, x,y (course metres) or geo:lat,lon")
@@ -229,22 +345,31 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--request-id", help="idempotency key (default: a new one)")
     r.add_argument("--rider", help="a name to show the operator")
     r.add_argument("--wait", action="store_true", help="print each ride event until the ride ends")
-    c = sub.add_parser("cancel", help="cancel a ride (before boarding)")
+    f = sub.add_parser("follow", help="print a ride's events (from its start) until it ends")
+    f.add_argument("ride")
+    c = sub.add_parser("cancel", help="cancel a ride (before boarding)", parents=[ops])
     c.add_argument("ride")
     c.add_argument("--reason")
     c.add_argument("--secret", help="the ride's secret (default: the one kept when this client asked for it)")
-    c.add_argument("--operator", action="store_true", help="cancel any ride through the operators' key "
-                   "(needs operator credentials)")
-    s = sub.add_parser("status", help="a ride's state, or every open ride")
+    s = sub.add_parser("status", help="a ride's state, or your rides (with --operator: every open ride)",
+                       parents=[ops])
     s.add_argument("ride", nargs="?")
-    sub.add_parser("fleet", help="a table of carts: mode, battery, ride")
+    s.add_argument("--secret", help="the ride's secret (default: the one kept when this client asked for it)")
+    fl = sub.add_parser("fleet", help="carts online and free, rides waiting (with --operator: a table of carts)",
+                        parents=[ops])
+    fl.add_argument("--at", help="a pickup: how soon a free cart could be there")
     args = p.parse_args(argv)
+    pickup = dropoff = at = None
     try:
         schemas.check_id(args.site, "site")
         connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
         settings = session_settings("client", connect=connect, lease_ms=None, from_file=bool(args.zenoh_config))
         if args.cmd == "request":
             pickup, dropoff = parse_location(args.pickup), parse_location(args.dropoff)
+        if args.cmd == "fleet" and args.at:
+            at = parse_location(args.at)
+        if args.cmd in ("follow", "cancel") or (args.cmd == "status" and args.ride):
+            schemas.check_id(args.ride, "ride")
     except (ValueError, TransportConfigError, schemas.SchemaError) as exc:
         print(f"fleet-ride: {exc}", file=sys.stderr)
         return 2
@@ -256,56 +381,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         client = Client(session, args.site, timeout=args.timeout)
         store = SecretStore(args.secrets or default_secrets_path())
-        events: queue.Queue = queue.Queue()
-        if args.cmd == "request" and args.wait:
-            def on_event(sample):
-                with contextlib.suppress(schemas.SchemaError):
-                    events.put(schemas.decode(sample.payload.to_bytes(), expect=RideEvent))
-            _sub = session.declare_subscriber(client.keys.all_ride_events, on_event)
         try:
-            if args.cmd == "request":
-                # A retry with the same --request-id must show the same secret (else it is another ride).
-                again = store.get(f"request:{args.request_id}") if args.request_id else None
-                secret = again or new_secret()
-                acc = client.request(pickup, dropoff, args.passengers, args.request_id, args.rider, secret)
-                store.put(acc.ride_id, secret)
-                if args.request_id:
-                    store.put(f"request:{args.request_id}", secret)
-                if args.json:
-                    print(json.dumps(acc.to_wire()))
-                else:
-                    where = f"cart {acc.cart_id}" if acc.cart_id else f"queued (position {acc.queue_position})"
-                    print(f"ride {acc.ride_id} accepted: {acc.state}, {where}{_fmt_eta(acc.eta_s)}", flush=True)
-                if args.wait:
-                    return follow(session, client, acc.ride_id, events, set())
-                return 0
-            if args.cmd == "cancel":
-                secret = args.secret or (None if args.operator else store.get(args.ride))
-                st = client.cancel(args.ride, args.reason, secret=secret, operator=args.operator)
-                print(json.dumps(st.to_wire()) if args.json else f"ride {st.ride_id}: {st.state}")
-                return 0
-            if args.cmd == "status":
-                if args.ride:
-                    st = client.status(args.ride)
-                    if args.json:
-                        print(json.dumps(st.to_wire()))
-                    else:
-                        print(f"ride {st.ride_id}: {st.state}{' cart ' + st.cart_id if st.cart_id else ''}"
-                              f"{_fmt_eta(st.eta_s)}  {st.pickup} -> {st.dropoff}")
-                        for h in st.history:
-                            print(f"  {time.strftime('%H:%M:%S', time.localtime(h.ts))} {h.state}")
-                    return 0
-                fs = client.fleet()
-                for ride in fs.rides:
-                    print(f"{ride.ride_id:<14} {ride.state:<11} {ride.cart_id or '-':<12} {ride.pickup} -> "
-                          f"{ride.dropoff}{_fmt_eta(ride.eta_s)}")
-                return 0
-            fs = client.fleet()
-            if args.json:
-                print(json.dumps(fs.to_wire()))
-            else:
-                print_fleet(fs)
-            return 0
+            return run_command(args, client, store, pickup, dropoff, at)
         except Refused as exc:
             print(f"fleet-ride: refused ({exc.msg.code}): {exc.msg.message}", file=sys.stderr)
             return 1
@@ -316,6 +393,74 @@ def main(argv: list[str] | None = None) -> int:
             return 130
     finally:
         session.close()
+
+
+def run_command(args, client: Client, store: SecretStore, pickup, dropoff, at) -> int:
+    if args.cmd == "request":
+        # A retry with the same --request-id must show the same secret (else it is another ride).
+        again = store.get(f"request:{args.request_id}") if args.request_id else None
+        secret = again or new_secret()
+        acc = client.request(pickup, dropoff, args.passengers, args.request_id, args.rider, secret)
+        store.put(acc.ride_id, secret)
+        if args.request_id:
+            store.put(f"request:{args.request_id}", secret)
+        if args.json:
+            print(json.dumps(acc.to_wire()))
+        else:
+            where = f"cart {acc.cart_id}" if acc.cart_id else f"queued (position {acc.queue_position})"
+            print(f"ride {acc.ride_id} accepted: {acc.state}, {where}{_fmt_eta(acc.eta_s)}", flush=True)
+        return follow(client, acc.ride_id) if args.wait else 0
+    if args.cmd == "follow":
+        secret = store.get(args.ride)
+        if secret:
+            client.secrets[args.ride] = secret  # for the status queries that fill gaps
+        return follow(client, args.ride)
+    if args.cmd == "cancel":
+        secret = args.secret or (None if args.operator else store.get(args.ride))
+        st = client.cancel(args.ride, args.reason, secret=secret, operator=args.operator)
+        print(json.dumps(st.to_wire()) if args.json else f"ride {st.ride_id}: {st.state}")
+        return 0
+    if args.cmd == "status":
+        if args.ride:
+            st = client.status(args.ride, secret=args.secret or store.get(args.ride), operator=args.operator)
+            if args.json:
+                print(json.dumps(st.to_wire()))
+            else:
+                print(f"ride {st.ride_id}: {st.state}{' cart ' + st.cart_id if st.cart_id else ''}"
+                      f"{_fmt_eta(st.eta_s)}  {st.pickup} -> {st.dropoff}")
+                for h in st.history:
+                    print(f"  {time.strftime('%H:%M:%S', time.localtime(h.ts))} {h.state}")
+            return 0
+        if args.operator:
+            for ride in client.fleet().rides:
+                print(f"{ride.ride_id:<14} {ride.state:<11} {ride.cart_id or '-':<12} {ride.pickup} -> "
+                      f"{ride.dropoff}{_fmt_eta(ride.eta_s)}")
+            return 0
+        mine = store.rides()[-20:]
+        if not mine:
+            print("no rides asked for from here (the secrets are kept in "
+                  f"{store.path}); an operator sees every ride with --operator")
+        for ride_id in mine:
+            try:
+                st = client.status(ride_id, secret=store.get(ride_id))
+            except Refused:
+                continue  # forgotten by the dispatcher (ended long ago)
+            print(f"{st.ride_id:<14} {st.state:<11} {st.cart_id or '-':<12} {st.pickup} -> {st.dropoff}"
+                  f"{_fmt_eta(st.eta_s)}")
+        return 0
+    if args.operator:
+        fs = client.fleet()
+        if args.json:
+            print(json.dumps(fs.to_wire()))
+        else:
+            print_fleet(fs)
+        return 0
+    summary = client.summary(at)
+    if args.json:
+        print(json.dumps(summary.to_wire()))
+    else:
+        print_summary(summary, args.at)
+    return 0
 
 
 if __name__ == "__main__":

@@ -194,13 +194,13 @@ class Course:
             raise UnknownPlaceError(name, self.name, self.suggest_places(name)) from None
 
     def suggest_places(self, name: str, n: int = 3) -> list[str]:
-        """Valid place names closest to ``name`` (by spelling), at most ``n``; never empty if places exist."""
+        """Valid place names closest to ``name`` (by spelling: difflib's similarity ratio), at most ``n``, best
+        first and, between equally close names, in alphabetical order; never empty if places exist."""
         names = sorted(self.places)
-        close = difflib.get_close_matches(name, names, n=n, cutoff=0.5)
+        close = _closest(name, names, n, 0.5)
         if not close:
             lowered = {x.lower(): x for x in names}
-            close = difflib.get_close_matches(name.lower(), list(lowered), n=n, cutoff=0.0)
-            close = [lowered[x] for x in close]
+            close = [lowered[x] for x in _closest(name.lower(), sorted(lowered), n, 0.0)]
         return close
 
     def places_of_kind(self, kind: str) -> list[Place]:
@@ -397,3 +397,15 @@ def save_course(course: Course, toml_path: str | FsPath) -> FsPath:
         attribution_path(toml_path).write_text(
             f"{course.name}: {image_path.name} and {toml_path.name}\n\n{course.attribution}\n", encoding="utf-8")
     return toml_path
+
+
+def _closest(word: str, names: list[str], n: int, cutoff: float) -> list[str]:
+    """What ``difflib.get_close_matches`` returns, but with ties in alphabetical order (it puts them in reverse)."""
+    matcher = difflib.SequenceMatcher()
+    matcher.set_seq2(word)
+    scored = []
+    for x in names:
+        matcher.set_seq1(x)
+        if matcher.real_quick_ratio() >= cutoff and matcher.quick_ratio() >= cutoff and matcher.ratio() >= cutoff:
+            scored.append((-matcher.ratio(), x))
+    return [x for _, x in sorted(scored)[:n]]

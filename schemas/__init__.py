@@ -3,7 +3,7 @@
 Fixed names: ``schemas.encode(msg) -> bytes``, ``schemas.decode(data) -> message``, ``schemas.SchemaError``.
 """
 
-from .codec import MAX_PAYLOAD, decode, encode
+from .codec import MAX_PAYLOAD, decode, encode, readable_ids
 from .errors import (
     InvalidIdError,
     NotMsgpackError,
@@ -31,6 +31,8 @@ from .messages import (
     ErrorItem,
     FleetStatus,
     FleetStatusQuery,
+    FleetSummary,
+    FleetSummaryQuery,
     HistoryItem,
     Incident,
     Location,
@@ -45,6 +47,7 @@ from .messages import (
     RideStatus,
     RideStatusQuery,
     RideSummary,
+    SessionClash,
     Stop,
 )
 from .stamp import Stamper
@@ -52,9 +55,10 @@ from .stamp import Stamper
 __all__ = [
     "CART_MODES", "ERROR_LEVELS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS", "ORDER_STATUSES",
     "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES", "STOP_ACTIONS", "TERMINAL_RIDE_STATES",
-    "CartState", "CartSummary", "ErrorItem", "FleetStatus", "FleetStatusQuery", "HistoryItem", "Incident",
+    "CartState", "CartSummary", "ErrorItem", "FleetStatus", "FleetStatusQuery", "FleetSummary", "FleetSummaryQuery",
+    "HistoryItem", "Incident",
     "InvalidIdError", "Keys", "Location", "Message", "NotMsgpackError", "Order", "PayloadTooLargeError", "Pose",
     "RideAccepted", "RideCancel", "RideEvent", "RideRejected", "RideRequest", "RideStatus", "RideStatusQuery",
-    "RideSummary", "SchemaError", "Stamper", "Stop", "UnknownTypeError", "VersionError", "check_id", "decode",
-    "encode",
+    "RideSummary", "SchemaError", "SessionClash", "Stamper", "Stop", "UnknownTypeError", "VersionError", "check_id",
+    "decode", "encode", "readable_ids",
 ]

@@ -114,6 +114,16 @@ def secret(value: Any, path: str = "secret") -> str:
     return value
 
 
+ZID_RE = re.compile(r"[0-9a-f]{1,32}\Z")
+
+
+def zenoh_id(value: Any, path: str = "id") -> str:
+    """A Zenoh session id as Zenoh prints it: 1-32 lower-case hexadecimal digits."""
+    if type(value) is not str or ZID_RE.match(value) is None:
+        raise SchemaError(f"must be a Zenoh id (1-32 lower-case hex digits), got {str(value)[:40]!r}", path)
+    return value
+
+
 def choice(*options: str) -> Check:
     allowed = frozenset(options)
 

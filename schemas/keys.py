@@ -2,11 +2,13 @@
 
 Layout under ``fairway/{site}`` (``docs/protocol.md`` has who writes and reads each):
 
-    api/ride/request  api/ride/cancel  api/ride/status  api/fleet/status     queryables of the dispatcher
-    api/ops/ride/cancel                                                     operators' queryables
+    api/ride/request  api/ride/cancel  api/ride/status  api/fleet/summary   riders' queryables (the dispatcher's)
+    api/fleet/status  api/ops/ride/cancel  api/ops/ride/status  (api/ops/**)  operators' queryables
     ride/{ride_id}/event                                                    ride events
+    ride/{ride_id}/event/@adv/**                                            their history and heartbeats
     cart/{cart_id}/order  cart/{cart_id}/pose  cart/{cart_id}/state          per-cart traffic
     cart/{cart_id}/alive  dispatcher/alive                                  liveliness tokens
+    dispatcher/clash                                                        the dispatcher's report to the router
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from .errors import SchemaError
 from .fields import check_id
 
 ROOT = "fairway"
+ADVANCED = "@adv"  # Zenoh's advanced pub/sub keep history, tokens and heartbeats under KEY/@adv/...
 
 
 class Keys:
@@ -27,9 +30,14 @@ class Keys:
         self.ride_request = f"{p}/api/ride/request"
         self.ride_cancel = f"{p}/api/ride/cancel"
         self.ride_status = f"{p}/api/ride/status"
-        self.fleet_status = f"{p}/api/fleet/status"
+        self.fleet_status = f"{p}/api/fleet/status"  # operators only (the site's access control): every cart
+        self.fleet_summary = f"{p}/api/fleet/summary"  # riders: counts and an ETA
+        self.ops = f"{p}/api/ops/**"  # every operators' key
         self.ops_ride_cancel = f"{p}/api/ops/ride/cancel"  # operators: cancel any ride (no secret needed)
+        self.ops_ride_status = f"{p}/api/ops/ride/status"  # operators: any ride's status (no secret needed)
         self.all_ride_events = f"{p}/ride/*/event"
+        self.all_ride_events_advanced = f"{p}/ride/*/event/{ADVANCED}/**"
+        self.dispatcher_clash = f"{p}/dispatcher/clash"
         self.all_orders = f"{p}/cart/*/order"
         self.all_poses = f"{p}/cart/*/pose"
         self.all_states = f"{p}/cart/*/state"

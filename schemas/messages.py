@@ -31,9 +31,10 @@ from .fields import (
     secret,
     str_map,
     text,
+    zenoh_id,
 )
 
-PROTOCOL_VERSION = "1.1"
+PROTOCOL_VERSION = "1.2"
 PROTOCOL_MAJOR = 1
 MAX_WAYPOINTS = 10_000
 MAX_STOPS = 100
@@ -45,6 +46,7 @@ CART_MODES = ("idle", "driving", "waiting", "dwelling", "charging", "fault")
 ORDER_STATUSES = ("none", "active", "completed", "cancelled", "failed")
 STOP_ACTIONS = ("pickup", "dropoff", "park", "charge", "wait")
 ERROR_LEVELS = ("warning", "urgent", "critical", "fatal")
+SESSIONS = ("fleet", "rider")  # the dispatcher's two Zenoh sessions (docs/protocol.md §1)
 REJECT_CODES = ("bad_request", "invalid_location", "unreachable", "no_capacity", "unknown_ride",
                 "not_cancellable", "duplicate_request", "unavailable", "internal")
 
@@ -358,9 +360,11 @@ class RideCancel(Message):
 
 @message("ride_status_query")
 class RideStatusQuery(Message):
-    """Ask for one ride's state."""
+    """Ask for one ride's state. A ride requested with a secret is shown only to whoever shows that secret
+    (or to an operator, on ``api/ops/ride/status``)."""
 
     ride_id: str = spec(check_id)
+    secret: str | None = spec(opt(secret), None)  # 1.2: the secret the ride was requested with
 
 
 @message("ride_status")
@@ -502,6 +506,7 @@ class FleetStatus(Message):
     incidents: tuple[Incident, ...] = spec(array(struct_check(Incident), 10_000), ())
     counters: tuple[tuple[str, int], ...] = spec(str_map(integer(), 200), ())
     metrics: tuple[tuple[str, float], ...] = spec(str_map(real(-1.0e12, 1.0e12), 200), ())
+    settling_s: float = spec(SECONDS, 0.0)  # 1.2: wall seconds until the dispatcher assigns rides again (0: it does)
 
     def to_wire(self) -> dict:
         out = Message.to_wire(self)
@@ -515,3 +520,38 @@ class FleetStatus(Message):
     def metric(self, name: str, default: float | None = None) -> float | None:
         return dict(self.metrics).get(name, default)
 
+
+
+@message("fleet_summary_query")
+class FleetSummaryQuery(Message):
+    """(1.2) A rider's view of the fleet. ``pickup``: where the rider would be picked up (for ``pickup_eta_s``)."""
+
+    pickup: Location | None = spec(opt(check_location), None)
+
+
+@message("fleet_summary")
+class FleetSummary(Message):
+    """(1.2) What a rider needs to know of the fleet: counts and an ETA, no cart positions or ids.
+
+    ``pickup_eta_s``: simulated seconds the nearest free cart would need to reach the query's pickup (route
+    length at 4.5 m/s), None without a pickup or with no free cart. ``settling_s``: wall seconds until the
+    dispatcher assigns rides again after a start or a mass loss of carts (0: it assigns now)."""
+
+    carts_online: int = spec(integer(0, 1_000_000))
+    carts_available: int = spec(integer(0, 1_000_000))
+    rides_open: int = spec(integer(0, 1_000_000))
+    rides_waiting: int = spec(integer(0, 1_000_000))
+    pickup_eta_s: float | None = spec(opt(SECONDS), None)
+    settling_s: float = spec(SECONDS, 0.0)
+
+
+@message("session_clash")
+class SessionClash(Message):
+    """(1.2) The dispatcher tells the router (``dispatcher/clash``) that one of its sessions had no router for
+    ``locked_out_s`` wall seconds although the router took a new session at once: the session id ``old_id`` is
+    probably held by someone else (a client that copied it). The dispatcher now uses ``new_id``."""
+
+    session: str = spec(choice(*SESSIONS))
+    old_id: str = spec(zenoh_id)
+    new_id: str = spec(zenoh_id)
+    locked_out_s: float = spec(SECONDS, 0.0)

@@ -4,6 +4,7 @@ A real ``fleet-router`` runs on the rendered ``router.json5`` (TLS, mutual TLS, 
 default deny) on 127.0.0.1. Then one Zenoh session per rendered client config (the dispatcher, each cart, the
 kiosk) checks that the protocol's traffic flows and that everything else is refused; finally the real
 ``fleet-dispatcher``, ``fleet-cart`` and ``fleet-ride`` run over the rendered configs and serve a ride.
+tests/integration/test_identity.py attacks the same configs (squatting, other riders' rides, revocation).
 
 Refused traffic is checked without sleeping: the forbidden message is sent *before* an allowed one from the same
 session, and that later message (or a reply caused by it) is awaited. The router handles each link's messages
@@ -40,6 +41,8 @@ REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 SITE = "ridge-test"
 CARTS = ["cart-01", "cart-02", "cart-03"]  # cart-03 has credentials but never connects (spoof target)
+KIOSKS = ["kiosk-1", "kiosk-2"]
+OPERATORS = ["ops-1"]
 BLOCK = zenoh.CongestionControl.BLOCK  # a dropped message must never pass for a refused one
 
 
@@ -66,12 +69,15 @@ def certs(tmp_path_factory):
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed: deploy/gen-certs.sh needs it")
     base = tmp_path_factory.mktemp("certs")
-    gen_certs(base / "tls", "--san", "IP:127.0.0.1", "--san", "DNS:localhost", "dispatcher", "kiosk", *CARTS)
-    gen_certs(base / "rogue", "--san", "IP:127.0.0.1", "cart-01")
+    gen_certs(base / "tls", "--site", SITE, "--san", "IP:127.0.0.1", "--san", "DNS:localhost", "dispatcher", *KIOSKS,
+              "kiosk-3", *OPERATORS, *CARTS)
+    gen_certs(base / "rogue", "--site", SITE, "--san", "IP:127.0.0.1", "cart-01")
     return base
 
 
-def render_site(tmp: Path, certs: Path, port: int) -> Path:
+def render_site(tmp: Path, certs: Path, port: int, kiosks=KIOSKS, operators=OPERATORS, carts=CARTS) -> Path:
+    """Write a site file for ``port`` and render it into ``tmp/out`` (again: the passwords are kept)."""
+    tmp.mkdir(parents=True, exist_ok=True)
     site_file = tmp / "site.toml"
     site_file.write_text(f"""
 [site]
@@ -83,9 +89,11 @@ port = {port}
 [dispatcher]
 id = "dispatcher"
 [carts]
-ids = {json.dumps(CARTS)}
-[kiosk]
-id = "kiosk"
+ids = {json.dumps(list(carts))}
+[kiosks]
+ids = {json.dumps(list(kiosks))}
+[operators]
+ids = {json.dumps(list(operators))}
 [tls]
 ca = "{certs / 'tls' / 'ca.pem'}"
 dir = "{certs / 'tls'}"
@@ -135,8 +143,9 @@ def test_rendered_configs_match_the_protocol(certs, tmp_path):
     port = free_port()
     out = render_site(tmp_path, certs, port)
     mine, theirs = render.Keys(SITE), schemas.Keys(SITE)
-    for name in ("ride_request", "ride_cancel", "ride_status", "fleet_status", "all_ride_events", "all_orders",
-                 "all_poses", "all_states", "all_carts_alive", "dispatcher_alive"):
+    for name in ("ride_request", "ride_cancel", "ride_status", "fleet_status", "fleet_summary", "ops",
+                 "all_ride_events", "all_ride_events_advanced", "all_orders", "all_poses", "all_states",
+                 "all_carts_alive", "dispatcher_alive", "dispatcher_clash"):
         assert getattr(mine, name) == getattr(theirs, name), name
     for fn in ("order", "pose", "state", "cart_alive"):
         assert getattr(mine, fn)("cart-01") == getattr(theirs, fn)("cart-01"), fn
@@ -146,15 +155,25 @@ def test_rendered_configs_match_the_protocol(certs, tmp_path):
     assert router["transport"]["link"]["tls"]["enable_mtls"] is True
     acl = router["access_control"]
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    everyone = ["dispatcher", *CARTS, *KIOSKS, *OPERATORS]
     assert {s["id"]: (s["usernames"], s["cert_common_names"]) for s in acl["subjects"]} == {
-        i: ([i], [i]) for i in ["dispatcher", *CARTS, "kiosk"]}
+        i: ([i], [i]) for i in everyone}
     assert all(r["permission"] == "allow" for r in acl["rules"])
     keys = {k for r in acl["rules"] for k in r["key_exprs"]}
-    assert all(k.startswith(f"fairway/{SITE}/") and "**" not in k for k in keys)
+    # wildcards only where a whole family of keys is meant: the operators' keys, and Zenoh's @adv suffix
+    assert all(k.startswith(f"fairway/{SITE}/") and ("**" not in k or k.endswith(("/api/ops/**", "/event/@adv/**")))
+               for k in keys), sorted(keys)
+    rules = {r["id"]: r for r in acl["rules"]}
+    policy = {p["id"]: p for p in acl["policies"]}
+    assert policy["policy-riders"]["subjects"] == [*KIOSKS, *OPERATORS]
+    rider_queries = {k for rid in policy["policy-riders"]["rules"] for k in rules[rid]["key_exprs"]
+                     if "query" in rules[rid]["messages"]}
+    assert schemas.Keys(SITE).fleet_status not in rider_queries and not any("/api/ops/" in k for k in rider_queries)
+    assert policy["policy-operators"]["subjects"] == OPERATORS
     users = dict(line.split(":", 1) for line in (out / "credentials.txt").read_text().splitlines())
-    assert sorted(users) == sorted(["dispatcher", *CARTS, "kiosk"])
-    for name, ident in [("dispatcher.json5", "dispatcher"), ("kiosk.json5", "kiosk"),
-                        *((f"cart-{c}.json5", c) for c in CARTS)]:
+    assert sorted(users) == sorted(everyone)
+    for name, ident in [("dispatcher.json5", "dispatcher"), *((f"kiosk-{i}.json5", i) for i in KIOSKS),
+                        *((f"operator-{i}.json5", i) for i in OPERATORS), *((f"cart-{c}.json5", c) for c in CARTS)]:
         cfg = read_json5(out / name)
         assert cfg["transport"]["auth"]["usrpwd"] == {"user": ident, "password": users[ident]}
         assert cfg["transport"]["link"]["tls"]["connect_certificate"].endswith(f"/{ident}.pem")
@@ -163,6 +182,11 @@ def test_rendered_configs_match_the_protocol(certs, tmp_path):
     assert render.main([str(tmp_path / "site.toml"), "--out", str(out), "--new-password", "cart-02"]) == 0
     again = dict(line.split(":", 1) for line in (out / "credentials.txt").read_text().splitlines())
     assert again["cart-01"] == users["cart-01"] and again["cart-02"] != users["cart-02"]
+    # a kiosk removed from the site loses its file and its password; the other kiosk's file is left as it was
+    kept = (out / "kiosk-kiosk-1.json5").read_bytes()
+    render_site(tmp_path, certs, port, kiosks=["kiosk-1"])
+    assert not (out / "kiosk-kiosk-2.json5").exists() and (out / "kiosk-kiosk-1.json5").read_bytes() == kept
+    assert "kiosk-2" not in dict(line.split(":", 1) for line in (out / "credentials.txt").read_text().splitlines())
     # the example site file renders to configs Zenoh accepts
     assert render.main([str(DEPLOY / "site.example.toml"), "--out", str(tmp_path / "example")]) == 0
     for f in sorted((tmp_path / "example").glob("*.json5")):
@@ -229,7 +253,7 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
     router = procs.start("router", "fleet-router", "--zenoh-config", str(out / "router.json5"))
     router.wait_log("READY", 20)
     k = schemas.Keys(SITE)
-    names = ("dispatcher", "kiosk", *(f"cart-{c}" for c in CARTS))
+    names = ("dispatcher", "kiosk-kiosk-1", "operator-ops-1", *(f"cart-{c}" for c in CARTS))
     cfg = {name: read_json5(out / f"{name}.json5") for name in names}
     with contextlib.ExitStack() as stack:
         def session(name: str) -> zenoh.Session:
@@ -239,7 +263,8 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
             stack.callback(s.close)
             return s
 
-        disp, kiosk, kiosk_rx = session("dispatcher"), session("kiosk"), session("kiosk")
+        disp, kiosk, kiosk_rx = session("dispatcher"), session("kiosk-kiosk-1"), session("kiosk-kiosk-1")
+        ops = session("operator-ops-1")
         c1, c1rx, c2 = session("cart-cart-01"), session("cart-cart-01"), session("cart-cart-02")
 
         # receivers, each in its own session (a session hands what it receives to all its matching subscribers)
@@ -295,14 +320,16 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
         assert not c2_orders.has("order-1", "order-1-after"), c2_orders.items
         assert c2_spy.items == [] and kiosk_poses.items == [], "cart telemetry reached another cart or the kiosk"
 
-        # --- queries: only the dispatcher answers; the kiosk may ask -------------------------------------------
+        # --- queries: only the dispatcher answers; the kiosk may ask the riders' keys, the operator every key ------
         def answer(text: str):
             def cb(query: zenoh.Query) -> None:
                 with query:
                     query.reply(query.key_expr, text)
             return cb
 
-        held += [disp.declare_queryable(k.fleet_status, answer("fleet-from-dispatcher")),
+        held += [disp.declare_queryable(k.fleet_summary, answer("fleet-from-dispatcher")),
+                 disp.declare_queryable(k.fleet_status, answer("status-from-dispatcher")),
+                 disp.declare_queryable(k.ops_ride_cancel, answer("ops-from-dispatcher")),
                  disp.declare_queryable(k.ride_request, answer("ride-from-dispatcher")),
                  c1.declare_queryable(k.ride_request, answer("ride-from-cart"))]  # a cart posing as the dispatcher
         deliver(c1, k.pose("cart-01"), poses, "c1-after-queryable")  # its declaration was handled before this
@@ -313,7 +340,11 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
                                                                      consolidation=zenoh.ConsolidationMode.NONE)
                     if r.ok is not None]
 
-        wait_until(lambda: ask(kiosk, k.fleet_status, 2.0) == ["fleet-from-dispatcher"], 10, "the kiosk's query")
+        wait_until(lambda: ask(kiosk, k.fleet_summary, 2.0) == ["fleet-from-dispatcher"], 10, "the kiosk's query")
+        wait_until(lambda: ask(ops, k.fleet_status, 2.0) == ["status-from-dispatcher"], 10, "the operator's query")
+        assert ask(ops, k.ops_ride_cancel) == ["ops-from-dispatcher"] and ask(ops, k.fleet_summary)
+        # a kiosk may not see every cart nor use the operators' keys (the dispatcher answers the operator above)
+        assert ask(kiosk, k.fleet_status, 1.0) == [] and ask(kiosk, k.ops_ride_cancel, 1.0) == []
         assert ask(kiosk, k.ride_request, target=zenoh.QueryTarget.ALL) == ["ride-from-dispatcher"], \
             "a cart could answer api queries"
         # the kiosk may not publish anything: its puts come before its query on its link, the query's reply
@@ -321,9 +352,9 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
         kiosk.put(k.pose("cart-01"), "kiosk-pose", congestion_control=BLOCK)
         kiosk.put(k.order("cart-01"), "kiosk-order", congestion_control=BLOCK)
         kiosk.put(k.ride_event("r-1"), "kiosk-event", congestion_control=BLOCK)
-        held.append(kiosk.declare_queryable(k.fleet_status, answer("fleet-from-kiosk")))
-        assert ask(kiosk, k.fleet_status, allowed_destination=zenoh.Locality.REMOTE) == ["fleet-from-dispatcher"]
-        assert ask(kiosk_rx, k.fleet_status, target=zenoh.QueryTarget.ALL) == ["fleet-from-dispatcher"], \
+        held.append(kiosk.declare_queryable(k.fleet_summary, answer("fleet-from-kiosk")))
+        assert ask(kiosk, k.fleet_summary, allowed_destination=zenoh.Locality.REMOTE) == ["fleet-from-dispatcher"]
+        assert ask(kiosk_rx, k.fleet_summary, target=zenoh.QueryTarget.ALL) == ["fleet-from-dispatcher"], \
             "a kiosk could answer api queries"
         assert not poses.has("kiosk-pose"), poses.items
         disp.put(k.order("cart-01"), "order-1-after-kiosk", congestion_control=BLOCK)
@@ -331,7 +362,7 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
         wait_until(lambda: c1_orders.has("order-1-after-kiosk") and events.has("event-after-kiosk"), 10,
                    "the dispatcher's order and event after the kiosk's puts")
         assert not c1_orders.has("kiosk-order") and not events.has("kiosk-event"), (c1_orders.items, events.items)
-        assert ask(c1rx, k.fleet_status, timeout=1.0) == [], "a cart could query the dispatcher's api"
+        assert ask(c1rx, k.fleet_summary, timeout=1.0) == [], "a cart could query the dispatcher's api"
 
         # --- liveliness: each cart only its own token; only the dispatcher announces dispatcher/alive ----------
         held += [c1.liveliness().declare_token(k.cart_alive("cart-03")),  # spoof: cart-03 is not connected
@@ -392,9 +423,11 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
         assert router.alive()
 
 
-def fleet_ride(port: int, out: Path, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
+def fleet_ride(port: int, out: Path, *args: str, timeout: float = 30.0, config: str = "kiosk-kiosk-1.json5",
+               secrets: Path | None = None) -> subprocess.CompletedProcess:
+    extra = ["--secrets", str(secrets)] if secrets else ["--secrets", str(out / f"{config}.secrets.json")]
     return subprocess.run([str(BIN / "fleet-ride"), "--site", SITE, "--connect", f"tls/127.0.0.1:{port}",
-                           "--zenoh-config", str(out / "kiosk.json5"), *args], capture_output=True, text=True,
+                           "--zenoh-config", str(out / config), *extra, *args], capture_output=True, text=True,
                           timeout=timeout, env=child_env(), stdin=subprocess.DEVNULL)
 
 
@@ -413,17 +446,15 @@ def test_real_processes_serve_a_ride_over_the_rendered_configs(procs, certs, tmp
     dispatcher.wait_log("READY", 60)
 
     def cart_online():
-        run = fleet_ride(port, out, "--json", "fleet")
-        if run.returncode != 0:
-            return None
-        carts = {c["cart_id"]: c for c in json.loads(run.stdout)["carts"]}
-        return carts.get("cart-01", {}).get("online") and carts["cart-01"].get("mode")
+        run = fleet_ride(port, out, "--json", "fleet")  # the kiosk's view: counts
+        return run.returncode == 0 and json.loads(run.stdout)["carts_available"] == 1
 
-    wait_until(cart_online, 40, "cart-01 online in `fleet-ride fleet` over the kiosk config", interval=0.2)
-    table = fleet_ride(port, out, "fleet")
+    wait_until(cart_online, 40, "cart-01 free in `fleet-ride fleet` over a kiosk's config", interval=0.2)
+    table = fleet_ride(port, out, "fleet", "--operator", config="operator-ops-1.json5")
     assert table.returncode == 0 and "cart-01" in table.stdout, table.stdout + table.stderr
     ride = fleet_ride(port, out, "--timeout", "10", "request", "--from", "clubhouse", "--to", "tee-1", "--wait",
                       timeout=60)
     assert ride.returncode == 0, ride.stdout + ride.stderr
     assert "accepted" in ride.stdout and "completed" in ride.stdout, ride.stdout
+    assert "history" not in ride.stdout, "events were missed: " + ride.stdout  # all came as events
     assert dispatcher.alive() and cart.alive()

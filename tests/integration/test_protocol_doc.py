@@ -9,6 +9,7 @@ really runs behind its schedule), to check what the document says the dispatcher
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -21,6 +22,7 @@ import uuid
 
 import msgpack
 import zenoh
+import zenoh.ext as zext
 
 from .harness import wait_until
 
@@ -70,7 +72,7 @@ class Sender:
     def pack(self, type_name: str, **fields) -> bytes:
         with self._lock:
             seq, self._seq = self._seq, self._seq + 1
-        msg = {"v": "1.0", "type": type_name, "ts": time.time(), "seq": seq, "sender": self.sender, **fields}
+        msg = {"v": "1.2", "type": type_name, "ts": time.time(), "seq": seq, "sender": self.sender, **fields}
         data = msgpack.packb(msg, use_bin_type=True)
         assert len(data) <= MAX_PAYLOAD
         return data
@@ -180,8 +182,38 @@ class Rider:
                                 secret=secret or self.secrets.get(ride_id))
         return self.query("ride/cancel", payload, "ride_status")
 
-    def status(self, ride_id: str) -> tuple[bool, dict]:
-        return self.query("ride/status", self.out.pack("ride_status_query", ride_id=ride_id), "ride_status")
+    def status(self, ride_id: str, secret: str | None = None) -> tuple[bool, dict]:
+        """§5.2: a ride requested with a secret shows its status only with that secret."""
+        payload = self.out.pack("ride_status_query", ride_id=ride_id, secret=secret or self.secrets.get(ride_id))
+        return self.query("ride/status", payload, "ride_status")
+
+    def summary(self, pickup=None) -> tuple[bool, dict]:
+        """§5.2: the riders' view of the fleet (counts, an ETA to ``pickup``, how long the dispatcher settles)."""
+        return self.query("fleet/summary", self.out.pack("fleet_summary_query", pickup=pickup), "fleet_summary")
+
+    def history(self, ride_id: str, timeout: float = 10.0) -> list[dict]:
+        """§7.2: follow one ride with an advanced subscriber (history from the dispatcher's cache, recovery by
+        heartbeat); returns the ride's events once its last one came, in event_index order."""
+        got: dict[int, dict] = {}
+        done = threading.Event()
+
+        def on(sample: zenoh.Sample) -> None:
+            with contextlib.suppress(ValueError, KeyError):
+                ev = unpack(sample.payload.to_bytes(), "ride_event")
+                got.setdefault(ev["event_index"], ev)
+                if ev["state"] in TERMINAL:
+                    done.set()
+
+        sub = zext.declare_advanced_subscriber(
+            self.session, f"{PREFIX}/ride/{ride_id}/event", on,
+            history=zext.HistoryConfig(detect_late_publishers=False, max_samples=64),
+            recovery=zext.RecoveryConfig(periodic_queries=None, heartbeat=True))
+        try:
+            done.wait(timeout)
+            wait_until(lambda: sorted(got) == list(range(len(got))), 2, "the history without a gap")
+        finally:
+            sub.undeclare()
+        return [got[i] for i in sorted(got)]
 
     def fleet(self) -> dict:
         ok, msg = self.query("fleet/status", self.out.pack("fleet_status_query", include_finished=False),
@@ -574,11 +606,27 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
             ok, reply = rider.query("ride/request", payload, "ride_accepted")
             assert not ok and reply["type"] == "ride_rejected" and reply["code"] == "bad_request", reply
             assert reply["message"] and reply.get("suggestions", []) == [], reply
-        other_major = msgpack.packb({"v": "2.0", "type": "ride_request", "ts": time.time(), "seq": 0,
-                                     "sender": "kiosk-1", "request_id": "v2", "pickup": "clubhouse",
-                                     "dropoff": "tee-1"})
-        ok, reply = rider.query("ride/request", other_major, "ride_accepted")
-        assert not ok and reply["code"] == "bad_request", reply
+            # §5.2: the request_id is echoed whenever it could be read (bad-1, bad-3), null otherwise
+            readable = msgpack.unpackb(payload) if payload[:1] != b"\xc1" else None
+            rid = readable.get("request_id") if type(readable) is dict else None
+            assert reply["request_id"] == (rid if rid and ID_RE.match(rid) else None), reply
+        # §3: only "MAJOR.MINOR" in ASCII digits without leading zeros; another major; a key twice in a map.
+        for v in ("2.0", "01.0", "1.01", "\u0661.\u0660"):
+            raw = msgpack.packb({"v": v, "type": "ride_request", "ts": time.time(), "seq": 0, "sender": "kiosk-1",
+                                 "request_id": "v-odd", "pickup": "clubhouse", "dropoff": "tee-1"})
+            ok, reply = rider.query("ride/request", raw, "ride_accepted")
+            assert not ok and reply["code"] == "bad_request" and "v:" in reply["message"], (v, reply)
+            assert reply["request_id"] == "v-odd", reply
+        twice = bytearray(rider.out.pack("ride_request", request_id="twice-1", pickup="clubhouse", dropoff="tee-1"))
+        twice[0] += 1  # one more pair in the map, after the others: the drop-off again
+        twice += msgpack.packb("dropoff") + msgpack.packb("green-9")
+        ok, reply = rider.query("ride/request", bytes(twice), "ride_accepted")
+        assert not ok and reply["code"] == "bad_request" and "more than once" in reply["message"], reply
+        # §2: selector parameters are refused (the payload carries every field); Zenoh's own (_...) are let be.
+        for selector in ("?include_finished=true", "?secret=x;ride_id=y"):
+            replies = list(session.get(f"{PREFIX}/api/fleet/summary{selector}", timeout=5.0))
+            reply = unpack(replies[0].err.payload.to_bytes(), "ride_rejected")
+            assert reply["code"] == "bad_request" and "selector parameters" in reply["message"], reply
 
         # §5.2, §6: an unknown place gets invalid_location, with the nearest valid names in suggestions (and in
         # the message); every other refusal has no suggestions.
@@ -596,6 +644,9 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
         assert not ok and reply["code"] == "invalid_location" and reply.get("suggestions", []) == [], reply
         ok, reply = rider.request("tee-1", "tee-1")
         assert not ok and reply["code"] == "invalid_location" and reply.get("suggestions", []) == [], reply
+        # §6: equally close names come in alphabetical order
+        ok, reply = rider.request("tee-", "tee-1")
+        assert not ok and reply["suggestions"] == ["tee-1", "tee-2", "tee-3"], reply
 
         # §6: unknown rides.
         for api, kind in (("ride/status", "ride_status_query"), ("ride/cancel", "ride_cancel")):
@@ -634,6 +685,14 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
         assert events[-1]["reason"] == "changed my mind"
         ok, st = rider.status(ride)
         assert ok and [h["state"] for h in st["history"]] == ["requested", "queued", "cancelled"]
+        # §5.2: without the secret (or with another) the ride is unknown: nothing of it is shown.
+        for wrong in ("not-the-secret-of-this-ride", None):
+            payload = rider.out.pack("ride_status_query", ride_id=ride, secret=wrong)
+            ok, reply = rider.query("ride/status", payload, "ride_status")
+            assert not ok and reply["code"] == "unknown_ride" and reply["ride_id"] == ride, reply
+            assert "pickup" not in reply and "green-3" not in reply["message"], reply
+        ok, op_st = rider.query("ops/ride/status", rider.out.pack("ride_status_query", ride_id=ride), "ride_status")
+        assert ok and op_st["pickup"] == "green-3", op_st  # an operator sees any ride
         # An operator cancels any ride on api/ops/ride/cancel, no secret needed.
         ok, other = rider.request("green-3", "tee-2")
         assert ok, other
@@ -646,8 +705,22 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
         for payload in (None, b""):
             ok, fleet = rider.query("fleet/status", payload, "fleet_status")
             assert ok and fleet["carts"] == [] and fleet["rides"] == [], fleet
-            ok, reply = rider.query("ride/status", payload, "ride_status")
-            assert not ok and reply["code"] == "bad_request" and "empty" in reply["message"], reply
+            ok, summary = rider.query("fleet/summary", payload, "fleet_summary")
+            assert ok and summary["carts_online"] == 0 and summary["pickup_eta_s"] is None, summary
+            for api, kind in (("ride/status", "ride_status_query"), ("ride/cancel", "ride_cancel"),
+                              ("ops/ride/status", "ride_status_query")):
+                ok, reply = rider.query(api, payload, "ride_status")
+                assert not ok and reply["code"] == "bad_request", reply
+                assert reply["message"] == f"empty query: send a msgpack {kind} message", reply
+        # §5.2: the riders' summary: counts, no carts; an unknown pickup is refused like a request's.
+        ok, summary = rider.summary("clubhouse")
+        assert ok and set(summary) == {"v", "type", "ts", "seq", "sender", "carts_online", "carts_available",
+                                       "rides_open", "rides_waiting", "pickup_eta_s", "settling_s"}, summary
+        assert summary["pickup_eta_s"] is None and summary["rides_waiting"] == 0  # no cart at all
+        assert 0.0 <= summary["settling_s"] <= 1.0, summary  # §10: --settle-s 1, counted down to 0
+        wait_until(lambda: rider.summary()[1]["settling_s"] == 0.0, 5, "the settle time to be over")
+        ok, reply = rider.summary("clubhous")
+        assert not ok and reply["code"] == "invalid_location" and reply["suggestions"][0] == "clubhouse", reply
         # §5.2: counters (rejections counted by code, bad queries in bad_messages) and metrics.
         fleet = rider.fleet()
         counters, metrics = fleet["counters"], fleet["metrics"]
@@ -745,6 +818,8 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
 
         states = check_events(ride)
         assert states == ["requested", "queued", "assigned", "to_pickup", "boarding", "to_dropoff", "completed"]
+        # §7.2: a subscriber that comes late gets the ride's events from the dispatcher's history
+        assert rider.history(ride) == rider.ride_events(ride)
         events = rider.ride_events(ride)
         assert all(e["cart_id"] == "cart-01" for e in events[2:])
         assert events[-1]["eta_s"] is None and events[2]["eta_s"] is not None

@@ -128,6 +128,10 @@ def test_unknown_place_lists_nearest_names():
     with pytest.raises(UnknownPlaceError) as info:
         course.place("Clubhous")
     assert info.value.suggestions[0] == "clubhouse"
+    # equally close names come in alphabetical order (difflib alone gives tee-9, tee-8, tee-7)
+    assert course.suggest_places("tee-") == ["tee-1", "tee-2", "tee-3"]
+    assert course.suggest_places("tee-77") == ["tee-7", "tee-1", "tee-2"]
+    assert course.suggest_places("zzz") == ["charger-1", "charger-2", "charger-3"]  # never empty
 
 
 def _write(tmp_path, toml_text, image=None):

@@ -323,8 +323,76 @@ def test_bad_request_is_answered_with_bad_request():
     token = object()
     cmds = f.core.bad_request(token, "not msgpack", f.t)
     reply = next(c for c in cmds if isinstance(c, Reply))
-    assert not reply.ok and reply.message.code == "bad_request"
+    assert not reply.ok and reply.message.code == "bad_request" and reply.message.request_id is None
     assert f.core.counters["bad_messages"] == 1
+    # what could still be read of the refused payload is echoed
+    cmds = f.core.bad_request(token, "dropoff: is required", f.t, request_id="kiosk-1-0002", ride_id="ride-9")
+    reply = next(c for c in cmds if isinstance(c, Reply))
+    assert (reply.message.request_id, reply.message.ride_id) == ("kiosk-1-0002", "ride-9")
+
+
+def _answer(f: Fleet, cmds: list) -> schemas.Message:
+    f.apply(cmds)
+    return next(c.message for c in cmds if isinstance(c, Reply))
+
+
+def test_a_rides_status_is_shown_only_with_its_secret_or_to_an_operator():
+    f = Fleet({"cart-01": "clubhouse"})
+    ride = f.request("d", "a", "r1", secret="the-riders-own-secret").ride_id
+
+    def status(secret=None, operator=False):
+        return _answer(f, f.core.ride_status(schemas.RideStatusQuery(ride_id=ride, secret=secret), object(), f.t,
+                                             operator=operator))
+
+    for wrong in (None, "someone-elses-secret"):
+        refused = status(wrong)
+        assert isinstance(refused, schemas.RideRejected) and refused.code == "unknown_ride", refused
+        assert refused.ride_id == ride and "secret" in refused.message
+    assert f.core.counters["status_refused"] == 2
+    mine = status("the-riders-own-secret")
+    assert isinstance(mine, schemas.RideStatus) and mine.pickup == schemas.Location(place="d")
+    assert isinstance(status(operator=True), schemas.RideStatus)
+    # a ride requested without a secret (a 1.0 client) has no owner: its status is open, as in 1.0
+    token = object()
+    f.apply(f.core.request(schemas.RideRequest(request_id="old", pickup=schemas.Location(place="d"),
+                                               dropoff=schemas.Location(place="a")), token, f.t))
+    old = f.core.by_request["old"]
+    assert isinstance(_answer(f, f.core.ride_status(schemas.RideStatusQuery(ride_id=old), object(), f.t)),
+                      schemas.RideStatus)
+
+
+def test_the_fleet_summary_gives_counts_and_an_eta_but_no_cart():
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "b"})
+
+    def summary(pickup=None):
+        return _answer(f, f.core.fleet_summary(schemas.FleetSummaryQuery(pickup=pickup), object(), f.t))
+
+    s0 = summary(schemas.Location(place="a"))
+    assert (s0.carts_online, s0.carts_available, s0.rides_open, s0.rides_waiting) == (2, 2, 0, 0)
+    # the nearest free cart (cart-01 at the clubhouse, 80 m of path from a) sets the ETA
+    assert s0.pickup_eta_s == pytest.approx(f.planner.travel_times_to(f.planner.grid.cell_of("a"), [
+        f.planner.grid.cell_of("clubhouse")])[0])
+    assert summary().pickup_eta_s is None and s0.settling_s == 0.0
+    wire = schemas.encode(s0)
+    assert b"cart-01" not in wire and b"cart-02" not in wire  # no cart ids, no positions
+    assert set(s0.to_wire()) == {"v", "type", "ts", "seq", "sender", "carts_online", "carts_available", "rides_open",
+                                 "rides_waiting", "pickup_eta_s", "settling_s"}
+    f.request("clubhouse", "a", "r1")
+    f.request("b", "c", "r2")
+    f.request("c", "d", "r3")  # two carts: one ride waits
+    busy = summary(schemas.Location(place="a"))
+    assert (busy.carts_available, busy.rides_open, busy.rides_waiting, busy.pickup_eta_s) == (0, 3, 1, None)
+    bad = summary(schemas.Location(place="clubhous"))
+    assert isinstance(bad, schemas.RideRejected) and bad.code == "invalid_location"
+    assert bad.suggestions[0] == "clubhouse"
+
+
+def test_how_long_the_dispatcher_still_settles_is_told():
+    f = Fleet({"cart-01": "clubhouse"}, cfg=Config(site="test", speedup=10.0, settle_s=3.0))
+    s = _answer(f, f.core.fleet_summary(schemas.FleetSummaryQuery(), object(), f.t + 1.0))
+    assert s.settling_s == pytest.approx(2.0)
+    assert f.core.fleet_snapshot(now=f.t + 1.0).settling_s == pytest.approx(2.0)
+    assert f.core.settling_s(f.t + 5.0) == 0.0
 
 
 def test_recovery_from_a_journal_left_by_a_killed_dispatcher(tmp_path):

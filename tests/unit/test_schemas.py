@@ -18,6 +18,8 @@ from schemas import (
     ErrorItem,
     FleetStatus,
     FleetStatusQuery,
+    FleetSummary,
+    FleetSummaryQuery,
     HistoryItem,
     Incident,
     InvalidIdError,
@@ -36,6 +38,7 @@ from schemas import (
     RideStatusQuery,
     RideSummary,
     SchemaError,
+    SessionClash,
     Stamper,
     Stop,
     UnknownTypeError,
@@ -59,6 +62,7 @@ EXAMPLES = [
     RideCancel(ride_id="ride-000001", reason="changed my mind", **ENV),
     RideCancel(ride_id="ride-000001", **ENV),
     RideStatusQuery(ride_id="ride-000001", **ENV),
+    RideStatusQuery(ride_id="ride-000001", secret="Vq3-8zT_k1Lm0pQrStUvWx", **ENV),
     RideStatus(ride_id="ride-000001", request_id="r1", state="to_pickup", pickup=Location(place="green-3"),
                dropoff=Location(x=1.0, y=2.0), cart_id="cart-02", eta_s=0.0, created_ts=1.0, updated_ts=2.0,
                history=(HistoryItem(state="requested", ts=1.0), HistoryItem(state="assigned", ts=1.5)), **ENV),
@@ -85,7 +89,12 @@ EXAMPLES = [
                 incidents=(Incident(incident_id="inc-1", kind="stranded_rider", cart_id="cart-02", ride_id="ride-1",
                                     ts=3.0, text="cart-02 lost with a rider aboard"),),
                 counters=(("rejected_messages", 3), ("rides_completed", 10)),
-                metrics=(("planning_ms_p50", 4.25),), **ENV),
+                metrics=(("planning_ms_p50", 4.25),), settling_s=1.5, **ENV),
+    FleetSummaryQuery(**ENV),
+    FleetSummaryQuery(pickup=Location(place="tee-3"), **ENV),
+    FleetSummary(carts_online=4, carts_available=2, rides_open=3, rides_waiting=1, pickup_eta_s=84.5, **ENV),
+    FleetSummary(carts_online=0, carts_available=0, rides_open=0, rides_waiting=0, settling_s=2.5, **ENV),
+    SessionClash(session="rider", old_id="c500e860442d5c3d9b2c900c122775ff", new_id="9f3", locked_out_s=3.2, **ENV),
 ]
 
 
@@ -104,7 +113,7 @@ def test_round_trip(msg):
 
 
 def test_envelope_on_the_wire():
-    raw = msgpack.unpackb(encode(EXAMPLES[-3]))
+    raw = msgpack.unpackb(encode(POSE))
     assert raw["type"] == "pose" and raw["v"] == schemas.PROTOCOL_VERSION and raw["seq"] == 7 and raw["sender"] == "dispatcher-1"
     assert raw["ts"] == ENV["ts"]
 
@@ -133,8 +142,9 @@ def _pack(raw):
     return msgpack.packb(raw, use_bin_type=True)
 
 
-POSE = EXAMPLES[-3]
-ORDER = EXAMPLES[12]
+POSE = next(m for m in EXAMPLES if isinstance(m, Pose))
+ORDER = next(m for m in EXAMPLES if isinstance(m, Order) and m.stops)
+FLEET = next(m for m in EXAMPLES if isinstance(m, FleetStatus))
 
 
 @pytest.mark.parametrize(
@@ -168,7 +178,7 @@ ORDER = EXAMPLES[12]
         (_raw(EXAMPLES[0], pickup={"x": 1.0}), "pickup.y"),
         (_raw(EXAMPLES[0], dropoff={"lat": 91.0, "lon": 0.0}), "dropoff.lat"),
         (_raw(EXAMPLES[4], code="oops"), "code"),
-        (_raw(EXAMPLES[-1], counters={"a": -1}), "counters.a"),
+        (_raw(FLEET, counters={"a": -1}), "counters.a"),
     ],
 )
 def test_invalid_fields_are_rejected_with_their_path(raw, field):
@@ -207,6 +217,10 @@ def test_structural_errors():
 
 def test_versions():
     assert decode(_pack(_raw(POSE, v="1.7"))).v == "1.7"
+    assert decode(_pack(_raw(POSE, v="1.12"))).v == "1.12"
+    for bad in ("01.0", "1.01", "\u0661.\u0660", "1.\uff10", "1.0 ", "+1.0", "1.", ".1", "1.2.3", "1" * 9 + ".0" * 4):
+        with pytest.raises(VersionError, match="v:"):
+            decode(_pack(_raw(POSE, v=bad)))
     with pytest.raises(VersionError):
         decode(_pack(_raw(POSE, v="2.0")))
     with pytest.raises(VersionError):
@@ -217,6 +231,29 @@ def test_versions():
     del raw["v"]
     with pytest.raises(VersionError):
         decode(_pack(raw))
+
+
+def test_a_key_twice_in_a_map_is_refused():
+    head = msgpack.packb({"v": "1.0", "type": "pose", "cart_id": "cart-01", "x": 1.0, "y": 2.0, "heading": 0.0})
+    twice = bytes([head[0] + 1]) + head[1:] + msgpack.packb("x") + msgpack.packb(99.0)  # one more pair: x again
+    assert msgpack.unpackb(twice)["x"] == 99.0  # plain msgpack keeps the last one silently
+    with pytest.raises(NotMsgpackError, match="'x' more than once"):
+        decode(twice)
+    nested = msgpack.packb({"v": "1.0", "type": "fleet_summary_query", "pickup": {"x": 1.0, "y": 2.0}})
+    at = nested.index(msgpack.packb("pickup")) + len(msgpack.packb("pickup"))
+    dup = nested[:at] + bytes([nested[at] + 1]) + nested[at + 1:] + msgpack.packb("y") + msgpack.packb(5.0)
+    with pytest.raises(NotMsgpackError, match="'y' more than once"):
+        decode(dup)
+
+
+def test_readable_ids_of_a_refused_payload():
+    raw = {"v": "1.0", "type": "ride_request", "request_id": "kiosk-7-0002", "pickup": "tee-1"}  # no dropoff
+    with pytest.raises(SchemaError):
+        decode(_pack(raw))
+    assert schemas.readable_ids(_pack(raw)) == {"request_id": "kiosk-7-0002"}
+    assert schemas.readable_ids(_pack({"ride_id": "ride-1", "request_id": "a/b"})) == {"ride_id": "ride-1"}
+    for junk in (b"", b"\xc1", msgpack.packb([1]), msgpack.packb({"request_id": 5}), "text", None):
+        assert schemas.readable_ids(junk) == {}
 
 
 def test_extra_fields_are_ignored():
@@ -288,6 +325,9 @@ def test_keys_are_built_from_valid_ids():
     assert k.all_poses == "fairway/demo/cart/*/pose"
     assert k.all_carts_alive == "fairway/demo/cart/*/alive"
     assert k.ride_request == "fairway/demo/api/ride/request"
+    assert k.fleet_summary == "fairway/demo/api/fleet/summary" and k.ops == "fairway/demo/api/ops/**"
+    assert k.ops_ride_status == "fairway/demo/api/ops/ride/status"
+    assert k.all_ride_events_advanced == "fairway/demo/ride/*/event/@adv/**"
     assert k.cart_of("fairway/demo/cart/cart-07/pose") == "cart-07"
     assert k.ride_of("fairway/demo/ride/ride-3/event") == "ride-3"
     for bad in ("a/b", "*", "$*", "x?", "#", "", "c" * 65):
