@@ -1,7 +1,9 @@
 """A loopback TCP proxy that can freeze the bytes it carries: a network partition that closes nothing.
 
 A cart connects to the proxy's port instead of the router's; :meth:`FreezableProxy.freeze` stops forwarding in
-both directions (the sockets stay open, as when a radio link drops), :meth:`thaw` resumes. Only 127.0.0.1.
+both directions (the sockets stay open, as when a radio link drops), :meth:`thaw` resumes. :meth:`cut` closes
+every connection and refuses new ones until :meth:`restore` (a link that drops and is seen to drop at once).
+Only 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ class FreezableProxy:
         self.port = self._listener.getsockname()[1]
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self._frozen = threading.Event()
+        self._cut = threading.Event()
         self._closed = threading.Event()
         self._socks: list[socket.socket] = []
         self._lock = threading.Lock()
@@ -38,6 +41,19 @@ class FreezableProxy:
     @property
     def frozen(self) -> bool:
         return self._frozen.is_set()
+
+    def cut(self) -> None:
+        self._cut.set()
+        with self._lock:
+            socks, self._socks = self._socks, []
+        for s in socks:
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            with contextlib.suppress(OSError):
+                s.close()
+
+    def restore(self) -> None:
+        self._cut.clear()
 
     def close(self) -> None:
         self._closed.set()
@@ -56,6 +72,9 @@ class FreezableProxy:
                 client, _ = self._listener.accept()
             except OSError:
                 return
+            if self._cut.is_set():
+                client.close()
+                continue
             try:
                 upstream = socket.create_connection(self.target, timeout=2.0)
                 upstream.settimeout(None)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import json
 import re
-import socket
 import threading
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ import schemas
 from dispatcher.ride_cli import Client, Refused, Unavailable
 
 from .harness import free_port, wait_until
+from .netproxy import FreezableProxy
 from .test_deploy import SITE, certs, open_with, read_json5, render, render_site  # noqa: F401 (certs: a fixture)
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -299,76 +299,14 @@ def test_a_revoked_kiosk_is_refused_while_the_others_work(procs, certs, tmp_path
     assert riders["kiosk-1"].request(LOC(place="clubhouse"), LOC(place="tee-1")).state == "queued"  # no cart
 
 
-class Cutter:
-    """A TCP relay on 127.0.0.1 between a client and the router that can cut the client off (and let it back)."""
-
-    def __init__(self, upstream_port: int):
-        self.upstream = upstream_port
-        self.listener = socket.create_server(("127.0.0.1", 0))
-        self.port = self.listener.getsockname()[1]
-        self.open = threading.Event()
-        self.open.set()
-        self.socks: list[socket.socket] = []
-        self.lock = threading.Lock()
-        self.stopped = False
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self) -> None:
-        while not self.stopped:
-            try:
-                down, _ = self.listener.accept()
-            except OSError:
-                return
-            if not self.open.is_set():
-                down.close()
-                continue
-            try:
-                up = socket.create_connection(("127.0.0.1", self.upstream))
-            except OSError:
-                down.close()
-                continue
-            with self.lock:
-                self.socks += [down, up]
-            for a, b in ((down, up), (up, down)):
-                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
-
-    @staticmethod
-    def _pump(a: socket.socket, b: socket.socket) -> None:
-        try:
-            while data := a.recv(65536):
-                b.sendall(data)
-        except OSError:
-            pass
-        for s in (a, b):
-            with contextlib.suppress(OSError):
-                s.shutdown(socket.SHUT_RDWR)
-
-    def cut(self) -> None:
-        self.open.clear()
-        with self.lock:
-            socks, self.socks = self.socks, []
-        for s in socks:
-            with contextlib.suppress(OSError):
-                s.shutdown(socket.SHUT_RDWR)
-            s.close()
-
-    def restore(self) -> None:
-        self.open.set()
-
-    def close(self) -> None:
-        self.stopped = True
-        self.cut()
-        self.listener.close()
-
-
 def test_ride_events_missed_while_cut_off_are_recovered(procs, certs, tmp_path, sessions):  # noqa: F811
     port = free_port()
     out = render_site(tmp_path, certs, port)
     start_site(procs, out, tmp_path, port, ("cart-01",), "10")
-    cutter = Cutter(port)
+    proxy = FreezableProxy(port)
     try:
-        # kiosk-1 goes through the relay (the certificate names 127.0.0.1, so TLS does not mind); kiosk-2 does not
-        cut_cfg = client_cfg(out, "kiosk-kiosk-1", endpoints=[f"tls/127.0.0.1:{cutter.port}"])
+        # kiosk-1 goes through the proxy (the certificate names 127.0.0.1, so TLS does not mind); kiosk-2 does not
+        cut_cfg = client_cfg(out, "kiosk-kiosk-1", endpoints=[f"tls/127.0.0.1:{proxy.port}"])
         rider = Client(sessions(cut_cfg), SITE, timeout=5.0, sender="kiosk-1")
         plain_session = sessions(client_cfg(out, "kiosk-kiosk-2"))
         plain: list[schemas.RideEvent] = []  # a plain subscriber still gets the events as they happen
@@ -387,14 +325,14 @@ def test_ride_events_missed_while_cut_off_are_recovered(procs, certs, tmp_path, 
         follower = rider.follow(ride, followed.append, lost.append)  # after the request: history gives 0..2
         try:
             wait_until(lambda: {e.event_index for e in followed} >= {0, 1, 2}, 10, "the ride's first events")
-            cutter.cut()
+            proxy.cut()
             wait_until(lambda: not rider.session.info.routers_zid(), 10, "kiosk-1 to be cut off")
             # while cut off, the ride moves on: the other kiosk sees boarding, then to_dropoff
             wait_until(lambda: any(e.ride_id == ride and e.state == "to_dropoff" for e in plain), 90,
                        "the ride to move on while kiosk-1 is cut off")
             before = {e.event_index for e in followed}
             assert 5 not in before, "kiosk-1 was not cut off"
-            cutter.restore()
+            proxy.restore()
             wait_until(lambda: {e.event_index for e in followed} >= {0, 1, 2, 3, 4, 5}, 15,
                        "kiosk-1 to recover the events it missed")
             wait_until(lambda: any(e.state == "completed" for e in followed), 90, "the ride to end")
@@ -415,4 +353,4 @@ def test_ride_events_missed_while_cut_off_are_recovered(procs, certs, tmp_path, 
         finally:
             follower.undeclare()
     finally:
-        cutter.close()
+        proxy.close()
