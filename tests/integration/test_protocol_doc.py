@@ -852,8 +852,12 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
         # Ride 2: cancelled before the pickup; the cart is told to stop and becomes free again.
         wait_until(lambda: (c := cart_summary()) and c["available"], 10, "the cart to be free again")
         ok, acc2 = rider.request("green-1", "tee-2")
-        assert ok and acc2["state"] == "assigned" and acc2["cart_id"] == "cart-01", acc2
+        # §5.2: assigned at once, or queued when the match waits for the dispatcher's next round (a pickup whose
+        # travel times are not known yet takes longer than one round's budget to work out, §10)
+        assert ok and acc2["state"] in ("assigned", "queued"), acc2
         ride2 = acc2["ride_id"]
+        wait_until(lambda: "assigned" in states_of(ride2), 10, "ride 2 to be assigned")
+        assert rider.ride_events(ride2)[2]["cart_id"] == "cart-01"
         ok, st2 = rider.cancel(ride2, reason="found a buggy")
         assert ok and st2["state"] == "cancelled" and st2["ride_id"] == ride2, st2
         wait_until(lambda: rider.ended(ride2), 10, "ride 2 to end")
@@ -891,8 +895,9 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
         cart.fault = True
         wait_until(lambda: states_of(ride3)[-1:] == ["queued"], 10, "ride 3 to go back to the queue")
         wait_until(lambda: any(o["order_id"] == f"{ride3}.1" for o in cancels()), 10, "the faulted cart's cancel")
-        c = cart_summary()
-        assert c["mode"] == "fault" and not c["available"] and c["ride_id"] is None, c
+        # §5.2: a plain fleet status comes from a snapshot up to 0.5 s old (metrics.snapshot_ts says when)
+        c = wait_until(lambda: (c := cart_summary()) and c["mode"] == "fault" and c, 5, "the fault in the fleet status")
+        assert not c["available"] and c["ride_id"] is None, c
         ok, st3 = rider.status(ride3)
         assert ok and st3["state"] == "queued" and st3["cart_id"] is None, st3
         cart.fault = False
