@@ -63,7 +63,9 @@ def recorded_run(tmp_path_factory):
         for p in reversed(procs.procs):
             if p is not disp:
                 p.stop()
-        result["dispatcher_rc"] = disp.stop()
+        # 20 s, as fleet-demo gives it: it flushes the recording, which took 4.8 s on a loaded machine (and the
+        # 5 s default deadline SIGKILLed it while the whole suite ran on a load of 12)
+        result["dispatcher_rc"] = disp.stop(timeout=20.0)
         yield result
     except Exception:
         print(procs.dump())
