@@ -185,12 +185,12 @@ def test_cancel_a_ride_that_another_browser_cannot_cancel(web, dump_on_failure):
     refused = bob.evaluate("(id) => fetch(`/api/rides/${id}/cancel`, {method: 'POST'})"
                            ".then(async r => [r.status, (await r.json()).error.code])", ride_id)
     assert refused == [404, "not_your_ride"]
-    assert web.site.client.status(ride_id).state not in ("cancelled",)
+    assert web.site.client.status(ride_id, operator=True).state not in ("cancelled",)  # judged on the ops key
     assert bob.locator("#ride-list .ride").count() == 0
     card.get_by_role("button", name="Cancel ride").click()
     wait_until(lambda: card_state(alice, ride_id) == "cancelled", 30, "the page to show the ride cancelled")
     assert card.locator(".headline").inner_text() == "Cancelled"
-    assert web.site.client.status(ride_id).state == "cancelled"
+    assert web.site.client.status(ride_id, operator=True).state == "cancelled"
     # alice's secret never reached a browser
     assert "secret" not in json.dumps(alice.evaluate("fetch('/api/rides').then(r => r.json())"))
     alice.context.close()

@@ -1,8 +1,9 @@
 """fleet-web on a deployed site: its own credential (``[web]`` in the site file -> web.json5), a TLS router with
 access control, and the real dispatcher, a cart and fleet-web serving a ride to a rider over HTTP.
 
-What the web credential may do is exactly what fleet-web needs: the riders' queries, ride events, the poses of
-the carts it follows and the dispatcher's presence; cart states, for one, do not reach it.
+What the web credential may do is exactly what fleet-web needs: the riders' queries and the full fleet status
+(queue positions), ride events, the poses of the carts it follows and the dispatcher's presence; cart states, for
+one, do not reach it, and the operators' keys are not its.
 """
 
 from __future__ import annotations
@@ -59,12 +60,17 @@ def test_the_web_credential_and_unit_are_rendered(site_files):
     cfg = read_json5(web)
     assert cfg["mode"] == "client" and cfg["transport"]["auth"]["usrpwd"]["user"] == "web"
     router = read_json5(out / "router.json5")["access_control"]
-    policy = next(p for p in router["policies"] if p["subjects"] == ["web"])
-    rules = {r["id"]: r for r in router["rules"] if r["id"] in policy["rules"]}
+    mine = {rid for p in router["policies"] if "web" in p["subjects"] for rid in p["rules"]}  # its own and the riders'
+    rules = {r["id"]: r for r in router["rules"] if r["id"] in mine}
     k = Keys(SITE)
-    receive = next(r for r in rules.values() if r["flows"] == ["egress"] and r["messages"] == ["put"])
-    assert sorted(receive["key_exprs"]) == sorted([k.all_ride_events, k.all_poses])  # no cart states, no orders
+    received = {key for r in rules.values() if r["flows"] == ["egress"] and "put" in r["messages"]
+                for key in r["key_exprs"]}
+    # ride events (with their history and heartbeats, protocol 1.2) and poses: no cart states, no orders
+    assert received == {k.all_ride_events, k.all_ride_events_advanced, k.all_poses}, received
     assert not any("ingress" in r["flows"] and "put" in r["messages"] for r in rules.values())  # publishes nothing
+    queried = {key for r in rules.values() if "ingress" in r["flows"] and "query" in r["messages"]
+               for key in r["key_exprs"]}
+    assert k.fleet_status in queried and k.ops not in queried  # queue positions, but no operators' commands
     assert "web:" in (out / "credentials.txt").read_text()
     env = read_env(out / "fairway.env")
     cmd = exec_start(out / "systemd" / "fleet-web.service", env)
