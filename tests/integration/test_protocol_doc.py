@@ -852,8 +852,9 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
         # Ride 2: cancelled before the pickup; the cart is told to stop and becomes free again.
         wait_until(lambda: (c := cart_summary()) and c["available"], 10, "the cart to be free again")
         ok, acc2 = rider.request("green-1", "tee-2")
-        # §5.2: assigned at once, or queued when the match waits for the dispatcher's next round (a pickup whose
-        # travel times are not known yet takes longer than one round's budget to work out, §10)
+        # §5.2, §10: assigned at once, or queued when the match waits for the dispatcher's next step (its work
+        # budget was spent, or the route could not be fitted among the reservations yet and is retried); either way
+        # the one free cart gets it
         assert ok and acc2["state"] in ("assigned", "queued"), acc2
         ride2 = acc2["ride_id"]
         wait_until(lambda: "assigned" in states_of(ride2), 10, "ride 2 to be assigned")
