@@ -871,16 +871,33 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
                 return [o for o in cart.received if o["cancel"]]
 
         order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
-        cancel = wait_until(lambda: next((o for o in cancels() if o["order_id"] == order2["order_id"]), None), 10,
-                            "the cancel order at the cart")
-        assert cancel["cart_id"] == "cart-01" and cancel["order_update_id"] > order2["order_update_id"], cancel
-        wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
-                   "the cart to end the cancelled order")
-        last = cart.last_published()
-        # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
-        # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
-        cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
-        assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
+
+        def taken_off() -> dict | None:
+            """§7.3: the order that takes the cart off ride 2: a park order to a pull-off spot beside it (a new id,
+            which replaces the ride's order at once, §8.3 rule 5), or where there is none a cancel of the ride's."""
+            with cart.lock:
+                later = cart.received[next(i for i, o in enumerate(cart.received) if o is order2) + 1:]
+            return next((o for o in later if (o["cancel"] and o["order_id"] == order2["order_id"])
+                         or (not o["cancel"] and o["order_id"].startswith("park.") and o["ride_id"] is None)), None)
+
+        off = wait_until(taken_off, 10, "the order that takes the cart off ride 2 (a park order or a cancel)")
+        assert off["cart_id"] == "cart-01", off
+        if off["cancel"]:
+            assert off["order_update_id"] > order2["order_update_id"], off
+            wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
+                       "the cart to end the cancelled order")
+            last = cart.last_published()
+            # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
+            # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
+            cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
+            assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
+        else:
+            assert [st["action"] for st in off["stops"]] == ["park"], off["stops"]  # no pickup, no drop-off
+            assert off["stops"][0]["index"] == len(off["waypoints"]) - 1, off
+            wait_until(lambda: (s := cart.last_published()) and s["order_id"] == off["order_id"]
+                       and s["order_status"] == "completed" and s["mode"] == "idle", 20, "the cart to pull off")
+        # the ride's order is never taken up again: no later update of it but a cancel (§8.3 rule 6 would revive it)
+        assert list(orders_for(ride2)) == [order2["order_id"]] and list(orders_for(ride2)[order2["order_id"]]) == [0]
         wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None, 10,
                    "the cart to be free after the cancel")
         ok, st2 = rider.status(ride2)
