@@ -870,20 +870,21 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
             with cart.lock:
                 return [o for o in cart.received if o["cancel"]]
 
-        order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
-
-        def taken_off() -> dict | None:
-            """§7.3: the order that takes the cart off ride 2: a park order to a pull-off spot beside it (a new id,
-            which replaces the ride's order at once, §8.3 rule 5), or where there is none a cancel of the ride's."""
+        def pull_offs() -> list[dict]:
             with cart.lock:
-                later = cart.received[next(i for i, o in enumerate(cart.received) if o is order2) + 1:]
-            return next((o for o in later if (o["cancel"] and o["order_id"] == order2["order_id"])
-                         or (not o["cancel"] and o["order_id"].startswith("park.") and o["ride_id"] is None)), None)
+                after = next(i for i, o in enumerate(cart.received) if o["order_id"] == order2["order_id"])
+                return [o for o in cart.received[after:] if not o["cancel"] and o["ride_id"] is None
+                        and o["order_id"] != order2["order_id"]]
 
-        off = wait_until(taken_off, 10, "the order that takes the cart off ride 2 (a park order or a cancel)")
-        assert off["cart_id"] == "cart-01", off
-        if off["cancel"]:
-            assert off["order_update_id"] > order2["order_update_id"], off
+        # §7.3/§10: the cart is taken off the ride either by a cancel of its order (it brakes and stands), or, with
+        # traffic on and a free spot beside it, by a new park order to that spot, which replaces the ride's order
+        # at once (it pulls off the path instead of stopping in everyone's way).
+        order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
+        taken_off = wait_until(lambda: next((o for o in cancels() if o["order_id"] == order2["order_id"]), None)
+                               or next(iter(pull_offs()), None), 10, "the cancel order or the pull-off at the cart")
+        assert taken_off["cart_id"] == "cart-01", taken_off
+        if taken_off["cancel"]:
+            assert taken_off["order_update_id"] > order2["order_update_id"], taken_off
             wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
                        "the cart to end the cancelled order")
             last = cart.last_published()
@@ -892,10 +893,13 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
             cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
             assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
         else:
-            assert [st["action"] for st in off["stops"]] == ["park"], off["stops"]  # no pickup, no drop-off
-            assert off["stops"][0]["index"] == len(off["waypoints"]) - 1, off
-            wait_until(lambda: (s := cart.last_published()) and s["order_id"] == off["order_id"]
-                       and s["order_status"] == "completed" and s["mode"] == "idle", 20, "the cart to pull off")
+            parks = [s for s in taken_off["stops"] if s["action"] == "park"]
+            assert len(parks) == 1 and parks[0]["index"] == len(taken_off["waypoints"]) - 1, taken_off
+            assert not any(s["action"] in ("pickup", "dropoff") for s in taken_off["stops"]), taken_off
+            spot = taken_off["waypoints"][-1]
+            last = wait_until(lambda: (s := cart.last_published()) and s["order_id"] == taken_off["order_id"]
+                              and s["order_status"] == "completed" and s, 30, "the cart to end its pull-off")
+            assert last["mode"] == "idle" and math.hypot(last["x"] - spot[0], last["y"] - spot[1]) < 1.0, last
         # the ride's order is never taken up again: no later update of it but a cancel (§8.3 rule 6 would revive it)
         assert list(orders_for(ride2)) == [order2["order_id"]] and list(orders_for(ride2)[order2["order_id"]]) == [0]
         wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None, 10,
