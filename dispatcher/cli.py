@@ -7,11 +7,11 @@
 With ``--listen`` (the default) the dispatcher is the site's router; with ``--connect`` it is a client of
 existing routers (``fleet-router``), over two sessions (one for the carts, one for riders), each with a fresh random
 id and opened again with a new one when it is locked out (:mod:`dispatcher.sessions`). Start-up: the Zenoh sessions
-are opened first (carts reconnect at once), the planning grid is read from the table cache (or built), and the
+are opened first (carts reconnect at once), the planning grid is read from the table cache (or built), the
+planner's kernels and scipy are loaded (seconds: numba's on-disk cache, which ``make`` fills), and the
 dispatcher answers queries while the planner's other tables (landmarks, block graph) are read or built on a thread;
 rides are accepted and journaled meanwhile and assigned once the planner is ready. Exit status: 0 after a clean stop,
-2 bad settings, 3 Zenoh endpoint
-unusable, 4 the ride journal cannot be used.
+2 bad settings, 3 Zenoh endpoint unusable, 4 the ride journal cannot be used.
 """
 
 from __future__ import annotations
@@ -171,6 +171,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         log.info("planning grid and ride book ready in %.2f s (table cache: %s)", time.perf_counter() - t0,
                  core.planner.cache.directory if core.planner.cache else "off")
+        try:  # code, not tables: before serving, as a thread it would take the interpreter from the loop's answers
+            core.planner.load_code()
+        except Exception:  # (the warm-up thread tries again and falls back to exact A* if that fails too)
+            log.exception("loading the planner's kernels failed")
         core.planner.ready = False  # until the warm-up below has the tables: rides are queued, not assigned
 
         def warm_up() -> None:  # once the dispatcher serves, so that it does not slow the first answers

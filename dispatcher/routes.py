@@ -23,6 +23,7 @@ from planner.smoothing import drop_jogs
 
 from .errors import RouteError
 
+SCIPY_MODULES = ("scipy.ndimage", "scipy.optimize", "scipy.spatial")  # what assignment, pull-offs, traffic use
 log = logging.getLogger(__name__)
 
 METHODS = ("guided", "exact", "line")
@@ -94,7 +95,7 @@ class RoutePlanner:
             self.method = "exact"
         # What assignment, pull-offs and traffic import on first use: loaded here, before the loop matches rides
         # (an import another thread has under way makes the loop wait for it).
-        for module in ("scipy.ndimage", "scipy.optimize", "scipy.spatial"):
+        for module in SCIPY_MODULES:  # (already imported by load_code() when it ran)
             importlib.import_module(module)
         self.ready_s = time.perf_counter() - t0
         self.ready = True
@@ -108,6 +109,21 @@ class RoutePlanner:
                 self.travel_times_to(self.grid.cell_of(name), [])
                 if i % 8 == 0 or i == len(names):
                     log.info("planner: travel times to %d/%d places precomputed", i, len(names))
+
+    def load_code(self) -> None:
+        """Import the search, smoothing and traffic kernels and load their machine code (from numba's on-disk cache,
+        which ``make`` fills; compiled when it is cold) with one exact trial route, and import the scipy modules the
+        dispatcher uses on first use. Meant for the caller's thread before the dispatcher serves: importing and
+        loading code holds the interpreter (the GIL, the import lock, numba's compile lock) for seconds on a loaded
+        machine; on the warm-up thread it held up the loop answering queries, which needs the same modules and
+        kernels (py-spy: numba's typing context and scipy's docstrings built with the GIL held, the loop waiting)."""
+        t0 = time.perf_counter()
+        for module in SCIPY_MODULES:
+            importlib.import_module(module)
+        names = sorted(self.course.places)
+        if names:
+            self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]), "exact")
+        log.info("planner: code loaded in %.1f s", time.perf_counter() - t0)
 
     def prepare_in_background(self, landmarks: int = 8, places: bool = True) -> threading.Thread:
         """Run :meth:`prepare` on a daemon thread; :attr:`ready` is False until its tables are in place."""
@@ -125,11 +141,11 @@ class RoutePlanner:
             log.info("waiting for the planner's warm-up to stop")
             self._thread.join(timeout)
 
-    def _trial_route(self, a: tuple[int, int], b: tuple[int, int]) -> None:
+    def _trial_route(self, a: tuple[int, int], b: tuple[int, int], method: str | None = None) -> None:
         from .traffic import TrafficManager  # (a trial manager of its own: the core's is not touched here)
 
         try:
-            route = self._plan(a, b, None, self.method)  # (with the tables, though ready is not set yet)
+            route = self._plan(a, b, None, method or self.method)  # (with the tables, though ready is not set yet)
         except RouteError as exc:
             log.warning("planner: the trial route from the first place to the last failed: %s", exc)
             return
