@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import schemas
 from dispatcher.core import Persist
@@ -54,3 +57,28 @@ def test_before_it_is_ready_the_planner_plans_exactly_and_builds_no_table_on_the
     again = RoutePlanner(small_course(), cache=TableCache(tmp_path))
     again.prepare(landmarks=2, places=False)
     assert again.cache.hits == 3 and again.cache.misses == 0
+
+
+def test_load_code_loads_the_kernels_the_loop_uses_and_builds_no_table(tmp_path):
+    """In a fresh interpreter (here every module is already imported by other tests): after load_code(), the search
+    and traffic kernels have machine code and scipy is imported, so the loop never waits for the warm-up thread to
+    import or load them; the tables are still left to the warm-up thread (the planning grid read from the cache)."""
+    script = """
+import sys
+from dispatcher.routes import SCIPY_MODULES, RoutePlanner
+from planner.tables import TableCache
+from tests.unit.fleet_sim import small_course
+planner = RoutePlanner(small_course(), cache=TableCache(sys.argv[1]))
+from planner import _kernels
+assert not any(m in sys.modules for m in SCIPY_MODULES), "scipy imported too early"
+assert not _kernels.search_kernel.signatures and not _kernels.sipp_kernel.signatures, "kernels loaded too early"
+planner.load_code()
+assert all(m in sys.modules for m in SCIPY_MODULES), "scipy not imported"
+assert _kernels.search_kernel.signatures and _kernels.sipp_kernel.signatures, "kernels not loaded"
+assert planner.grid.grid.landmarks is None and (planner.cache.hits, planner.cache.misses) == (1, 0)  # the grid
+print("ok")
+"""
+    RoutePlanner(small_course(), cache=TableCache(tmp_path))  # the planning grid in the cache, as in a restart
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parents[2])
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
