@@ -233,6 +233,15 @@ class DispatcherNode:
             self._put(self.keys.dispatcher_clash, schemas.encode(report))
 
     # --- main loop ----------------------------------------------------------------------------------------
+    def _check_frozen(self, last_wall: float, last_cpu: float) -> tuple[float, float]:
+        """Tell the core it was frozen when more wall time than CPU time (of the whole process) went by since
+        (``last_wall``, ``last_cpu``), beyond a queue wait; returns the new reference (monotonic s, CPU s)."""
+        wall, cpu = time.monotonic(), time.process_time()
+        gap = (wall - last_wall) - (cpu - last_cpu)
+        if gap > FREEZE_S + 0.2:
+            self._execute(self.core.resumed(time.time(), gap))
+        return wall, cpu
+
     def run(self, stop: threading.Event) -> None:
         try:
             for link, roles in self._links():
@@ -252,11 +261,7 @@ class DispatcherNode:
                 # frozen (SIGSTOP) or starved; what came and went meanwhile needs re-learning. The whole process's
                 # CPU time: a loop that waits for the planner's warm-up thread (an import it is running, the GIL)
                 # is not frozen, the process works meanwhile.
-                wall, cpu = time.monotonic(), time.process_time()
-                gap = (wall - last_wall) - (cpu - last_cpu)
-                last_wall, last_cpu = wall, cpu
-                if gap > FREEZE_S + 0.2:
-                    self._execute(self.core.resumed(time.time(), gap))
+                last_wall, last_cpu = self._check_frozen(last_wall, last_cpu)
                 if self.client:  # our own (fleet) session's link to the router: blind while it is down
                     self._execute(self.core.set_blind(not self.fleet.connected(), time.time()))
                 timeout = max(0.0, next_tick - time.monotonic())
@@ -267,6 +272,10 @@ class DispatcherNode:
                         batch.append(self.events.get_nowait())
                 except queue.Empty:
                     pass
+                # Again before the batch is handled: a process stopped while it waited must not act (match, route)
+                # on what it knew before the stop while it works off what came meanwhile (chaos run: a ride assigned
+                # through a cart lost during a 6 s SIGSTOP, 2 s before the check at the top of the next step).
+                last_wall, last_cpu = self._check_frozen(last_wall, last_cpu)
                 t0 = time.perf_counter()
                 self._busy_since = time.monotonic()
                 now = time.time()
