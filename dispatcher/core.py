@@ -1133,7 +1133,15 @@ class Dispatcher:
         rec.length_m = built["length_m"]
         rec.schedule = [float(v) for v in built["schedule"]]
         rec.schedule_t0 = built["t0"]
-        rec.pickup_at_ts = built.get("pickup_at_ts")
+        # When the cart is planned to reach the pickup (wall s): the fit's promise; a route sent without one (a
+        # stop short, an order held at its start, no traffic) keeps the earlier promise, or is given one at an
+        # unhindered 4.5 m/s, so that a ride held up before its pickup still has a deadline (_watch_rides).
+        promise = built.get("pickup_at_ts")
+        if promise is None and rec.pickup_index is not None and self.traffic is not None:
+            promise = rec.pickup_at_ts
+            if promise is None:
+                promise = now + self.planner.remaining_m(rec.waypoints, 0, rec.pickup_index) / 4.5 / self.cfg.speedup
+        rec.pickup_at_ts = promise if rec.pickup_index is not None else None
         rec.sent_ts = now
         rec.acked = False
         rec.boot_id = cart.state.boot_id if cart.state else None

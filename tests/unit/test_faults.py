@@ -367,3 +367,21 @@ def test_16_a_ride_given_away_by_a_cart_lost_on_the_path_goes_round_the_stretch_
     assert gap >= f.core.traffic.separation, f"the new route passes {gap:.1f} m from where {hung} may stand"
     assert f.run_until(lambda: f.done(ride), max_s=120)
     assert f.states(ride)[-1] == "completed" and boarded_by(f, ride) == {other}
+
+
+def test_17_a_ride_whose_cart_is_stopped_short_before_the_pickup_still_has_a_deadline():
+    # The head-on run in real processes: a cart on its way to a pickup was stopped short behind an idle cart that
+    # could not make way, for good; the stop-short order carried no planned pickup time, so the ride's deadline
+    # never came and the free cart standing at the pickup never got the ride.
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"}, cfg=cfg(pickup_overdue_s=60.0))
+    ride = f.request("d", "a", "r1").ride_id
+    stuck = f.ride(ride).cart_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_pickup")
+    f.step(1.0)
+    cart = f.core.carts[stuck]
+    f.core._replan = lambda *args, **kw: False  # no clear route, ever
+    assert f.core.traffic.hold(cart, f.core.orders[cart.order_id], f.t, "a test: no clear route")
+    f.apply(f.core._take())
+    assert f.run_until(lambda: f.ride(ride).cart_id not in (None, stuck), max_s=120), f.states(ride)
+    assert f.core.counters.get("rides_overdue", 0) >= 1
+    assert any("late at the pickup" in text for _t, _l, text in f.core.notices)
