@@ -213,6 +213,7 @@ class Dispatcher:
         self._blockers: set[str] = set()  # carts named as the cause of a failed fit (a move of one: match again)
         self._charge_backoff: dict[str, tuple[float, float]] = {}  # cart -> (next try, current back-off)
         self._confirm_sent: dict[str, float] = {}  # cart -> when a suspended order was last confirmed
+        self._pull_off_sent: dict[str, float] = {}  # cart -> when its late pull-off was last planned again
         self._charger_use: dict[str, str] = {}
         self._work_until = math.inf  # perf_counter deadline of this step's background planning
         self._catching_up: list[str] = []  # carts whose newest report still waits to be acted on after settling
@@ -675,6 +676,9 @@ class Dispatcher:
                 # It drives (or holds, suspended) an order that is no longer its job: stop it.
                 self._cancel_cart_order(cart.cart_id, other, max(st.order_update_id or 0, other.update_id) + 1, now)
         if rec is None:
+            if (self.traffic is not None and st.order_id is not None and st.order_status == "active"
+                    and st.mode == "driving" and self.traffic.manager.late(st.late_s) and cart.xy is not None):
+                self._pull_off_again(cart, self.orders.get(st.order_id), st, now)
             return
         if st.order_id != rec.order_id or (st.order_update_id or 0) < rec.update_id:
             if now - rec.sent_ts >= self.cfg.retry_s:
@@ -687,6 +691,25 @@ class Dispatcher:
                 and st.mode == "driving" and now - rec.sent_ts > 2 * self.cfg.retry_s and cart.xy is not None):
             self._count("late_replans")
             self.traffic.replan_or_hold(cart, rec, now, f"running {st.late_s:.0f} s behind its schedule")
+
+    def _pull_off_again(self, cart: Cart, done: OrderRecord | None, st: CartState, now: float) -> None:
+        """A cart whose ride is over but which still drives that order's pull-off, behind its schedule: the others
+        were planned around the times it promised, so it gets a park order to the same spot, fitted from where it
+        is now (held where it stands if no clear route exists yet, and retried like a stop short). At most once
+        per 2 retry periods per cart."""
+        if done is None or done.status != "done" or not done.waypoints or now - done.sent_ts <= 2 * self.cfg.retry_s:
+            return
+        if now - self._pull_off_sent.get(cart.cart_id, -1e18) < 2 * self.cfg.retry_s or not self._budget():
+            return
+        self._pull_off_sent[cart.cart_id] = now
+        spot = self.planner.cell_of_xy(*done.waypoints[-1])
+        try:
+            self._send_order(cart, "park", self._cell(cart), now, target=spot, or_hold=True)
+        except RouteError as exc:
+            log.info("cannot plan %s's late pull-off again: %s", cart.cart_id, exc)
+            return
+        self._count("late_pull_offs")
+        log.info("%s is %.0f s behind on its pull-off: planned again from where it is", cart.cart_id, st.late_s)
 
     def _confirm(self, cart: Cart, rec: OrderRecord, now: float) -> None:
         """A cart holds its order, suspended (it was cut off or frozen), and waits for the dispatcher: the order is

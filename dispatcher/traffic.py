@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 
 TURN_RADIUS_M = 2.4  # the simulated cart's turning radius at full lock (wheelbase 1.65 m, 0.6 rad)
 SWEEP_RADIUS_M = TURN_RADIUS_M + 0.3  # the circle kept clear while it turns (pure pursuit swings out a little)
+TURN_AHEAD_M = 2.0  # how far on along its heading a cart turning round at a stop may run before it comes round
 
 
 @dataclass
@@ -174,8 +175,8 @@ class TrafficManager:
 
     def close_behind(self, cart_id: str, waypoints: np.ndarray, sweeps=None) -> tuple[str, ...]:
         """Carts standing for good (a reservation without end: idle, held, or the stretch a lost cart may stand on)
-        already within the separation of the route's start that the route leads away from: it never comes closer to them than it starts (less 0.3 m for the spacing of its
-        points) and, once clear of them, never comes back within the separation. Every route from where two
+        already within the separation of the route's start that the route leads away from: it never comes closer to them than it starts (nor below the separation when it starts
+        beyond it) and, once clear of them, never comes back within the separation. Every route from where two
         carts stand too close together would conflict at its first point; these are not kept clear of, so that
         either can pull away (a cart that stopped short beside an idle one, a pull-off beside a held cart).
         ``sweeps`` (waypoint index -> [(centre, radius)], as in :meth:`plan`): a turn whose circle comes closer
@@ -194,10 +195,13 @@ class TrafficManager:
                 continue
             clear = np.nonzero(d >= reach)[0]
             first_clear = int(clear[0]) if len(clear) else len(d)
-            if first_clear == len(d) or np.any(d[first_clear:] < reach) or np.min(d[:first_clear]) < d[0] - 0.3:
+            # Never closer than it starts, and never below the separation if it starts above it (between two
+            # points 1 m apart a route passes at most a few cm nearer a point than at either of them).
+            floor = min(float(d[0]), self.separation + 0.1) - 0.05
+            if first_clear == len(d) or np.any(d[first_clear:] < reach) or np.min(d[:first_clear]) < floor:
                 continue
             if circles and np.min(traj.tree.query([c for c, _r in circles])[0]
-                                  - np.array([r for _c, r in circles])) < d[0] - 0.3:
+                                  - np.array([r for _c, r in circles])) < floor:
                 continue
             out.append(owner)
         return tuple(out)
@@ -400,8 +404,14 @@ def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]
     """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
     turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
     sides = [1.0, -1.0] if abs(turn) > math.radians(160) else [math.copysign(1.0, turn)]
-    return [(float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2),
-             float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2)) for side in sides]
+    out = []
+    for side in sides:
+        for ahead in (0.0, TURN_AHEAD_M):  # pure pursuit runs on a little before it comes round: a second circle
+            out.append((float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2)
+                        + ahead * math.cos(heading),
+                        float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2)
+                        + ahead * math.sin(heading)))
+    return out
 
 
 class TrafficPolicy:

@@ -385,3 +385,23 @@ def test_17_a_ride_whose_cart_is_stopped_short_before_the_pickup_still_has_a_dea
     assert f.run_until(lambda: f.ride(ride).cart_id not in (None, stuck), max_s=120), f.states(ride)
     assert f.core.counters.get("rides_overdue", 0) >= 1
     assert any("late at the pickup" in text for _t, _l, text in f.core.notices)
+
+
+def test_18_a_cart_late_on_its_pull_off_is_planned_again_from_where_it_is():
+    # Once the drop-off is done the ride is over and the cart is free, but it still drives that order's pull-off
+    # on the schedule the others were planned around; late on it, it gets a park order fitted from where it is.
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"})
+    ride = f.request("clubhouse", "d", "r1").ride_id
+    cid = f.ride(ride).cart_id
+    assert f.run_until(lambda: f.done(ride), max_s=300)
+    ex = f.carts[cid].executor
+    assert ex.status == "active" and ex.order.order_id == f"{ride}.1"  # still pulling off
+    vehicle = f.carts[cid].vehicle
+    real_step = vehicle.step
+    vehicle.step = lambda dt: None  # held up (a golfer crossing), it falls behind its schedule
+    f.step(1.0)
+    vehicle.step = real_step
+    assert f.run_until(lambda: f.core.counters.get("late_pull_offs", 0) >= 1, max_s=10), f.carts[cid].state_message(f.t)
+    park = [o for c, o in f.orders_sent if c == cid and o.order_id.startswith("park.")]
+    assert park and park[-1].waypoints[-1] == pytest.approx(f.core.orders[f"{ride}.1"].waypoints[-1], abs=1.5)
+    assert f.run_until(lambda: f.carts[cid].executor.status == "completed", max_s=60)
