@@ -2,19 +2,21 @@
 #   make demo   - a live local fleet on a built-in course (COURSE=default|crescent-hill; creates .venv when missing)
 #   make test   - the whole test suite                      (creates .venv when missing)
 #   make bench  - benchmarks, written to docs/benchmarks.md
+#   make screenshots - pictures of the live view and a recording, into docs/images (needs Debian's chromium)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-bench
-# Keep rerun's analytics off and its config inside the venv; no test reaches outside the machine.
-export RERUN_ANALYTICS := false
+DOCS_STAMP := $(VENV)/.installed-docs
+# rerun's viewer sends usage analytics unless its config says no (it does not read RERUN_ANALYTICS): keep its
+# config inside the venv, switched off there by `rerun analytics disable` (see dispatcher/viewer.py).
 export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
 
 COURSE ?= default
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
-.PHONY: demo test unit integration bench lint courses clean venv
+.PHONY: demo test unit integration bench lint courses clean venv screenshots
 
 venv: $(STAMP)
 
@@ -23,7 +25,12 @@ $(STAMP): pyproject.toml
 	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "fairway needs Python >= 3.11; set PYTHON=/path/to/python3.11"; exit 1; }
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test]'
 	@mkdir -p $(VENV)/xdg
+	@CI=1 $(VENV)/bin/rerun analytics disable > /dev/null
 	@touch $(STAMP)
+
+$(DOCS_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,docs]'
+	@touch $(DOCS_STAMP)
 
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,bench]'
@@ -32,7 +39,9 @@ $(BENCH_STAMP): $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/fleet-demo $(DEMO_ARGS) --course $(COURSE)
 	@echo
-	@echo "Open the recording with:  $(VENV)/bin/rerun demo.rrd"
+	@echo "Watch the recording with:  $(VENV)/bin/fleet-view demo.rrd"
+	@echo "  (the rerun viewer with its usage analytics off and its servers on 127.0.0.1 only:"
+	@echo "   CI=1 XDG_CONFIG_HOME=$(VENV)/xdg $(VENV)/bin/rerun --bind 127.0.0.1 --port auto demo.rrd)"
 
 test: $(STAMP)
 	$(PY) -m ruff check .
@@ -46,6 +55,10 @@ integration: $(STAMP)
 
 bench: $(BENCH_STAMP)
 	$(PY) -m bench.run
+
+screenshots: $(DOCS_STAMP)
+	@test -x /usr/bin/chromium || { echo "make screenshots needs Debian's chromium: apt-get install chromium"; exit 2; }
+	$(PY) docs/screenshots.py --out docs/images
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -1,7 +1,7 @@
 """Run every benchmark and write docs/benchmarks.md.
 
     python -m bench.run                 # everything
-    python -m bench.run --only schemas  # one part (planner, schemas, cart, dispatcher, traffic, courses)
+    python -m bench.run --only schemas  # one part (planner, schemas, cart, dispatcher, traffic, courses, recovery, viz)
     python -m bench.run --quick         # fewer repetitions, for a smoke run
 
 Each part is a module of this package with ``run(quick: bool) -> list[Section]``. Its result is kept in
@@ -20,7 +20,7 @@ import traceback
 
 from .report import DOCS, Section, machine
 
-PARTS = ("planner", "schemas", "cart", "dispatcher", "traffic", "courses", "recovery")
+PARTS = ("planner", "schemas", "cart", "dispatcher", "traffic", "courses", "recovery", "viz")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,7 +5,8 @@
 
 Settings come from ``--config`` (a TOML file with a ``[cart]`` table using the same names, underscores for
 dashes) and then from the command line, which wins. Exit status: 0 after a clean stop (SIGINT/SIGTERM),
-2 for bad settings, 3 when the router cannot be reached.
+2 for bad settings, 3 when the router cannot be reached, 4 when another process already runs as this cart id
+(it holds the cart's liveliness token: two agents would both take the cart's orders).
 """
 
 from __future__ import annotations
@@ -23,12 +24,12 @@ from pathlib import Path
 import numpy as np
 
 import schemas
-from planner import CourseError, load_course
+from planner import CourseError, UnknownPlaceError, load_course
 from schemas.transport import DEFAULT_LEASE_MS, TransportConfigError, session_settings
 
 from .core import CartCore
 from .errors import ConfigError
-from .node import CartNode
+from .node import CartNode, ids_already_online
 from .vehicle import SimulatedVehicle
 from .zenoh_session import SessionError, open_session
 
@@ -57,7 +58,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--site", help="site name used in every key (default demo)")
     p.add_argument("--connect", action="append", help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--course", help="built-in course name or path to a course TOML (default: default)")
-    p.add_argument("--start", help="where the cart starts: a place name, or x,y in course metres")
+    p.add_argument("--start", help="where the cart starts: a place name, x,y in course metres or geo:LAT,LON")
     p.add_argument("--heading-deg", type=float, help="initial heading, degrees counter-clockwise from east")
     p.add_argument("--speedup", type=float, help="simulated seconds per wall second (default 1)")
     p.add_argument("--battery", type=float, help="initial state of charge 0..1 (default 1)")
@@ -73,7 +74,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 def load_settings(argv: list[str] | None) -> dict:
-    args = parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = parser().parse_args(schemas.location_argv(list(argv), ("--start",)))
     settings = dict(DEFAULTS)
     if args.config:
         path = Path(args.config)
@@ -117,17 +119,21 @@ def start_poses(course, start: str, count: int) -> list[tuple[float, float]]:
     ``FLEET_SPACING_M`` apart (parking bays: carts parked closer than the dispatcher's separation could not all
     pull out)."""
     grid = course.planning_grid()
-    if "," in start:
+    try:
+        loc = schemas.parse_location(start)
+    except schemas.SchemaError as exc:
+        raise ConfigError(f"--start: {exc}") from None
+    if loc.place is not None:
         try:
-            x, y = (float(v) for v in start.split(","))
-        except ValueError:
-            raise ConfigError(f"--start {start!r}: use a place name or x,y in course metres") from None
-        if not (math.isfinite(x) and math.isfinite(y) and course.contains_xy(x, y)):
-            raise ConfigError(f"--start {start!r} is outside the {course.width_m:.0f} x {course.height_m:.0f} m course")
-        cell = grid.snap_xy(x, y)
+            cell = grid.cell_of(loc.place)
+        except UnknownPlaceError as exc:
+            raise ConfigError(f"--start: {exc}") from None
     else:
-        course.place(start)  # raises UnknownPlaceError with suggestions
-        cell = grid.cell_of(start)
+        x, y = (loc.x, loc.y) if loc.x is not None else course.latlon_to_xy(loc.lat, loc.lon)
+        if not course.contains_xy(x, y):
+            raise ConfigError(f"--start {start!r} is outside the course: course metres run from (0, 0) at its "
+                              f"bottom-left corner to ({course.width_m:.0f}, {course.height_m:.0f})")
+        cell = grid.snap_xy(x, y)
     if count <= 1:
         return [course.cell_to_xy(*cell)]
     free = np.argwhere(grid.grid.components == grid.main_component)
@@ -186,6 +192,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fleet-cart: {exc}", file=sys.stderr)
         return 3
     try:
+        taken = ids_already_online(session, keys, ids, wait_s=max(3.0, 1.5 * int(settings["lease_ms"]) / 1000.0))
+        if taken:
+            shown = ", ".join(taken[:5]) + (f" and {len(taken) - 5} more" if len(taken) > 5 else "")
+            log.error("refusing to start: %s already online on site %s", shown, keys.site)
+            print(f"fleet-cart: {shown} {'is' if len(taken) == 1 else 'are'} already online on site {keys.site}: "
+                  "another fleet-cart process holds the cart's liveliness token, and two agents would both take "
+                  "its orders. Stop the other one first, or give this cart another --id", file=sys.stderr)
+            return 4
+
         def on_signal(signum, _frame):
             log.info("received %s: stopping", signal.Signals(signum).name)
             stop.set()

@@ -25,6 +25,33 @@ ORDER_CHANNEL = 64
 DISPATCHER_GRACE_S = 2.0
 
 
+def ids_already_online(session: zenoh.Session, keys: schemas.Keys, ids: list[str], wait_s: float = 3.0) -> list[str]:
+    """The ids of ``ids`` whose liveliness token another process already holds: another agent runs as that cart.
+
+    A token still held is re-checked for up to ``wait_s`` seconds (a previous agent of this cart may be shutting
+    down). One cart asks for its own token only (all an access-controlled cart may ask for); a ``--fleet`` asks once
+    for every cart's.
+    """
+    wanted = set(ids)
+    selector = keys.cart_alive(ids[0]) if len(ids) == 1 else keys.all_carts_alive
+    deadline = time.monotonic() + wait_s
+    while True:
+        held = set()
+        try:
+            for reply in session.liveliness().get(selector, timeout=1.0):
+                if reply.ok is not None:
+                    try:
+                        held.add(keys.cart_of(str(reply.ok.key_expr)))
+                    except schemas.SchemaError:
+                        continue
+        except zenoh.ZError as exc:  # e.g. not allowed by the site's access control: nothing to go on
+            log.debug("liveliness query on %s failed: %s", selector, exc)
+        taken = sorted(wanted & held)
+        if not taken or time.monotonic() >= deadline:
+            return taken
+        time.sleep(0.25)
+
+
 class CartNode:
     """Runs :class:`CartCore` instances over one open Zenoh session until ``stop`` is set."""
 

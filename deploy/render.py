@@ -282,6 +282,9 @@ def access_control(site: Site) -> dict:
         own = [
             rule(f"{c}-publish", "ingress", ["put"], [k.pose(c), k.state(c)]),
             rule(f"{c}-alive", "ingress", ["liveliness_token"], [k.cart_alive(c)]),
+            # before it declares its token the agent asks whether another process already holds it (duplicate id)
+            rule(f"{c}-alive-check", "ingress", ["liveliness_query"], [k.cart_alive(c)]),
+            rule(f"{c}-alive-check-reply", "egress", ["liveliness_token"], [k.cart_alive(c)]),
             rule(f"{c}-orders-subscribe", "ingress", ["declare_subscriber"], [k.order(c)]),
             rule(f"{c}-orders-receive", "egress", ["put"], [k.order(c)]),
         ]
@@ -384,7 +387,8 @@ def environment(site: Site, site_file: str) -> str:
         "# Zenoh's own log (to the journal). For every access-control decision use",
         "# RUST_LOG=warn,zenoh::net::routing::interceptor::access_control=trace (router only; very verbose).",
         f"RUST_LOG={site.log}",
-        "RERUN_ANALYTICS=false",
+        "# rerun (the dispatcher's --rrd/--rerun-grpc) sends no usage data with CI set; it ignores RERUN_ANALYTICS.",
+        "CI=1",
     ]
     return "\n".join(lines) + "\n"
 

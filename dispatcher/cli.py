@@ -60,7 +60,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-warmup", action="store_true", help="skip precomputing distance fields of named places")
     p.add_argument("--no-traffic", action="store_true", help="plan every cart alone (no space-time reservations: "
                    "carts may meet head-on; for comparison only)")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="debug, info, warning or error (default info)")
     return p
 
 
@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    os.environ.setdefault("RERUN_ANALYTICS", "false")
+    os.environ.pop("FORCE_RERUN_ANALYTICS", None)  # rerun's analytics stay off in this process (see viewer.py)
+    os.environ.setdefault("CI", "1")
     try:
         schemas.check_id(args.site, "site")
         schemas.check_id(args.id, "dispatcher id")
@@ -109,8 +110,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("use --listen (be the router) or --connect (use a router), not both")
         if not (0.01 <= args.speedup <= 1000):
             raise ConfigError(f"--speedup must be between 0.01 and 1000, got {args.speedup}")
-        if args.rerun_grpc and not args.rerun_grpc.rpartition(":")[2].isdigit():
-            raise ConfigError(f"--rerun-grpc {args.rerun_grpc!r}: use HOST:PORT, e.g. 127.0.0.1:9876")
+        grpc = None
+        if args.rerun_grpc:
+            from .viz import check_grpc_address
+
+            try:
+                grpc = check_grpc_address(args.rerun_grpc)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
         if args.zenoh_config and not args.connect and not args.listen:
             raise ConfigError("with --zenoh-config say how to join the site: --connect tls/ROUTER:PORT (a client of "
                               "the router, as the deploy/ files are written) or --listen ENDPOINT (be the router)")
@@ -146,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.rrd or args.rerun_grpc:
             from .viz import FleetViz
 
-            viz = FleetViz(course, rrd_path=args.rrd, grpc=args.rerun_grpc)
+            viz = FleetViz(course, rrd_path=args.rrd, grpc=grpc, speedup=args.speedup)
         try:
             session = open_session(zsettings, args.zenoh_config, what="the Zenoh endpoint")
         except SessionError as exc:

@@ -214,6 +214,10 @@ class Dispatcher:
         self.notices.append((now, level, text))
         self.notice_count += 1
 
+    def notice(self, now: float, level: str, text: str) -> None:
+        """Tell the operator (log and rerun) of something the edge found, e.g. two carts with one id."""
+        self._notice(now, level, text)
+
     def count(self, name: str, n: int = 1) -> None:
         """Add to a counter shown in FleetStatus (the edge counts malformed messages here)."""
         self._count(name, n)
@@ -374,7 +378,8 @@ class Dispatcher:
             waiting = sorted((r for r in self.open_rides.values() if r.state == "queued"), key=lambda r: r.queued_ts)
             position = next(i for i, r in enumerate(waiting) if r.ride_id == ride.ride_id)
         return RideAccepted(request_id=ride.request_id, ride_id=ride.ride_id, state=ride.state, cart_id=ride.cart_id,
-                            eta_s=ride.eta_s, queue_position=position)
+                            eta_s=ride.eta_s, queue_position=position, pickup_xy=ride.pickup_xy,
+                            dropoff_xy=ride.dropoff_xy)
 
     def cancel(self, msg: RideCancel, token, now: float, operator: bool = False) -> list:
         """A rider cancels their ride (``msg.secret`` must be the one it was requested with), or an operator
@@ -419,7 +424,7 @@ class Dispatcher:
         return RideStatus(ride_id=ride.ride_id, request_id=ride.request_id, state=ride.state, pickup=ride.pickup,
                           dropoff=ride.dropoff, passengers=ride.passengers, cart_id=ride.cart_id, eta_s=ride.eta_s,
                           created_ts=ride.created_ts, updated_ts=ride.updated_ts, reason=ride.reason,
-                          history=tuple(HistoryItem(state=s, ts=t) for s, t in ride.history[-200:]))
+                          history=tuple(HistoryItem(state=s, ts=t) for s, t in ride.history[-200:]), rider=ride.rider)
 
     def fleet_status(self, msg: FleetStatusQuery, token, now: float) -> list:
         self._reply(token, self.fleet_snapshot(include_finished=msg.include_finished))
@@ -432,19 +437,22 @@ class Dispatcher:
         stranded = self._stranded_carts()
         for c in sorted(self.carts.values(), key=lambda c: c.cart_id):
             st, xy = c.state, c.xy
+            near = self.course.nearest_place(*xy) if xy else None
             carts.append(CartSummary(
                 cart_id=c.cart_id, online=c.online, available=self._available(c, stranded),
                 mode=st.mode if st else None, battery=st.battery if st else None,
                 x=xy[0] if xy else None, y=xy[1] if xy else None,
                 heading=(c.pose.heading if c.pose else st.heading if st else None),
                 ride_id=c.ride_id, order_id=c.order_id, last_seen_ts=c.last_seen_ts or None,
-                odometer_m=st.odometer_m if st else None))
+                odometer_m=st.odometer_m if st else None, place=near[0].name if near else None,
+                place_m=near[1] if near else None))
         rides = list(self.rides.values()) if include_finished else list(self.open_rides.values())
         rides.sort(key=lambda r: r.created_ts)
         if include_finished:
             rides = rides[-2000:]
         summaries = tuple(RideSummary(ride_id=r.ride_id, state=r.state, cart_id=r.cart_id, pickup=r.pickup,
-                                      dropoff=r.dropoff, eta_s=r.eta_s, created_ts=r.created_ts) for r in rides)
+                                      dropoff=r.dropoff, eta_s=r.eta_s, created_ts=r.created_ts, rider=r.rider)
+                          for r in rides)
         incidents = tuple(IncidentMsg(incident_id=i.incident_id, kind=i.kind, cart_id=i.cart_id, ride_id=i.ride_id,
                                       ts=i.ts, text=i.text, resolved=i.resolved) for i in self.incidents.values())
         counters = dict(self.counters)

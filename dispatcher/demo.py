@@ -1,12 +1,15 @@
 """``fleet-demo``: a live local fleet on a course, from one command.
 
     fleet-demo --carts 6 --rides 30 --speedup 10 --rrd demo.rrd [--seed S] [--course default|crescent-hill|FILE]
+               [--rerun-grpc PORT]
 
 It starts the site router (``fleet-router``, on a free loopback port: a dispatcher restart does not cut the carts
 off), a dispatcher connected to it and one ``fleet-cart`` process per cart, sends a stream of realistic ride
 requests made from the places the course has (clubhouse to the first tee, green k to tee k+1, to and from the
-halfway hut and the parking where there are some; see course_trips), some cancelled, shows progress, waits until
-every ride has ended, prints a summary and stops every process.
+halfway hut and the parking where there are some; see course_trips), some cancelled, from named riders, prints a
+line per ride event that matters (who, from where to where, which cart, how long the rider waited) and the fleet
+every 5 s, waits until every ride has ended, prints a summary and stops every process. Every time it prints is in
+simulated seconds (wall seconds x ``--speedup``), each line starting with the simulated time since the demo began.
 Exit status 0 only when every ride that was not cancelled was completed. Logs and the journal go to ``--workdir``.
 """
 
@@ -15,9 +18,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import queue
 import random
 import re
 import shutil
+import signal
 import statistics
 import sys
 import threading
@@ -34,9 +39,12 @@ from schemas.transport import session_settings
 
 from .launch import Process, free_port, wait_until
 from .ride_cli import Client, Refused, Unavailable
+from .words import mode_text, ride_event_text, ride_head
 
 log = logging.getLogger("fleet-demo")
 
+RIDERS = ("Alvarez", "Brown", "Chen", "Dubois", "Eriksen", "Fischer", "Garcia", "Haddad", "Ito", "Jensen",
+          "Kowalski", "Larsen", "Moreau", "Nakamura", "Okafor", "Patel", "Quinn", "Rossi", "Schmidt", "Tanaka")
 START_PLACES = ("clubhouse", "parking", "halfway-hut", "charger-1", "tee-5", "green-3", "tee-8", "green-6",
                 "charger-2", "tee-2", "green-7", "tee-4")
 DEFAULT_PLACES = (*START_PLACES, "charger-3", "charger-4", *(f"{k}-{n}" for k in ("tee", "green") for n in range(1, 10)))
@@ -111,14 +119,20 @@ class EventLog:
     def __init__(self):
         self.lock = threading.Lock()
         self.events: dict[str, list[tuple[float, RideEvent]]] = {}
+        self.fresh: queue.Queue = queue.Queue()  # (arrival, event) not yet printed, first arrival of each only
+        self._seen: set[tuple[str, int]] = set()
 
     def __call__(self, sample: zenoh.Sample) -> None:
         try:
             ev = schemas.decode(sample.payload.to_bytes(), expect=RideEvent)
         except schemas.SchemaError:
             return
+        now = time.time()
         with self.lock:
-            self.events.setdefault(ev.ride_id, []).append((time.time(), ev))
+            self.events.setdefault(ev.ride_id, []).append((now, ev))
+            if (ev.ride_id, ev.event_index) not in self._seen:
+                self._seen.add((ev.ride_id, ev.event_index))
+                self.fresh.put((now, ev))
 
     def states(self, ride_id: str) -> list[str]:
         with self.lock:
@@ -135,25 +149,91 @@ class EventLog:
             return next((t for t, e in self.events.get(ride_id, []) if e.state == state), None)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fleet-demo", description="Run a live local fleet on a course (built-in or a "
-                                "course TOML): rides between the places it has.")
-    p.add_argument("--carts", type=int, default=6)
-    p.add_argument("--rides", type=int, default=30)
-    p.add_argument("--speedup", type=float, default=10.0)
-    p.add_argument("--rrd", default="demo.rrd", help="rerun recording to write ('' for none)")
-    p.add_argument("--seed", type=int, default=7)
+                                "course TOML): a router, a dispatcher, one agent per simulated cart and rides "
+                                "between the places the course has. Times are simulated seconds (wall seconds x "
+                                "--speedup).")
+    p.add_argument("--carts", type=int, default=6, help="simulated carts, 1-100 (default 6)")
+    p.add_argument("--rides", type=int, default=30, help="rides to request, 1-10000 (default 30)")
+    p.add_argument("--speedup", type=float, default=10.0, help="simulated seconds per wall second, 0.1-100 "
+                   "(default 10)")
+    p.add_argument("--rrd", default="demo.rrd", help="rerun recording to write, with its layout (default demo.rrd; "
+                   "'' for none); watch it with fleet-view FILE")
+    p.add_argument("--rerun-grpc", metavar="[HOST:]PORT", help="also serve the live view on 127.0.0.1:PORT; watch "
+                   "it with fleet-view 127.0.0.1:PORT")
+    p.add_argument("--seed", type=int, default=7, help="seed of the ride stream (default 7): same seed, same rides")
     p.add_argument("--course", default="default", help="built-in course (default, crescent-hill) or a course TOML")
-    p.add_argument("--cancel-fraction", type=float, default=0.1)
-    p.add_argument("--mean-gap-s", type=float, default=40.0, help="mean simulated seconds between requests")
-    p.add_argument("--workdir", default=".demo", help="logs and the ride journal go here (recreated)")
-    p.add_argument("--timeout-s", type=float, default=1200.0, help="give up after this many wall seconds")
-    p.add_argument("--planner", default="guided")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    p.add_argument("--cancel-fraction", type=float, default=0.1, help="share of rides the rider cancels soon "
+                   "after asking, 0-1 (default 0.1)")
+    p.add_argument("--mean-gap-s", type=float, default=40.0, help="mean simulated seconds between requests "
+                   "(default 40)")
+    p.add_argument("--workdir", default=".demo", help="logs and the ride journal go here (recreated; default .demo)")
+    p.add_argument("--timeout-s", type=float, default=1200.0, help="give up after this many wall seconds "
+                   "(default 1200)")
+    p.add_argument("--planner", default="guided", choices=("guided", "exact", "line"), help="route planner of the "
+                   "dispatcher (default guided segmented A*)")
+    return p
+
+
+class SimClock(logging.Filter):
+    """Prefixes every line with the simulated seconds since the demo began (wall seconds x speed-up)."""
+
+    def __init__(self, t0: float, speedup: float):
+        super().__init__()
+        self.t0 = t0
+        self.speedup = speedup
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.sim = f"{(record.created - self.t0) * self.speedup:7.0f} s"
+        return True
+
+
+def event_line(ev: RideEvent, arrival: float, ride: dict, speedup: float) -> str | None:
+    """The line for a ride event that matters to the operator (None for the others): who, from where to where,
+    which cart, and how long the rider has waited, in simulated seconds (see :mod:`dispatcher.words`)."""
+    if ev.state == "boarding":
+        ride.setdefault("boarded_at", arrival)
+    picked = ride.get("boarded_at")
+    waited = ((picked if picked is not None else arrival) - ride["requested_at"]) * speedup
+    rode = (arrival - picked) * speedup if picked is not None else None
+    text = ride_event_text(ev.state, ev.cart_id, ev.eta_s, ev.reason, waited, rode, bool(ride.get("assigned")))
+    if text is None or (ev.state == "queued" and not ride.get("assigned")):
+        return None  # the request line already said it waits
+    return f"{ride_head(ev.ride_id, ride['rider'], ride['pickup'], ride['dropoff'], ride['passengers'])}: {text}"
+
+
+def _stop_on_sigterm(signum, _frame):
+    raise KeyboardInterrupt  # the same clean stop as Ctrl-C: every process the demo started is ended
+
+
+def live_address(text: str) -> str:
+    """``--rerun-grpc PORT`` or ``HOST:PORT`` as HOST:PORT (loopback by default)."""
+    return text if ":" in text else f"127.0.0.1:{text}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    logging.basicConfig(level=logging.INFO, stream=sys.stdout, format="[%(sim)s] %(message)s")
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(SimClock(time.time(), args.speedup))
     if not (1 <= args.carts <= 100 and 1 <= args.rides <= 10000 and 0.1 <= args.speedup <= 100):
         print("fleet-demo: use 1-100 carts, 1-10000 rides and a speed-up of 0.1-100", file=sys.stderr)
         return 2
+    if not (0.0 <= args.cancel_fraction <= 1.0 and args.mean_gap_s > 0 and args.timeout_s > 0):
+        print("fleet-demo: --cancel-fraction must be 0-1, --mean-gap-s and --timeout-s above 0", file=sys.stderr)
+        return 2
+    if args.rerun_grpc:
+        from .viz import check_grpc_address
+
+        try:
+            check_grpc_address(live_address(args.rerun_grpc))
+        except ValueError as exc:
+            print(f"fleet-demo: {exc}", file=sys.stderr)
+            return 2
+    log.info("fleet-demo: %d carts, %d rides, speed-up %g: every time below is simulated seconds", args.carts,
+             args.rides, args.speedup)
     try:
         course = load_course(args.course)
     except CourseError as exc:
@@ -181,10 +261,14 @@ def main(argv: list[str] | None = None) -> int:
                      "--db", str(work / "rides.sqlite"), "--speedup", speed, "--planner", args.planner]
         if args.rrd:
             disp_args += ["--rrd", args.rrd]
+        if args.rerun_grpc:
+            disp_args += ["--rerun-grpc", live_address(args.rerun_grpc)]
         dispatcher = Process("dispatcher", disp_args, work / "dispatcher.log")
         procs.append(dispatcher)
         log.info("site router on %s; starting the dispatcher (log: %s)", endpoint, dispatcher.log_path)
         dispatcher.wait_log("READY", 120)
+        if args.rerun_grpc:
+            log.info("live view: fleet-view %s", live_address(args.rerun_grpc))
         for i in range(args.carts):
             cid = f"cart-{i + 1:02d}"
             battery = "0.22" if i == 2 else f"{rng.uniform(0.6, 1.0):.2f}"  # one cart starts low: it charges first
@@ -225,6 +309,7 @@ def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: 
     plan = ride_stream(rng, args.rides, names)
     to_cancel = set(rng.sample(range(len(plan)), round(args.cancel_fraction * len(plan))))
     rides: dict[str, tuple[str, str]] = {}
+    info: dict[str, dict] = {}  # per ride: rider, passengers, places, times (for the event lines)
     requested_at: dict[str, float] = {}
     cancel_at: dict[str, float] = {}
     cancelled: set[str] = set()
@@ -239,13 +324,19 @@ def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: 
             break
         if i < len(plan) and now >= next_request:
             pickup, dropoff = plan[i]
+            rider, party = rng.choice(RIDERS), rng.choice((1, 1, 2, 2, 3, 4))
             try:
-                acc = client.request(Location(place=pickup), Location(place=dropoff), request_id=f"demo-{args.seed}-{i}")
+                acc = client.request(Location(place=pickup), Location(place=dropoff), passengers=party,
+                                     request_id=f"demo-{args.seed}-{i}", rider=rider)
             except (Refused, Unavailable) as exc:
                 log.error("request %d (%s -> %s) failed: %s", i, pickup, dropoff, exc)
                 return 1
             rides[acc.ride_id] = (pickup, dropoff)
             requested_at[acc.ride_id] = now
+            info[acc.ride_id] = {"rider": rider, "passengers": party, "pickup": pickup, "dropoff": dropoff,
+                                 "requested_at": now}
+            log.info("%s: requested%s", ride_head(acc.ride_id, rider, pickup, dropoff, party),
+                     "" if acc.cart_id else f", waiting for a cart ({acc.queue_position} ahead)")
             if i in to_cancel:  # the rider changes plans a little while after asking
                 cancel_at[acc.ride_id] = now + rng.uniform(2.0, 15.0) / args.speedup
             i += 1
@@ -258,14 +349,26 @@ def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: 
                     cancelled.add(ride_id)
                 except Refused as exc:
                     log.info("cancel of %s refused (%s): the rider kept the ride", ride_id, exc.msg.code)
+        while True:
+            try:
+                arrival, ev = events.fresh.get_nowait()
+            except queue.Empty:
+                break
+            ride = info.get(ev.ride_id)
+            if ride is not None:
+                line = event_line(ev, arrival, ride, args.speedup)
+                ride["assigned"] = ride.get("assigned") or ev.state == "assigned"
+                if line:
+                    log.info("%s", line)
         done = [r for r in rides if (s := events.states(r)) and s[-1] in schemas.TERMINAL_RIDE_STATES]
         if now - last_progress >= 5.0:
             last_progress = now
             fs = client.fleet()
             modes: dict[str, int] = {}
             for c in fs.carts:
-                modes[c.mode or "unknown"] = modes.get(c.mode or "unknown", 0) + 1
-            log.info("t=%4.0fs  rides %d/%d requested, %d ended, %d waiting | carts: %s", now - t_start, i, len(plan),
+                mode = mode_text(c.mode, c.online)
+                modes[mode] = modes.get(mode, 0) + 1
+            log.info("fleet: rides %d/%d requested, %d ended, %d waiting | carts: %s", i, len(plan),
                      len(done), fs.counter("rides_waiting"), ", ".join(f"{n} {m}" for m, n in sorted(modes.items())))
             dead = [p.name for p in procs if not p.alive()]
             if dead:
@@ -274,10 +377,10 @@ def run_rides(args, session, procs: list[Process], rng: random.Random, t_start: 
         if i == len(plan) and len(done) == len(rides) and not cancel_at:
             break
         time.sleep(0.05)
-    return summary(args, client, events, rides, requested_at, t_start)
+    return summary(args, client, events, rides, requested_at, t_start, info)
 
 
-def summary(args, client: Client, events: EventLog, rides, requested_at, t_start: float) -> int:
+def summary(args, client: Client, events: EventLog, rides, requested_at, t_start: float, info: dict) -> int:
     final = {r: (events.states(r) or ["?"])[-1] for r in rides}
     completed = [r for r, s in final.items() if s == "completed"]
     cancelled = [r for r, s in final.items() if s == "cancelled"]
@@ -289,28 +392,30 @@ def summary(args, client: Client, events: EventLog, rides, requested_at, t_start
     fs = client.fleet(include_finished=True)
     print()
     print("=" * 72)
-    print(f"fleet-demo summary ({len(rides)} rides, {args.carts} carts, speed-up {k:g}, "
-          f"{time.time() - t_start:.0f} s wall)")
+    wall = time.time() - t_start
+    print(f"fleet-demo summary: {len(rides)} rides, {args.carts} carts, {wall * k:.0f} simulated s "
+          f"({wall:.0f} wall s at speed-up {k:g}); all times below are simulated seconds")
     print(f"  rides: {len(completed)} completed, {len(cancelled)} cancelled, {len(failed)} failed or unfinished")
     if waits:
-        print(f"  wait (request to boarding), simulated s: mean {statistics.mean(waits):.0f}, p95 {pct(waits, 95):.0f}")
+        print(f"  wait (request to boarding): mean {statistics.mean(waits):.0f} s, p95 {pct(waits, 95):.0f} s")
     if trips:
-        print(f"  trip (boarding to drop-off), simulated s: mean {statistics.mean(trips):.0f}, p95 {pct(trips, 95):.0f}")
+        print(f"  ride (boarding to drop-off): mean {statistics.mean(trips):.0f} s, p95 {pct(trips, 95):.0f} s")
     p50, p95 = fs.metric("planning_ms_p50"), fs.metric("planning_ms_p95")
     if p50 is not None:
-        print(f"  route planning per leg: p50 {p50:.1f} ms, p95 {p95:.1f} ms, max {fs.metric('planning_ms_max'):.1f} ms")
+        print(f"  route planning per leg (computer time, not simulated): p50 {p50:.1f} ms, p95 {p95:.1f} ms, max "
+              f"{fs.metric('planning_ms_max'):.1f} ms")
     dist = ", ".join(f"{c.cart_id} {c.odometer_m / 1000:.2f} km" for c in fs.carts if c.odometer_m is not None)
     print(f"  distance per cart: {dist}")
     print(f"  charging orders: {fs.counter('charge_orders')}, incidents: {len(fs.incidents)}, "
           f"malformed messages: {fs.counter('bad_messages')}")
     for r in failed:
-        print(f"  NOT COMPLETED: {r} {rides[r][0]} -> {rides[r][1]}: {events.states(r)}")
+        print(f"  NOT COMPLETED: {ride_head(r, info[r]['rider'], *rides[r])}: {events.states(r)}")
     print("=" * 72)
     (Path(args.workdir) / "summary.json").write_text(json.dumps({
         "completed": len(completed), "cancelled": len(cancelled), "failed": len(failed),
         "wait_s": waits, "trip_s": trips, "states": {r: events.states(r) for r in rides}}, indent=1))
     if args.rrd:
-        print(f"Recording: {args.rrd}  (open it with: rerun {args.rrd})")
+        print(f"Recording: {args.rrd}  (watch it with: fleet-view {args.rrd})")
     return 0 if not failed else 1
 
 

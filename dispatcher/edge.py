@@ -20,6 +20,7 @@ from collections.abc import Callable
 import zenoh
 
 import schemas
+from cart_agent.zenoh_session import zenoh_reason
 from schemas import CartState, FleetStatusQuery, Pose, RideCancel, RideRejected, RideRequest, RideStatusQuery
 
 from .core import FREEZE_S, Dispatcher, Persist, PublishEvent, PublishOrder, Reply
@@ -35,6 +36,44 @@ SNAPSHOT_MAX_AGE_S = 5.0  # (wall) an older snapshot is not served: the query wa
 POSE_RING = 4096
 QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery,
                "ops_cancel": RideCancel}
+TWIN_WINDOW_S = 10.0
+
+
+class TwinWatch:
+    """Spots two agent processes running as one cart id: their CartStates interleave two boot ids.
+
+    A cart agent refuses to start when its id is already online (``fleet-cart`` exit 4), but two started at the
+    same moment both get through. A new boot id alone is a restart (the old agent stopped); a boot id reporting
+    again after another took over means two agents at once. Then the one heard first is believed, the other's
+    states are refused for as long as it keeps reporting, and :meth:`check` says so once per pair.
+    """
+
+    def __init__(self, window_s: float = TWIN_WINDOW_S):
+        self.window_s = window_s
+        self.trusted: dict[str, str] = {}  # cart -> the boot id whose states are used
+        self.seen: dict[str, dict[str, list[float]]] = {}  # cart -> boot id -> [first seen, last seen]
+        self.told: set[tuple[str, str, str]] = set()
+
+    def check(self, cart_id: str, boot_id: str, now: float) -> tuple[bool, str | None]:
+        """(use this report?, the trusted boot id when a twin was found for the first time, else None)."""
+        seen = self.seen.setdefault(cart_id, {})
+        for b in [b for b, (_, last) in seen.items() if now - last > self.window_s]:
+            del seen[b]
+        times = seen.setdefault(boot_id, [now, now])
+        times[1] = now
+        trusted = self.trusted.get(cart_id)
+        if trusted is None or trusted not in seen or trusted == boot_id:
+            self.trusted[cart_id] = boot_id
+            return True, None
+        if times[0] == now and len(seen) == 2:  # a new boot id: the agent restarted (for now)
+            self.trusted[cart_id] = boot_id
+            return True, None
+        first = min(seen, key=lambda b: seen[b][0])  # two agents: believe the one heard first
+        self.trusted[cart_id] = first
+        key = (cart_id, *sorted(seen))
+        news = key not in self.told
+        self.told.add(key)
+        return boot_id == first, first if news else None
 
 
 class DispatcherNode:
@@ -53,6 +92,7 @@ class DispatcherNode:
         self.events: queue.Queue = queue.Queue(MAX_QUEUE)
         self.stamp = core.stamp  # one sender, one sequence
         self.rejected = 0
+        self.twins = TwinWatch()
         self.fatal: str | None = None
         self.loop_busy_s = 0.0
         self.client = client  # a client of the site router (not the router itself): watch our own link to it
@@ -246,6 +286,18 @@ class DispatcherNode:
                 except schemas.SchemaError as exc:
                     self._count_bad("cart state", exc)
                     return []
+                use, trusted = self.twins.check(st.cart_id, st.boot_id, now)
+                if trusted is not None:
+                    other = st.boot_id if st.boot_id != trusted else "another"
+                    text = (f"two agents report as {st.cart_id} (boot ids {trusted} and {other}): the reports of "
+                            f"{trusted}, heard first, are used and the other's are refused; stop one of them (they "
+                            "both take this cart's orders)")
+                    log.error("%s", text)
+                    self.core.count("duplicate_carts")
+                    self.core.notice(now, "error", text)
+                if not use:
+                    self.core.count("duplicate_reports")
+                    return []
                 return self.core.cart_state(st, now)
         except JournalError:
             raise
@@ -301,7 +353,7 @@ class DispatcherNode:
             elif isinstance(c, PublishEvent):
                 self._put(self.keys.ride_event(c.event.ride_id), schemas.encode(c.event))
                 if self.viz is not None:
-                    self.viz.event(c.event, time.time())
+                    self.viz.event(c.event, time.time(), self.core.rides.get(c.event.ride_id))
             elif isinstance(c, Reply):
                 self._reply(c.token, c.message, c.ok)
 
@@ -309,7 +361,7 @@ class DispatcherNode:
         try:
             self.session.put(key, payload, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as exc:
-            log.warning("could not publish on %s: %s", key, exc)
+            log.warning("could not publish on %s: %s", key, zenoh_reason(exc))
 
     def _reply(self, query: zenoh.Query, msg: schemas.Message, ok: bool) -> None:
         try:

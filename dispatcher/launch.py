@@ -41,9 +41,11 @@ def wait_until(predicate: Callable[[], Any], timeout: float, what: str, interval
 
 
 def child_env(extra: dict | None = None) -> dict:
-    """Environment for children: unbuffered output, rerun analytics off (CI=1 is rerun's documented opt-out
-    in its source; RERUN_ANALYTICS for good measure), and whatever the caller adds."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1", RERUN_ANALYTICS="false", CI="1")
+    """Environment for children: unbuffered output, rerun's usage analytics off (see :mod:`dispatcher.viewer`:
+    CI=1, no FORCE_RERUN_ANALYTICS, a config dir whose analytics switch is off), and whatever the caller adds."""
+    from .viewer import private_env
+
+    env = private_env(dict(os.environ, PYTHONUNBUFFERED="1"))
     env.update(extra or {})
     return env
 

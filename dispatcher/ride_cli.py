@@ -1,12 +1,13 @@
 """``fleet-ride``: ask for, follow, cancel and inspect rides from a terminal (what a kiosk does).
 
-    fleet-ride request --from clubhouse --to tee-7 [--passengers 2] [--wait]
+    fleet-ride request --from clubhouse --to tee-7 [--passengers 2] [--rider NAME] [--wait]
     fleet-ride cancel RIDE [--secret S] [--operator]
     fleet-ride status [RIDE]
     fleet-ride fleet
 
-Locations are place names, ``x,y`` in course metres, or ``geo:LAT,LON``. Exit status: 0 done, 1 the dispatcher
-refused (the reason is printed), 2 bad usage, 3 no dispatcher answered.
+Locations are place names (any case: "Tee 7" is tee-7), ``x,y`` in course metres (``--from -10,5`` works too), or
+``geo:LAT,LON``. Times printed are seconds of the site's (simulated) time. Exit status: 0 done, 1 the dispatcher
+refused (the reason is printed) or the ride did not complete, 2 bad usage, 3 no dispatcher answered.
 
 Every ride is requested with a fresh random secret (protocol 1.1): only whoever shows it may cancel the ride.
 ``fleet-ride`` keeps the secrets of the rides it asked for in a small JSON file (``--secrets``, default
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import queue
 import secrets
@@ -47,6 +49,8 @@ from schemas import (
 )
 from schemas.transport import TransportConfigError, session_settings
 
+from .words import mode_text, ride_head, where_text
+
 ENCODING = "application/msgpack"
 
 
@@ -62,15 +66,30 @@ class Refused(Exception):
         super().__init__(f"{msg.code}: {msg.message}")
 
 
-def parse_location(text: str) -> Location:
-    """A place name, ``x,y`` course metres, or ``geo:lat,lon`` WGS84 degrees."""
-    if text.startswith("geo:"):
-        lat, lon = (float(v) for v in text[4:].split(","))
-        return Location(lat=lat, lon=lon)
-    if "," in text:
-        x, y = (float(v) for v in text.split(","))
-        return Location(x=x, y=y)
-    return Location(place=text)
+RETRY = "Start fleet-dispatcher (or the site's fleet-router) first, or point --connect at the site's router"
+SNAP_NOTE_M = 2.0  # a pickup or drop-off moved further than this (onto ground a cart can reach) is pointed out
+
+
+def seconds(text: str) -> float:
+    """An argparse type: a number of seconds above 0, at most a day."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (math.isfinite(value) and 0 < value <= 86400):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds above 0 (at most a day), e.g. 5 (got {text})")
+    return value
+
+
+def passengers(text: str) -> int:
+    """An argparse type: 1-8 passengers."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 1 <= value <= 8:
+        raise argparse.ArgumentTypeError(f"a cart seats 1 to 8 passengers (got {value})")
+    return value
 
 
 def new_secret() -> str:
@@ -176,80 +195,122 @@ class Client:
 
 
 def _fmt_eta(eta):
-    return "" if eta is None else f" eta {eta:.0f} s"
+    return "" if eta is None else f", pickup in {eta:.0f} s"
+
+
+def _who(rider: str | None) -> str:
+    return f" ({rider})" if rider else ""
+
+
+def snapped_note(what: str, asked, stop_xy) -> str | None:
+    """A line for a pickup or drop-off point that was moved onto ground a cart can reach, else None."""
+    if stop_xy is None or (asked.x is None and asked.lat is None):
+        return None
+    if asked.x is None:
+        return f"  {what} {asked}: the cart stops at ({stop_xy[0]:.1f}, {stop_xy[1]:.1f}) m"
+    dist = math.hypot(stop_xy[0] - asked.x, stop_xy[1] - asked.y)
+    if dist <= SNAP_NOTE_M:
+        return None
+    return (f"  {what} {asked} m is not on ground a cart can reach: the cart stops at "
+            f"({stop_xy[0]:.1f}, {stop_xy[1]:.1f}) m, {dist:.0f} m away")
+
+
+def ride_text(ride) -> str:
+    """One ride (RideSummary or RideStatus) as a line: id, rider, from -> to, state, cart, ETA."""
+    return (f"{ride_head(ride.ride_id, ride.rider, ride.pickup, ride.dropoff)}: {ride.state}"
+            f"{', cart ' + ride.cart_id if ride.cart_id else ''}{_fmt_eta(ride.eta_s)}")
 
 
 def print_fleet(fs: FleetStatus) -> None:
-    print(f"{'cart':<14} {'online':<6} {'mode':<9} {'battery':>7}  {'ride':<14} position (m)")
+    riders = {r.ride_id: r.rider for r in fs.rides}
+    print(f"{'cart':<14} {'online':<6} {'mode':<9} {'battery':>7}  {'ride':<24} where")
     for c in fs.carts:
-        pos = f"({c.x:.0f}, {c.y:.0f})" if c.x is not None else "-"
         bat = f"{c.battery:.0%}" if c.battery is not None else "-"
-        print(f"{c.cart_id:<14} {'yes' if c.online else 'NO':<6} {c.mode or '-':<9} {bat:>7}  {c.ride_id or '-':<14} {pos}")
-    print(f"\n{len(fs.rides)} open rides; counters: " + ", ".join(f"{k}={v}" for k, v in fs.counters))
+        ride = f"{c.ride_id}{_who(riders.get(c.ride_id))}" if c.ride_id else "-"
+        xy = (c.x, c.y) if c.x is not None else None
+        print(f"{c.cart_id:<14} {'yes' if c.online else 'NO':<6} {mode_text(c.mode, c.online):<9} {bat:>7}  "
+              f"{ride:<24} {where_text(c.place, c.place_m, xy)}")
+    print(f"\n{len(fs.rides)} open rides; counters (docs/protocol.md, FleetStatus): "
+          + ", ".join(f"{k}={v}" for k, v in fs.counters))
     for inc in fs.incidents:
         if not inc.resolved:
             print(f"INCIDENT {inc.incident_id}: {inc.text}")
 
 
-def follow(session, client: Client, ride_id: str, events: queue.Queue, seen: set[int]) -> int:
+def follow(session, client: Client, ride_id: str, events: queue.Queue, seen: set[int], rider: str | None = None) -> int:
     """Print every event of ``ride_id`` until it ends; return the exit status."""
+    who = _who(rider)
     while True:
         try:
             ev: RideEvent = events.get(timeout=30.0)
         except queue.Empty:
             st = client.status(ride_id)  # still alive? also catches events missed while not subscribed
-            print(f"{time.strftime('%H:%M:%S')} {ride_id} {st.state} (no event for 30 s){_fmt_eta(st.eta_s)}")
+            print(f"{time.strftime('%H:%M:%S')} {ride_id}{who} {st.state} (no event for 30 s){_fmt_eta(st.eta_s)}")
             if st.state in schemas.TERMINAL_RIDE_STATES:
                 return 0 if st.state == "completed" else 1
             continue
         if ev.ride_id != ride_id or ev.event_index in seen:
             continue
         seen.add(ev.event_index)
-        extra = f" cart {ev.cart_id}" if ev.cart_id else ""
-        print(f"{time.strftime('%H:%M:%S')} {ride_id} {ev.state}{extra}{_fmt_eta(ev.eta_s)}"
+        extra = f", cart {ev.cart_id}" if ev.cart_id else ""
+        print(f"{time.strftime('%H:%M:%S')} {ride_id}{who} {ev.state}{extra}{_fmt_eta(ev.eta_s)}"
               f"{' - ' + ev.reason if ev.reason else ''}", flush=True)
         if ev.state in schemas.TERMINAL_RIDE_STATES:
             return 0 if ev.state == "completed" else 1
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="fleet-ride", description="Request, follow and cancel golf-cart rides.")
-    p.add_argument("--site", default="demo")
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleet-ride", description="Request, follow and cancel golf-cart rides.",
+                                epilog=f"Locations: {schemas.LOCATION_FORMS}.")
+    p.add_argument("--site", default="demo", help="site name used in every key (default demo)")
     p.add_argument("--connect", action="append", help="router endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 client config (TLS, credentials)")
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the dispatcher")
+    p.add_argument("--timeout", type=seconds, default=5.0, help="seconds to wait for the dispatcher (default 5)")
     p.add_argument("--json", action="store_true", help="print replies as JSON")
     p.add_argument("--secrets", type=Path, default=None, help="where the secrets of your rides are kept (default "
                    "$XDG_STATE_HOME/fairway/ride-secrets.json)")
-    sub = p.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("request", help="ask for a ride")
-    r.add_argument("--from", dest="pickup", required=True, help="place name, x,y (course metres) or geo:lat,lon")
-    r.add_argument("--to", dest="dropoff", required=True)
-    r.add_argument("--passengers", type=int, default=1)
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{request,cancel,status,fleet}")
+    r = sub.add_parser("request", help="ask for a ride", epilog=f"Locations: {schemas.LOCATION_FORMS}.")
+    r.add_argument("--from", dest="pickup", required=True, help="where to be picked up: a place name, x,y "
+                   "(course metres) or geo:LAT,LON")
+    r.add_argument("--to", dest="dropoff", required=True, help="where to go (same forms as --from)")
+    r.add_argument("--passengers", type=passengers, default=1, help="1-8 (default 1)")
     r.add_argument("--request-id", help="idempotency key (default: a new one)")
-    r.add_argument("--rider", help="a name to show the operator")
+    r.add_argument("--rider", help="a name to show the operator and on every line about this ride")
     r.add_argument("--wait", action="store_true", help="print each ride event until the ride ends")
     c = sub.add_parser("cancel", help="cancel a ride (before boarding)")
-    c.add_argument("ride")
-    c.add_argument("--reason")
+    c.add_argument("ride", help="the ride id, e.g. ride-000012")
+    c.add_argument("--reason", help="why (shown to the operator)")
     c.add_argument("--secret", help="the ride's secret (default: the one kept when this client asked for it)")
     c.add_argument("--operator", action="store_true", help="cancel any ride through the operators' key "
                    "(needs operator credentials)")
     s = sub.add_parser("status", help="a ride's state, or every open ride")
-    s.add_argument("ride", nargs="?")
-    sub.add_parser("fleet", help="a table of carts: mode, battery, ride")
-    args = p.parse_args(argv)
+    s.add_argument("ride", nargs="?", help="the ride id (default: list the open rides)")
+    sub.add_parser("fleet", help="a table of carts: mode, battery, ride and rider, where")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser().parse_args(schemas.location_argv(argv, ("--from", "--to")))
     try:
         schemas.check_id(args.site, "site")
         connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
         settings = session_settings("client", connect=connect, lease_ms=None, from_file=bool(args.zenoh_config))
         if args.cmd == "request":
-            pickup, dropoff = parse_location(args.pickup), parse_location(args.dropoff)
-    except (ValueError, TransportConfigError, schemas.SchemaError) as exc:
+            try:
+                pickup = schemas.parse_location(args.pickup)
+            except schemas.SchemaError as exc:
+                raise schemas.SchemaError(f"--from {exc}") from None
+            try:
+                dropoff = schemas.parse_location(args.dropoff)
+            except schemas.SchemaError as exc:
+                raise schemas.SchemaError(f"--to {exc}") from None
+    except (TransportConfigError, schemas.SchemaError) as exc:
         print(f"fleet-ride: {exc}", file=sys.stderr)
         return 2
     try:
-        session = open_session(settings, args.zenoh_config, what="the site router")
+        session = open_session(settings, args.zenoh_config, what="the site router", retry=RETRY)
     except SessionError as exc:
         print(f"fleet-ride: {exc}", file=sys.stderr)
         return 3
@@ -274,15 +335,21 @@ def main(argv: list[str] | None = None) -> int:
                 if args.json:
                     print(json.dumps(acc.to_wire()))
                 else:
-                    where = f"cart {acc.cart_id}" if acc.cart_id else f"queued (position {acc.queue_position})"
-                    print(f"ride {acc.ride_id} accepted: {acc.state}, {where}{_fmt_eta(acc.eta_s)}", flush=True)
+                    where = f"cart {acc.cart_id}" if acc.cart_id else \
+                        f"waiting for a cart ({acc.queue_position} ahead)"
+                    print(f"{ride_head(acc.ride_id, args.rider, pickup, dropoff, args.passengers)}: accepted, "
+                          f"{where}{_fmt_eta(acc.eta_s)}", flush=True)
+                    for note in (snapped_note("pickup", pickup, acc.pickup_xy),
+                                 snapped_note("drop-off", dropoff, acc.dropoff_xy)):
+                        if note:
+                            print(note, flush=True)
                 if args.wait:
-                    return follow(session, client, acc.ride_id, events, set())
+                    return follow(session, client, acc.ride_id, events, set(), args.rider)
                 return 0
             if args.cmd == "cancel":
                 secret = args.secret or (None if args.operator else store.get(args.ride))
                 st = client.cancel(args.ride, args.reason, secret=secret, operator=args.operator)
-                print(json.dumps(st.to_wire()) if args.json else f"ride {st.ride_id}: {st.state}")
+                print(json.dumps(st.to_wire()) if args.json else ride_text(st))
                 return 0
             if args.cmd == "status":
                 if args.ride:
@@ -290,15 +357,17 @@ def main(argv: list[str] | None = None) -> int:
                     if args.json:
                         print(json.dumps(st.to_wire()))
                     else:
-                        print(f"ride {st.ride_id}: {st.state}{' cart ' + st.cart_id if st.cart_id else ''}"
-                              f"{_fmt_eta(st.eta_s)}  {st.pickup} -> {st.dropoff}")
+                        print(ride_text(st))
                         for h in st.history:
                             print(f"  {time.strftime('%H:%M:%S', time.localtime(h.ts))} {h.state}")
                     return 0
                 fs = client.fleet()
-                for ride in fs.rides:
-                    print(f"{ride.ride_id:<14} {ride.state:<11} {ride.cart_id or '-':<12} {ride.pickup} -> "
-                          f"{ride.dropoff}{_fmt_eta(ride.eta_s)}")
+                if args.json:
+                    print(json.dumps(fs.to_wire()["rides"]))
+                for ride in [] if args.json else fs.rides:
+                    print(ride_text(ride))
+                if not fs.rides and not args.json:
+                    print("no open rides")
                 return 0
             fs = client.fleet()
             if args.json:

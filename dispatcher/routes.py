@@ -56,6 +56,7 @@ class RoutePlanner:
         self.cruise_mps = cruise_mps
         self._fields: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self.planning_ms: list[float] = []  # recent planning times, for metrics
+        self.planned = 0  # routes planned so far (planning_ms keeps the last 200 of them)
 
     # --- locations -----------------------------------------------------------------------------------------
     def cell_of_xy(self, x: float, y: float) -> tuple[int, int]:
@@ -91,6 +92,7 @@ class RoutePlanner:
         length = float(np.sum(np.hypot(*np.diff(wp, axis=0).T))) if len(wp) > 1 else 0.0
         ms = (time.perf_counter() - t0) * 1000.0
         self.planning_ms.append(ms)
+        self.planned += 1
         del self.planning_ms[:-200]
         return Route(wp, length, float(cost) * self.course.resolution_m, ms)
 
@@ -125,33 +127,52 @@ class RoutePlanner:
 
 
 def resolve_location(course, grid, loc, max_snap_m: float = 30.0) -> tuple[float, float, str | None]:
-    """A Location -> course metres of a reachable point, or raise LocationError with a helpful message."""
+    """A Location -> course metres of a reachable point and the place's name (None for a point), or raise
+    LocationError with a message that says what is valid.
+
+    Place names match without regard to case, spaces or dashes ("Tee 7" is tee-7). A point (course metres, or
+    WGS84 through the course's georeference) must lie on the course and not on its out-of-bounds ground; a point
+    a cart cannot stand on (a green, a bunker, beside a tree) is moved to the nearest ground a cart can reach, at
+    most ``max_snap_m`` away (the caller tells the rider where: see RideAccepted.pickup_xy).
+    """
+    from planner import UnknownPlaceError
+
     from .errors import LocationError
 
     if loc.place is not None:
-        if loc.place not in course.places:
-            suggestions = course.suggest_places(loc.place)
-            hint = f"; did you mean {', '.join(suggestions)}?" if suggestions else ""
-            raise LocationError(f"no place {loc.place!r} on course {course.name}{hint} "
-                                f"(places: {', '.join(sorted(course.places)[:40])})", suggestions=tuple(suggestions))
-        cell = grid.cell_of(loc.place)
-        x, y = course.cell_to_xy(*cell)
-        return x, y, loc.place
+        try:
+            place = course.place(loc.place)
+        except UnknownPlaceError as exc:
+            raise LocationError(f"no place {loc.place!r} on course {course.name}"
+                                + (f"; did you mean {', '.join(exc.suggestions)}?" if exc.suggestions else "")
+                                + f" (places: {course.place_summary(40)}; or x,y in course metres, or geo:LAT,LON)",
+                                suggestions=tuple(exc.suggestions)) from None
+        x, y = course.cell_to_xy(*grid.cell_of(place.name))
+        return x, y, place.name
     if loc.x is not None:
         x, y = loc.x, loc.y
     else:
         x, y = course.latlon_to_xy(loc.lat, loc.lon)
     if not course.contains_xy(x, y):
-        raise LocationError(f"({x:.1f}, {y:.1f}) m is outside the course ({course.width_m:.0f} x "
-                            f"{course.height_m:.0f} m)")
+        raise LocationError(f"({x:.1f}, {y:.1f}) m is outside the course: course metres run from (0, 0) at its "
+                            f"bottom-left corner to ({course.width_m:.0f}, {course.height_m:.0f}), x east, y north")
     raw = course.xy_to_cell(x, y)
+    terrain = next((t for t in course.terrains if t.id == int(course.terrain[raw])), None)
+    cell = grid.snap_xy(x, y)
+    sx, sy = course.cell_to_xy(*cell)
+    near = f"the nearest point a cart can reach is ({sx:.1f}, {sy:.1f}) m, {math.hypot(sx - x, sy - y):.0f} m away"
+    if terrain is not None and terrain.name == OUT_OF_BOUNDS:
+        raise LocationError(f"({x:.1f}, {y:.1f}) m is out of bounds, outside the playing area; {near}: ask for "
+                            "that point or a place")
     label = grid.grid.components[raw]
     if label != 0 and label != grid.main_component:
         raise LocationError(f"({x:.1f}, {y:.1f}) m is on ground that no cart path reaches (an island or a fenced "
                             "area); choose a point on a cart path or a named place", code="unreachable")
-    cell = grid.snap_xy(x, y)
-    sx, sy = course.cell_to_xy(*cell)
     if math.hypot(sx - x, sy - y) > max_snap_m:
         raise LocationError(f"({x:.1f}, {y:.1f}) m is {math.hypot(sx - x, sy - y):.0f} m from the nearest ground a "
-                            f"cart can reach (limit {max_snap_m:.0f} m); choose a point on a cart path or a place")
+                            f"cart can reach (limit {max_snap_m:.0f} m): {near}; choose a point on a cart path or "
+                            "a place")
     return sx, sy, None
+
+
+OUT_OF_BOUNDS = "out_of_bounds"  # the terrain class of a course's ground outside the playing area

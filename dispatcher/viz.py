@@ -1,159 +1,405 @@
-"""The fleet on rerun: the course map once, then one batch per tick.
+"""The fleet on rerun: the operator's view, live (``--rerun-grpc``) or recorded (``--rrd``), and its layout.
 
-Entities (2-D, in map pixel coordinates: x = course x / resolution, y = rows - course y / resolution, so the map
-image and everything on it share one view):
+The layout (a rerun *blueprint*) is sent with the data, so a viewer that connects to a running dispatcher and a
+``.rrd`` opened later show the same thing (rerun's gRPC server keeps blueprint and static data for late viewers;
+the file embeds the blueprint):
+
+- left, large: **Course** (2-D): the map, named places, carts, routes of active orders, reservations and timed
+  holds, open rides' pickups and drop-offs, near misses and incidents; the **legend** under it;
+- right: **Rides and notices** (text log) and **Carts** (a table: mode, battery, where, ride and rider; the timed
+  holds), and time series: rides waiting and near misses, the wait of waiting rides, route
+  planning time, the CPU of the dispatcher's main loop (and of its whole process: zenoh and rerun threads too).
+
+Entities, in map pixel coordinates (x = course x / resolution, y = rows - course y / resolution: the map image and
+everything on it share one 2-D space; image y points down, so a heading is drawn with its sign flipped):
+
 - ``/map``: SegmentationImage of terrain ids with an AnnotationContext naming each terrain (static);
-- ``/fleet/carts``: each cart as an oriented box (closed line strip) coloured by mode, labelled with its id;
-- ``/fleet/heading``: arrows; ``/fleet/routes``: the remaining route of every active order (logged on change);
-- ``/rides/pickups`` and ``/rides/dropoffs``: where waiting and active rides start and end;
-- ``/incidents``: positions of open incidents; ``/events``: ride events and operator notices (TextLog);
-- ``/metrics/*``: rides waiting, mean wait, planning time (Scalars).
-Timelines: ``wall`` (timestamp) and ``tick`` (sequence). rerun is imported only when a sink is asked for, so
-a dispatcher without ``--rrd``/``--rerun-grpc`` never loads it.
+  ``/places``: the named places with their names (places within PLACE_GROUP_M share a label; a place a labelled
+  cart is at or near is named in the cart's label instead);
+- ``/fleet/carts``: per cart, in one row so that the parts never drift apart in a live view: a marker coloured by
+  mode (see MODES) of a fixed size on screen, labelled with cart id and mode (carts within LABEL_GROUP_M of each
+  other share one label), an arrow along its heading, and its true outline (2.4 x 1.2 m, seen when zoomed in);
+- ``/fleet/routes``: the rest of every active order's route;
+- ``/rides/pickups``, ``/rides/dropoffs``: where open rides start and end (ride, rider and place on hover);
+- ``/traffic/reservations``: the future part of every planned trajectory; ``/traffic/holds``: timed holds
+  (markers; their text on hover and in the Carts table); ``/traffic/near_misses``: the latest near misses;
+- ``/incidents``: open incidents (a cart lost with a rider aboard), labelled;
+- ``/log/rides`` and ``/log/notices``: TextLog lines for the operator (see :func:`ride_line`);
+- ``/panel/carts``: the Carts table (markdown); ``/legend``: an image of the legend, under the course (static);
+- ``/metrics/*``: Scalars (units in the names: ``_s`` simulated seconds, ``_ms`` milliseconds, ``_pct`` percent).
+
+Timeline: ``wall`` (unix time); the viewer follows the newest data (a recording opens at its end). Markers, lines and arrows have radii in UI points, so carts can be found at full
+zoom-out. Each tick logs only what changed since the last one (positions, modes, routes, the reservation table,
+open rides, incidents), walking the carts and the open rides only, never the finished rides the core keeps; the
+whole picture is logged again every KEYFRAME_S, so a viewer that connects after the server dropped old data
+(its memory limit) still sees everything. rerun is imported only when a sink is asked for, so a dispatcher
+without ``--rrd``/``--rerun-grpc`` never loads it.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+import time
 import uuid
 
 import numpy as np
 
+from .words import AT_PLACE_M, MODES, mode_text, ride_event_text, ride_head
+from .words import where_text as _where
+
 log = logging.getLogger(__name__)
 
-MODE_COLORS = {
-    "idle": (170, 170, 170), "driving": (40, 110, 255), "waiting": (160, 60, 220), "dwelling": (255, 150, 30),
-    "charging": (255, 220, 0), "fault": (230, 20, 20), None: (90, 90, 90),
-}
-OFFLINE = (60, 60, 60)
-CART_HALF = np.array([1.2, 0.6])  # metres: half length, half width
+APP_ID = "fairway"
+MODE_COLORS = {mode: rgb for mode, _, rgb in MODES}
+OFFLINE = (95, 95, 95)  # a cart whose liveliness token is gone, or that has not reported yet
+CART_HALF = np.array([1.2, 0.6])  # metres: half length, half width (the cart's true outline)
+HEADING_M = 9.0  # length of the heading arrow, metres
+LABEL_GROUP_M = 60.0  # carts in a chain of gaps below this (e.g. at the clubhouse) share one label
+PLACE_GROUP_M = 25.0  # places closer than this (chargers side by side) share one label
+NEAR_PLACE_M = 60.0  # a labelled cart this close to a named place names it in its label (and hides its label)
+KEYFRAME_S = 10.0  # everything is logged again this often (wall seconds)
+CLOSE_S = 3.0  # at most this long to flush the sinks when the dispatcher stops (wall seconds)
+METRICS_S = 1.0  # time series and the Carts table at most this often (wall seconds)
+LABELS_S = 0.5  # carts are regrouped for their labels at most this often, unless a mode changes (wall seconds)
+ORDER_COLORS = {"ride": (0, 230, 255), "charge": (255, 230, 40)}
+OTHER_ORDER = (235, 235, 235)  # park and make-way orders
+PICKUP = (40, 255, 120)
+DROPOFF = (255, 70, 200)
+HOLD = (205, 120, 255)
+NEAR_MISS = (255, 40, 40)
+PLACE = (20, 20, 20)
+RIM = (15, 15, 15)
+NEAR_MISSES_SHOWN = 20
+
+
+def _ui(radius: float):
+    """A radius in UI points (the same size on screen whatever the zoom)."""
+    import rerun as rr
+
+    return rr.components.Radius.ui_points(radius)
+
+
+def where_text(course, x: float, y: float) -> str:
+    """``at tee-7`` or ``85 m from tee-7``: the nearest named place of ``course`` to course metres (x, y)."""
+    near = course.nearest_place(x, y)
+    return _where(near[0].name, near[1]) if near else f"({x:.0f}, {y:.0f}) m"
+
+
+def ride_line(ride, event, speedup: float, now: float) -> str | None:
+    """The Rides log's line for a ride event (None for steps that follow another at once, see
+    :func:`dispatcher.words.ride_event_text`): who, from where to where, which cart, the wait; simulated
+    seconds. ``ride`` may be None (a ride no longer in memory)."""
+    waited = rode = None
+    had_cart = False
+    if ride is not None:
+        picked = next((t for s, t in ride.history if s == "boarding"), None)
+        waited = ((picked if picked is not None else now) - ride.created_ts) * speedup
+        rode = (now - picked) * speedup if picked is not None else None
+        had_cart = any(s == "assigned" for s, _ in ride.history[:-1])
+    text = ride_event_text(event.state, event.cart_id, event.eta_s, event.reason, waited, rode, had_cart)
+    if text is None:
+        return None
+    if ride is None:
+        return f"{event.ride_id}: {text}"
+    return f"{ride_head(ride.ride_id, ride.rider, ride.pickup, ride.dropoff, ride.passengers)}: {text}"
+
+
+def blueprint(course, legend_size: tuple[int, int] | None = None):
+    """The operator's layout: the course large on the left with the legend under it; log, carts table and time
+    series on the right. The viewer follows the newest data."""
+    import rerun.blueprint as rrb
+    from rerun.blueprint.encodings import TextLogColumn, TextLogColumnKind, TimelineColumn
+
+    w, h = course.cols, course.rows
+    course_view = rrb.Spatial2DView(
+        origin="/", name="Course",
+        contents=["/map", "/places", "/fleet/**", "/rides/**", "/traffic/**", "/incidents"],
+        background=(24, 24, 24), visual_bounds=rrb.VisualBounds2D(x_range=[0.0, float(w)], y_range=[0.0, float(h)]))
+    lh, lw = legend_image(course).shape[:2] if legend_size is None else legend_size[::-1]
+    legend = rrb.Spatial2DView(origin="/legend", name="Legend", titlebar=False, background=(24, 24, 24),
+                               visual_bounds=rrb.VisualBounds2D(x_range=[0.0, float(lw)], y_range=[0.0, float(lh)]))
+
+    def series(name: str, *paths: str):
+        return rrb.TimeSeriesView(origin="/metrics", name=name, contents=list(paths),
+                                  plot_legend=rrb.PlotLegend(visible=len(paths) > 1))
+
+    log_view = rrb.TextLogView(origin="/log", name="Rides and notices", columns=rrb.TextLogColumns(
+        timeline_columns=[TimelineColumn("wall", visible=False)],  # too narrow to read: the clock is in the text
+        text_log_columns=[TextLogColumn(TextLogColumnKind.EntityPath, visible=False),
+                          TextLogColumn(TextLogColumnKind.LogLevel, visible=False),
+                          TextLogColumn(TextLogColumnKind.Body)]))
+    right = rrb.Vertical(
+        rrb.Tabs(log_view, rrb.TextDocumentView(origin="/panel/carts", name="Carts"), active_tab=0),
+        rrb.Horizontal(series("Rides waiting, near misses", "/metrics/rides_waiting", "/metrics/near_misses"),
+                       series("Mean wait (sim. s)", "/metrics/wait_s")),
+        rrb.Horizontal(series("Route planning (ms)", "/metrics/planning_ms"),
+                       series("CPU (% of a core)", "/metrics/loop_cpu_pct", "/metrics/process_cpu_pct")),
+        row_shares=[1.6, 1.0, 1.0])
+    left = rrb.Vertical(course_view, legend, row_shares=[5.2, 1.0])
+    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[1.9, 1.0]),
+                         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="collapsed", timeline="wall", play_state="following"),
+                         auto_views=False, auto_layout=False)
+
+
+def legend_image(course) -> np.ndarray:
+    """The legend as a wide RGB image (about 1100 x 200 pixels): cart modes, the symbols of the course view, the
+    course's terrain classes."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    font = ImageFont.load_default(size=15)
+    carts = [("dot", rgb, text) for _, text, rgb in MODES] + [("dot", OFFLINE, "offline / no report yet")]
+    course_marks = [("line", ORDER_COLORS["ride"], "route of a ride order"),
+                    ("line", ORDER_COLORS["charge"], "route to a charger"),
+                    ("line", OTHER_ORDER, "parking, making way"), ("thin", (255, 255, 255), "reserved way ahead"),
+                    ("small", HOLD, "timed hold (hover: who, how long)"), ("dot", PICKUP, "pickup of an open ride"),
+                    ("dot", DROPOFF, "drop-off of an open ride")]
+    more = [("small", NEAR_MISS, "near miss"), ("ring", (255, 0, 0), "incident"), ("place", PLACE, "named place"),
+            ("box_outline", MODE_COLORS["driving"], "cart's true size (zoom in)")]
+    drivable = [("box", t.color, t.name.replace("_", " ")) for t in course.terrains if t.passable]
+    blocked = [("box", t.color, t.name.replace("_", " ")) for t in course.terrains if not t.passable]
+    per_col = 7
+    columns = [("Carts: marker colour = mode", carts), ("Routes and rides", course_marks), ("", more)]
+    columns += [("Carts drive on" if i == 0 else "", drivable[i:i + per_col]) for i in range(0, len(drivable), per_col)]
+    columns += [("No carts on" if i == 0 else "", blocked[i:i + per_col]) for i in range(0, len(blocked), per_col)]
+    line_h, pad, gap = 22, 10, 26
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    widths = [max([probe.textlength(title, font=font)] + [30 + probe.textlength(t, font=font) for _, _, t in rows])
+              for title, rows in columns]
+    rows_n = max(len(rows) for _, rows in columns)
+    img = Image.new("RGB", (int(sum(widths) + gap * (len(columns) - 1) + 2 * pad), pad * 2 + line_h * (rows_n + 1)),
+                    (24, 24, 24))
+    draw = ImageDraw.Draw(img)
+    x0 = pad
+    for (title, rows), width in zip(columns, widths, strict=True):
+        draw.text((x0, pad), title, fill=(255, 255, 255), font=font)
+        for i, (kind, rgb, text) in enumerate(rows, 1):
+            y = pad + i * line_h
+            cy = y + line_h // 2
+            if kind == "dot":
+                draw.ellipse((x0 + 5, cy - 6, x0 + 17, cy + 6), fill=rgb)
+            elif kind == "small":
+                draw.ellipse((x0 + 7, cy - 4, x0 + 15, cy + 4), fill=rgb)
+            elif kind == "ring":
+                draw.ellipse((x0 + 1, cy - 10, x0 + 21, cy + 10), outline=rgb, width=3)
+            elif kind == "place":
+                draw.ellipse((x0 + 8, cy - 3, x0 + 14, cy + 3), fill=rgb, outline=(210, 210, 210))
+            elif kind in ("line", "thin"):
+                draw.line((x0, cy, x0 + 22, cy), fill=rgb, width=3 if kind == "line" else 1)
+            elif kind == "box_outline":
+                draw.rectangle((x0 + 1, cy - 5, x0 + 21, cy + 5), outline=rgb, width=1)
+            elif kind == "box":
+                draw.rectangle((x0 + 3, cy - 7, x0 + 19, cy + 7), fill=tuple(rgb), outline=(200, 200, 200))
+            draw.text((x0 + 30, y + 3), text, fill=(225, 225, 225), font=font)
+        x0 += int(width) + gap
+    return np.asarray(img)
 
 
 class FleetViz:
-    """Logs the dispatcher's view to an .rrd file and/or a gRPC server bound to 127.0.0.1."""
+    """Logs the dispatcher's view to an .rrd file and/or a gRPC server bound to 127.0.0.1, with its blueprint."""
 
-    def __init__(self, course, rrd_path: str | None = None, grpc: str | None = None):
+    def __init__(self, course, rrd_path: str | None = None, grpc: tuple[str, int] | None = None,
+                 speedup: float = 1.0):
         import rerun as rr
 
         self.rr = rr
         self.course = course
         self.res = course.resolution_m
-        self.rec = rr.RecordingStream("fairway", recording_id=uuid.uuid4())
+        self.speedup = speedup
+        self.rec = rr.RecordingStream(APP_ID, recording_id=uuid.uuid4())
         sinks = []
         if rrd_path:
             sinks.append(rr.FileSink(str(rrd_path)))
         self.grpc_uri = None
         if grpc:
-            host, _, port = grpc.rpartition(":")
-            sink = rr.GrpcServerSink(bind_ip=host or "127.0.0.1", port=int(port))
+            host, port = grpc
+            sink = rr.GrpcServerSink(bind_ip=host, port=int(port))
             self.grpc_uri = sink.uri
             sinks.append(sink)
         if not sinks:
             raise ValueError("FleetViz needs an rrd path or a gRPC address")
         self.rec.set_sinks(*sinks)
-        self.tick = 0
-        self._routes_key = None
-        self._table_version = -1
+        self.rec.send_blueprint(blueprint(course), make_active=True, make_default=True)
+        self._seen: dict[str, object] = {}  # what was logged last, per entity group
+        self._next_keyframe = 0.0
+        self._next_metrics = 0.0
         self._near_seen = 0
         self._notice_seen = 0
-        classes = [(t.id, t.name, t.color) for t in course.terrains]
-        self.rec.log("/map", rr.AnnotationContext(classes), rr.SegmentationImage(course.terrain), static=True)
+        self._plans_seen = 0
+        self._busy = None  # (wall, loop_busy_s, process_time) at the last metrics sample
+        self._holds: list[str] = []  # the timed holds' texts, for the Carts table
+        self._labels = None  # (texts, regroup after, labels, hidden places): carts are regrouped every LABELS_S
+        self._now = 0.0
+        self._log_static()
         if self.grpc_uri:
-            log.info("rerun: live viewer with `rerun %s`", self.grpc_uri)
+            log.info("rerun: live view at %s (watch it with: fleet-view %s)", self.grpc_uri, self.grpc_uri)
 
+    # --- frames -----------------------------------------------------------------------------------------------
     def px(self, x, y):
         """Course metres -> map pixel coordinates."""
-        return np.asarray(x) / self.res, self.course.rows - np.asarray(y) / self.res
+        return np.asarray(x, dtype=float) / self.res, self.course.rows - np.asarray(y, dtype=float) / self.res
 
-    def event(self, event, now: float) -> None:
+    def _pts(self, xy) -> np.ndarray:
+        a = np.asarray(xy, dtype=float).reshape(-1, 2)
+        px, py = self.px(a[:, 0], a[:, 1])
+        return np.column_stack([px, py])
+
+    def _changed(self, key: str, value, force: bool) -> bool:
+        """True (and remembered) when ``value`` differs from what was logged last under ``key``."""
+        if not force and key in self._seen and _same(self._seen[key], value):
+            return False
+        self._seen[key] = value
+        return True
+
+    # --- static -----------------------------------------------------------------------------------------------
+    def _log_static(self) -> None:
+        rr, course = self.rr, self.course
+        classes = [(t.id, t.name, t.color) for t in course.terrains]
+        self.rec.log("/map", rr.AnnotationContext(classes), rr.SegmentationImage(course.terrain, draw_order=0.0),
+                     static=True)
+        self.rec.log("/legend", rr.Image(legend_image(course)), static=True)
+        self._places = list(course.places.values())
+        self._place_pts = self._pts([course.cell_to_xy(*p.cell) for p in self._places]) if self._places else None
+        self._place_xy = np.array([course.cell_to_xy(*p.cell) for p in self._places]).reshape(-1, 2)
+
+    def _log_places(self, hidden: frozenset, force: bool) -> None:
+        """The named places; those in ``hidden`` (named in a cart's label) without a label of their own."""
+        if self._place_pts is None or not self._changed("places", hidden, force):
+            return
+        names = [p.name if p.name not in hidden else "" for p in self._places]
+        labels = _group_labels(self._place_xy, names, PLACE_GROUP_M, fold=True)
+        self.rec.log("/places", self.rr.Points2D(self._place_pts, radii=_ui(3.0), colors=PLACE, labels=labels,
+                                                 show_labels=True, draw_order=12.0))
+
+    # --- events -----------------------------------------------------------------------------------------------
+    def event(self, event, now: float, ride=None) -> None:
+        """A ride event, as a line of the Rides log (``ride``: the core's record of it, for who and where)."""
         rr = self.rr
         self.rec.set_time("wall", timestamp=now)
-        text = f"{event.ride_id}: {event.state}" + (f" ({event.cart_id})" if event.cart_id else "") + \
-            (f" - {event.reason}" if event.reason else "")
+        line = ride_line(ride, event, self.speedup, now)
+        if line is None:
+            return
         level = rr.TextLogLevel.WARN if event.state in ("stranded", "failed") else rr.TextLogLevel.INFO
-        self.rec.log("/events", rr.TextLog(text, level=level))
+        self.rec.log("/log/rides", rr.TextLog(f"{_clock(now)} {line}", level=level))
 
+    # --- per tick ---------------------------------------------------------------------------------------------
     def log_tick(self, core, now: float) -> None:
-        rr = self.rr
-        rec = self.rec
-        self.tick += 1
-        rec.set_time("tick", sequence=self.tick)
-        rec.set_time("wall", timestamp=now)
-        carts = [c for c in core.carts.values() if c.xy is not None]
-        if carts:
-            xy = np.array([c.xy for c in carts], dtype=float)
-            heading = np.array([(c.pose.heading if c.pose else c.state.heading if c.state else 0.0) for c in carts])
-            cx, cy = self.px(xy[:, 0], xy[:, 1])
-            centres = np.column_stack([cx, cy])
-            yaw = -heading  # image y points down
-            corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=float)
-            local = corners[None] * (CART_HALF / self.res)[None, None, :]
-            c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-            boxes = np.stack([local[..., 0] * c - local[..., 1] * s, local[..., 0] * s + local[..., 1] * c], -1)
-            boxes += centres[:, None, :]
-            colors = [MODE_COLORS.get(c.state.mode if c.state else None, OFFLINE) if c.online else OFFLINE
-                      for c in carts]
-            labels = [f"{c.cart_id} {c.state.mode if c.state else ''} {c.state.battery:.0%}" if c.state else c.cart_id
-                      for c in carts]
-            rec.log("/fleet/carts", rr.LineStrips2D(boxes, colors=colors, radii=0.4, labels=labels, show_labels=True,
-                                                    draw_order=30.0))
-            vec = np.column_stack([np.cos(yaw), np.sin(yaw)]) * (3.0 / self.res)
-            rec.log("/fleet/heading", rr.Arrows2D(origins=centres, vectors=vec, colors=colors, radii=0.3,
-                                                  draw_order=31.0))
-        active = [(o.order_id, o.update_id) for o in core.orders.values() if o.status == "active"]
-        key = tuple(sorted(active))
-        if key != self._routes_key:
-            self._routes_key = key
-            strips, colors, labels = [], [], []
-            for o in core.orders.values():
-                if o.status != "active" or len(o.waypoints) < 2:
-                    continue
-                pts = np.asarray(o.waypoints, dtype=float)
-                px, py = self.px(pts[:, 0], pts[:, 1])
-                strips.append(np.column_stack([px, py]))
-                colors.append((255, 140, 0) if o.kind == "charge" else (30, 200, 255))
-                labels.append(o.order_id)
-            rec.log("/fleet/routes", rr.LineStrips2D(strips, colors=colors, radii=0.5, labels=labels,
-                                                     show_labels=False, draw_order=20.0))
+        """Log what changed since the last tick (everything again every KEYFRAME_S)."""
+        self.rec.set_time("wall", timestamp=now)
+        self._now = now
+        force = now >= self._next_keyframe
+        if force:
+            self._next_keyframe = now + KEYFRAME_S
+        self._log_carts(core, force)
+        self._log_routes(core, force)
+        self._log_rides(core, force)
         traffic = getattr(core, "traffic", None)
         if traffic is not None:
-            self._log_traffic(core, traffic, now)
-        open_rides = [r for r in core.rides.values() if r.open]
-        for name, attr, color in (("/rides/pickups", "pickup_xy", (0, 200, 80)),
-                                  ("/rides/dropoffs", "dropoff_xy", (220, 40, 160))):
-            if open_rides:
-                pts = np.array([getattr(r, attr) for r in open_rides], dtype=float)
-                px, py = self.px(pts[:, 0], pts[:, 1])
-                rec.log(name, rr.Points2D(np.column_stack([px, py]), radii=2.5, colors=color,
-                                          labels=[r.ride_id for r in open_rides], draw_order=25.0))
-            else:
-                rec.log(name, rr.Clear(recursive=False))
-        stranded = [core.carts[i.cart_id].xy for i in core.incidents.values()
-                    if not i.resolved and i.cart_id in core.carts and core.carts[i.cart_id].xy is not None]
-        if stranded:
-            pts = np.array(stranded, dtype=float)
-            px, py = self.px(pts[:, 0], pts[:, 1])
-            rec.log("/incidents", rr.Points2D(np.column_stack([px, py]), radii=6.0, colors=(255, 0, 0),
-                                              labels=["incident"] * len(stranded), draw_order=40.0))
-        waiting = [r for r in open_rides if r.cart_id is None]
-        rec.log("/metrics/rides_waiting", rr.Scalars(float(len(waiting))))
-        if waiting:
-            rec.log("/metrics/wait_s", rr.Scalars(float(np.mean([(now - r.queued_ts) * core.cfg.speedup
-                                                                  for r in waiting]))))
-        if core.planner.planning_ms:
-            rec.log("/metrics/planning_ms", rr.Scalars(float(core.planner.planning_ms[-1])))
-        fresh = min(core.notice_count - self._notice_seen, len(core.notices), 50)
-        self._notice_seen = core.notice_count
-        for _ts, level, text in list(core.notices)[len(core.notices) - fresh:] if fresh > 0 else []:
-            lvl = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN}.get(level, rr.TextLogLevel.ERROR)
-            rec.log("/events", rr.TextLog(text, level=lvl))
+            self._log_traffic(core, traffic, now, force)
+        self._log_incidents(core, force)
+        self._log_notices(core)
+        if now >= self._next_metrics or force:
+            self._next_metrics = now + METRICS_S
+            self._log_metrics(core, now)
+            self._log_panel(core, traffic, now, force)
 
-    def _log_traffic(self, core, traffic, now: float) -> None:
+    def _log_carts(self, core, force: bool) -> None:
+        rr = self.rr
+        carts = sorted((c for c in core.carts.values() if c.xy is not None), key=lambda c: c.cart_id)
+        snapshot = tuple((c.cart_id, round(c.xy[0], 2), round(c.xy[1], 2), round(_heading(c), 2),
+                          c.state.mode if c.state else None, c.online) for c in carts)
+        if not self._changed("carts", snapshot, force):
+            return
+        if not carts:
+            self.rec.log("/fleet/carts", rr.Clear(recursive=False))
+            self._log_places(frozenset(), force)
+            return
+        xy = np.array([c.xy for c in carts], dtype=float)
+        centres = self._pts(xy)
+        yaw = -np.array([_heading(c) for c in carts])  # image y points down
+        modes = [c.state.mode if c.state else None for c in carts]
+        colors = np.array([MODE_COLORS.get(m, OFFLINE) if c.online else OFFLINE
+                           for c, m in zip(carts, modes, strict=True)], dtype=np.uint8)
+        texts = [f"{c.cart_id} {mode_text(m, c.online)}" for c, m in zip(carts, modes, strict=True)]
+        key = tuple(texts)
+        if self._labels is None or self._labels[0] != key or self._now >= self._labels[1]:
+            self._labels = (key, self._now + LABELS_S, *self._cart_labels(xy, texts))
+        labels, hidden = list(self._labels[2]), self._labels[3]
+        corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=float)
+        local = corners[None] * (CART_HALF / self.res)[None, None, :]
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        boxes = np.stack([local[..., 0] * c - local[..., 1] * s, local[..., 0] * s + local[..., 1] * c], -1)
+        boxes += centres[:, None, :]
+        vec = np.column_stack([np.cos(yaw), np.sin(yaw)]) * (HEADING_M / self.res)
+        # One Points2D of 2n points: first a dark rim per cart, carrying the label (so the text is dark, legible
+        # on the viewer's light label boxes, and sits below the marker), then the coloured marker on top of it.
+        n = len(carts)
+        self.rec.log("/fleet/carts",
+                     rr.Points2D(np.vstack([centres, centres]),
+                                 radii=np.concatenate([_ui([7.5] * n), _ui([5.5] * n)]),
+                                 colors=np.vstack([np.tile(np.array(RIM, dtype=np.uint8), (n, 1)), colors]),
+                                 labels=labels + [""] * n, show_labels=True,
+                                 draw_order=30.0),
+                     rr.Arrows2D(origins=centres, vectors=vec, radii=_ui(1.4), colors=colors, draw_order=29.0),
+                     rr.LineStrips2D(boxes, colors=colors, radii=_ui(1.0), draw_order=28.0))
+        self._log_places(hidden, force)
+
+    def _cart_labels(self, xy: np.ndarray, texts: list[str]) -> tuple[list[str], frozenset]:
+        """Group labels for the carts; a group names the place it is at or near (whose own label is hidden)."""
+        labels = _group_labels(xy, texts, LABEL_GROUP_M)
+        hidden = set()
+        if len(self._place_xy):
+            anchors = [i for i, label in enumerate(labels) if label]
+            d_all = np.hypot(xy[anchors, None, 0] - self._place_xy[None, :, 0],
+                             xy[anchors, None, 1] - self._place_xy[None, :, 1])
+            for i, d in zip(anchors, d_all, strict=True):
+                label = labels[i]
+                j = int(np.argmin(d))
+                if d[j] <= NEAR_PLACE_M:
+                    name = self._places[j].name
+                    labels[i] = f"{'at' if d[j] <= AT_PLACE_M else 'near'} {name}\n{label}"
+                    hidden.add(name)
+        return labels, frozenset(hidden)
+
+    def _log_routes(self, core, force: bool) -> None:
+        rr = self.rr
+        orders = []
+        for cart in core.carts.values():  # the carts' current orders, not every order ever given
+            rec = core.orders.get(cart.order_id) if cart.order_id else None
+            if rec is not None and rec.status == "active" and len(rec.waypoints) >= 2:
+                orders.append(rec)
+        orders.sort(key=lambda o: o.order_id)
+        if not self._changed("routes", tuple((o.order_id, o.update_id) for o in orders), force):
+            return
+        strips = [self._pts(o.waypoints) for o in orders]
+        colors = [ORDER_COLORS.get(o.kind, OTHER_ORDER) for o in orders]
+        labels = [f"{o.cart_id}: {o.kind} order {o.order_id}" + (f" for {o.ride_id}" if o.ride_id else "")
+                  for o in orders]
+        self.rec.log("/fleet/routes", rr.LineStrips2D(strips, colors=colors, radii=_ui(1.6), labels=labels,
+                                                      show_labels=False, draw_order=20.0))
+
+    def _log_rides(self, core, force: bool) -> None:
+        rr = self.rr
+        rides = sorted(core.open_rides.values(), key=lambda r: r.ride_id)
+        if not self._changed("rides", tuple((r.ride_id, r.state, r.cart_id) for r in rides), force):
+            return
+        # A pickup matters until the rider is aboard; the drop-off until the ride ends.
+        waiting = [r for r in rides if r.state not in ("boarding", "to_dropoff")]
+        for path, group, attr, color, what in (("/rides/pickups", waiting, "pickup_xy", PICKUP, "pickup"),
+                                               ("/rides/dropoffs", rides, "dropoff_xy", DROPOFF, "drop-off")):
+            labels = [f"{r.ride_id}{' (' + r.rider + ')' if r.rider else ''} {what} "
+                      f"{r.pickup if what == 'pickup' else r.dropoff}, {r.state}"
+                      + (f", {r.cart_id}" if r.cart_id else "") for r in group]
+            pts = self._pts([getattr(r, attr) for r in group]) if group else np.zeros((0, 2))
+            self.rec.log(path, rr.Points2D(pts, radii=_ui(4.5), colors=color, labels=labels, show_labels=False,
+                                           draw_order=25.0))
+
+    def _log_traffic(self, core, traffic, now: float, force: bool) -> None:
         """Reservations (the future part of every planned trajectory, and its timed holds) and near misses."""
         rr = self.rr
         table = traffic.table
-        if table.version != self._table_version:
-            self._table_version = table.version
+        if self._changed("table", table.version, force):
             t_now = traffic.fleet_time(now)
             strips, labels, holds, hold_labels = [], [], [], []
             for owner, traj in table.trajectories.items():
@@ -161,34 +407,194 @@ class FleetViz:
                     continue
                 ahead = traj.t_out >= t_now
                 pts = traj.xy[ahead] if ahead.sum() >= 2 else traj.xy[-2:]
-                px, py = self.px(pts[:, 0], pts[:, 1])
-                strips.append(np.column_stack([px, py]))
-                labels.append(owner)
+                strips.append(self._pts(pts))
+                labels.append(f"reserved for {owner}")
                 wait = (traj.t_out - traj.t_in > 1.0) & np.isfinite(traj.t_out) & ahead
                 for i in np.nonzero(wait)[0]:
-                    hx, hy = self.px(traj.xy[i, 0], traj.xy[i, 1])
-                    holds.append((float(hx), float(hy)))
-                    hold_labels.append(f"{owner} waits {traj.t_out[i] - traj.t_in[i]:.0f} s")
-            self.rec.log("/traffic/reservations", rr.LineStrips2D(strips, colors=(120, 255, 120), radii=0.3,
-                                                                  labels=labels, show_labels=False, draw_order=15.0))
-            if holds:
-                self.rec.log("/traffic/holds", rr.Points2D(holds, radii=1.5, colors=(255, 255, 255),
-                                                          labels=hold_labels, draw_order=26.0))
-            else:
-                self.rec.log("/traffic/holds", rr.Clear(recursive=False))
+                    holds.append(traj.xy[i])
+                    hold_labels.append(f"{owner} waits {(traj.t_out[i] - traj.t_in[i]):.0f} s "
+                                       f"{where_text(self.course, *traj.xy[i])}")
+            self._holds = hold_labels
+            self.rec.log("/traffic/reservations", rr.LineStrips2D(strips, colors=(255, 255, 255, 140),
+                                                                  radii=_ui(0.6), labels=labels, show_labels=False,
+                                                                  draw_order=15.0))
+            self.rec.log("/traffic/holds", rr.Points2D(self._pts(holds) if holds else np.zeros((0, 2)),
+                                                       radii=_ui(3.5), colors=HOLD, labels=hold_labels,
+                                                       show_labels=False, draw_order=26.0))
         total = core.counters.get("near_misses", 0)
-        if total > self._near_seen:
-            new = list(core.near_misses)[-(total - self._near_seen):]
-            pts = [self.px(m[4], m[5]) for m in new]
-            self.rec.log("/traffic/near_misses", rr.Points2D([(float(x), float(y)) for x, y in pts], radii=4.0,
-                                                            colors=(255, 40, 40),
-                                                            labels=[f"{m[1]}-{m[2]} {m[3]:.1f} m" for m in new]))
-            self.rec.log("/metrics/near_misses", rr.Scalars(float(total)))
-        self._near_seen = total
+        if total != self._near_seen or force:
+            self._near_seen = total
+            shown = list(core.near_misses)[-NEAR_MISSES_SHOWN:]
+            self.rec.log("/traffic/near_misses", rr.Points2D(
+                self._pts([(m[4], m[5]) for m in shown]) if shown else np.zeros((0, 2)), radii=_ui(4.0),
+                colors=NEAR_MISS, labels=[f"near miss {m[1]}-{m[2]}: {m[3]:.1f} m apart" for m in shown],
+                show_labels=False, draw_order=27.0))
 
-    def close(self) -> None:
+    def _log_incidents(self, core, force: bool) -> None:
+        rr = self.rr
+        open_ = [i for i in core.incidents.values() if not i.resolved]
+        spots, labels = [], []
+        for inc in open_:
+            cart = core.carts.get(inc.cart_id) if inc.cart_id else None
+            if cart is not None and cart.xy is not None:
+                spots.append(cart.xy)
+                labels.append(f"INCIDENT {inc.cart_id}: {inc.kind.replace('_', ' ')}")
+        if not self._changed("incidents", (tuple(labels), tuple(spots)), force):
+            return
+        self.rec.log("/incidents", rr.Points2D(self._pts(spots) if spots else np.zeros((0, 2)), radii=_ui(12.0),
+                                               colors=(255, 0, 0, 110), labels=labels, show_labels=True,
+                                               draw_order=40.0))
+
+    def _log_notices(self, core) -> None:
+        rr = self.rr
+        fresh = min(core.notice_count - self._notice_seen, len(core.notices), 50)
+        self._notice_seen = core.notice_count
+        if fresh <= 0:
+            return
+        for ts, level, text in list(core.notices)[len(core.notices) - fresh:]:
+            lvl = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN}.get(level, rr.TextLogLevel.ERROR)
+            mark = "" if level == "info" else f"{level.upper()}: "
+            self.rec.log("/log/notices", rr.TextLog(f"{_clock(ts)} {mark}{text}", level=lvl))
+
+    def _log_metrics(self, core, now: float) -> None:
+        rr, rec = self.rr, self.rec
+        waiting = [r for r in core.open_rides.values() if r.cart_id is None]
+        rec.log("/metrics/rides_waiting", rr.Scalars(float(len(waiting))))
+        wait = float(np.mean([(now - r.queued_ts) * core.cfg.speedup for r in waiting])) if waiting else 0.0
+        rec.log("/metrics/wait_s", rr.Scalars(wait))
+        rec.log("/metrics/near_misses", rr.Scalars(float(core.counters.get("near_misses", 0))))
+        planned = getattr(core.planner, "planned", None)
+        ms = core.planner.planning_ms
+        if planned is not None and planned > self._plans_seen and ms:
+            fresh = ms[-min(planned - self._plans_seen, len(ms)):]
+            rec.log("/metrics/planning_ms", rr.Scalars(float(max(fresh))))  # the slowest route of the second
+            self._plans_seen = planned
+        busy, cpu = core.metrics.get("loop_busy_s"), time.process_time()
+        if busy is not None:
+            if self._busy is not None and now > self._busy[0]:
+                wall = now - self._busy[0]
+                rec.log("/metrics/loop_cpu_pct", rr.Scalars(100.0 * (busy - self._busy[1]) / wall))
+                rec.log("/metrics/process_cpu_pct", rr.Scalars(100.0 * (cpu - self._busy[2]) / wall))
+            self._busy = (now, busy, cpu)
+
+    def _log_panel(self, core, traffic, now: float, force: bool) -> None:
+        """The Carts table: every cart's mode, battery, where it is, its ride and rider; then the timed holds."""
+        rr = self.rr
+        lines = ["| cart | mode | battery | where | ride |", "|---|---|---|---|---|"]
+        for c in sorted(core.carts.values(), key=lambda c: c.cart_id):
+            st = c.state
+            where = where_text(self.course, *c.xy) if c.xy is not None else "-"
+            ride = core.open_rides.get(c.ride_id) if c.ride_id else None
+            what = "-"
+            if ride is not None:
+                what = f"{ride.ride_id}{' (' + ride.rider + ')' if ride.rider else ''}: {ride.pickup} → " \
+                       f"{ride.dropoff}, {ride.state}"
+            elif c.task:
+                what = c.task
+            battery = f"{st.battery:.0%}" if st else "-"
+            lines.append(f"| {c.cart_id} | {mode_text(st.mode if st else None, c.online)} | {battery} | {where} | "
+                         f"{what} |")
+        holds = self._holds
+        lines += ["", f"**Timed holds** ({len(holds)})" + ("" if holds else ": none")]
+        lines += [f"- {h}" for h in holds[:30]]
+        if len(holds) > 30:
+            lines.append(f"- … and {len(holds) - 30} more")
+        text = "\n".join(lines)
+        if self._changed("panel", text, force):
+            self.rec.log("/panel/carts", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+
+    def close(self, timeout_s: float = CLOSE_S) -> None:
+        """Flush and close the sinks, waiting at most ``timeout_s``: a viewer too slow to take the rest of the live
+        stream must not keep the dispatcher from stopping (the file then lacks its last moments)."""
+        done = threading.Event()
+
+        def finish():
+            try:
+                self.rec.flush(timeout_sec=timeout_s)
+                self.rec.disconnect()
+            except Exception as exc:  # never let a viewer problem block shutdown
+                log.warning("rerun: could not close the recording cleanly: %s", exc)
+            finally:
+                done.set()
+
+        threading.Thread(target=finish, name="rerun-close", daemon=True).start()
+        if not done.wait(timeout_s + 1.0):
+            log.warning("rerun: the live view did not drain within %.0f s (a slow viewer?); stopping anyway", timeout_s)
+            self.rr.unregister_shutdown()  # rerun's own exit handler would wait for it too
+
+
+def _clock(ts: float) -> str:
+    """Wall-clock time of day for the log (local time of the dispatcher's host)."""
+    return time.strftime("%H:%M:%S", time.localtime(ts))
+
+
+def _heading(cart) -> float:
+    if cart.pose is not None:
+        return cart.pose.heading
+    return cart.state.heading if cart.state is not None else 0.0
+
+
+def _same(a, b) -> bool:
+    try:
+        return bool(a == b)
+    except ValueError:  # numpy arrays
+        return np.array_equal(a, b)
+
+
+def _group_labels(xy: np.ndarray, texts: list[str], radius_m: float, fold: bool = False,
+                  most: int = 4) -> list[str]:
+    """One label per group of items linked by gaps of at most ``radius_m`` (the group's label goes on its first
+    item, the others get ""), so that carts parked together, or places side by side, do not pile their labels on
+    top of each other. Empty texts take no part. ``fold``: join the names in short (``charger-1 … charger-4``),
+    else one per line, at most ``most`` lines."""
+    from scipy.sparse.csgraph import connected_components
+
+    from planner.course import fold_names
+
+    labels = [""] * len(texts)
+    keep = np.array([i for i, t in enumerate(texts) if t], dtype=np.int64)
+    if not len(keep):
+        return labels
+    pts = xy[keep]
+    near = np.hypot(pts[:, None, 0] - pts[None, :, 0], pts[:, None, 1] - pts[None, :, 1]) <= radius_m
+    _, group = connected_components(near, directed=False)  # single link: close to any member joins
+    for g in np.unique(group):
+        members = keep[group == g]
+        names = [texts[j] for j in members]
+        if fold:
+            text = fold_names(names)
+        else:
+            text = "\n".join(names if len(names) <= most else [*names[:most - 1], f"… and {len(names) - most + 1} more"])
+        labels[int(members[0])] = text
+    return labels
+
+
+def check_grpc_address(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` for ``--rerun-grpc``: a loopback address (reach it from elsewhere through an SSH tunnel) and
+    a port nothing listens on yet. Raises ValueError saying what to use."""
+    import ipaddress
+    import socket
+
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--rerun-grpc {text!r}: use HOST:PORT, e.g. 127.0.0.1:9876")
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False
+    if not loopback:
+        raise ValueError(f"--rerun-grpc {text!r}: the live view serves the whole fleet to anyone who connects, so it "
+                         "binds only to this machine: use 127.0.0.1:PORT and reach it from elsewhere through an SSH "
+                         "tunnel (ssh -L PORT:127.0.0.1:PORT this-host)")
+    host = "127.0.0.1" if host == "localhost" else host
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as rerun's server binds: TIME_WAIT is no conflict
         try:
-            self.rec.flush()
-            self.rec.disconnect()
-        except Exception as exc:  # never let a viewer problem block shutdown
-            log.warning("rerun: could not close the recording cleanly: %s", exc)
+            s.bind((host, int(port)))
+        except OSError as exc:
+            raise ValueError(f"--rerun-grpc {text!r}: port {port} on {host} is already in use ({exc.strerror}): "
+                             "another dispatcher or a rerun viewer has it; pick another port") from None
+    return host, int(port)
+

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -185,21 +186,48 @@ class Course:
             raise CourseError(f"{self.source}: place {place.name!r} at cell ({r}, {c}) is on impassable {name}")
 
     def place(self, name: str) -> Place:
-        """The place called ``name``; an unknown name raises UnknownPlaceError listing the nearest names."""
-        try:
-            return self.places[name]
-        except KeyError:
-            raise UnknownPlaceError(name, self.name, self.suggest_places(name)) from None
+        """The place called ``name``, matched without regard to case, spaces, dashes or underscores ("Tee 7",
+        "TEE-7" and "tee_7" are ``tee-7``); an unknown name raises UnknownPlaceError listing the nearest names."""
+        place = self.places.get(name)
+        if place is None:
+            place = self._place_keys.get(_place_key(name))
+        if place is None:
+            raise UnknownPlaceError(name, self.name, self.suggest_places(name), self.place_summary())
+        return place
+
+    @cached_property
+    def _place_keys(self) -> dict[str, Place]:
+        keys: dict[str, list[Place]] = {}
+        for place in self.places.values():
+            keys.setdefault(_place_key(place.name), []).append(place)
+        return {k: v[0] for k, v in keys.items() if len(v) == 1}  # an ambiguous spelling matches nothing
 
     def suggest_places(self, name: str, n: int = 3) -> list[str]:
-        """Valid place names closest to ``name`` (by spelling), at most ``n``; never empty if places exist."""
-        names = sorted(self.places)
-        close = difflib.get_close_matches(name, names, n=n, cutoff=0.5)
-        if not close:
-            lowered = {x.lower(): x for x in names}
-            close = difflib.get_close_matches(name.lower(), list(lowered), n=n, cutoff=0.0)
-            close = [lowered[x] for x in close]
-        return close
+        """Valid place names spelled like ``name``, closest first, at most ``n`` (empty when none is close)."""
+        by_key = {_place_key(p): p for p in sorted(self.places)}
+        close = difflib.get_close_matches(_place_key(name), list(by_key), n=n, cutoff=0.6)
+        return [by_key[k] for k in close]
+
+    def place_summary(self, limit: int = 12) -> str:
+        """The course's place names in short: numbered runs folded ("tee-1 … tee-9"), e.g. for an error message."""
+        return fold_names(list(self.places), limit)
+
+    def nearest_place(self, x: float, y: float) -> tuple[Place, float] | None:
+        """The named place nearest to course metres (x, y) and its distance in metres (None: no places)."""
+        if not self.places:
+            return None
+        xy = self._place_xy
+        d = np.hypot(xy[:, 0] - x, xy[:, 1] - y)
+        i = int(np.argmin(d))
+        return self._place_list[i], float(d[i])
+
+    @cached_property
+    def _place_list(self) -> list[Place]:
+        return list(self.places.values())
+
+    @cached_property
+    def _place_xy(self) -> np.ndarray:
+        return np.array([self.cell_to_xy(*p.cell) for p in self._place_list], dtype=float).reshape(-1, 2)
 
     def places_of_kind(self, kind: str) -> list[Place]:
         return [p for p in self.places.values() if p.kind == kind]
@@ -221,6 +249,33 @@ class Course:
 
 
 # --- files -------------------------------------------------------------------------------------------------
+def fold_names(names: list[str], limit: int = 12) -> str:
+    """Names in short, sorted, with numbered runs folded: ``clubhouse, charger-1 … charger-4, tee-1 … tee-9``."""
+    runs: dict[str, list[int]] = {}
+    single: list[str] = []
+    for name in names:
+        m = re.fullmatch(r"(.*?)(\d+)", name)
+        if m:
+            runs.setdefault(m.group(1), []).append(int(m.group(2)))
+        else:
+            single.append(name)
+    parts = sorted(single)
+    for prefix, nums in sorted(runs.items()):
+        nums.sort()
+        if len(nums) == 1:
+            parts.append(f"{prefix}{nums[0]}")
+        elif nums == list(range(nums[0], nums[-1] + 1)):
+            parts.append(f"{prefix}{nums[0]}{', ' if len(nums) == 2 else ' … '}{prefix}{nums[-1]}")
+        else:
+            parts.append(", ".join(f"{prefix}{n}" for n in nums))
+    return ", ".join(parts[:limit]) + (", …" if len(parts) > limit else "")
+
+
+def _place_key(name: str) -> str:
+    """How place names are compared: lower case, letters and digits only ("Tee 7" -> "tee7")."""
+    return re.sub(r"[^0-9a-z]", "", str(name).lower())
+
+
 def _parse_color(value: Any, where: str) -> tuple[int, int, int]:
     if isinstance(value, str) and len(value) == 7 and value.startswith("#"):
         try:

@@ -18,12 +18,13 @@ class CourseError(PlannerError):
 class UnknownPlaceError(CourseError, KeyError):
     """A place name that the course does not define. ``suggestions`` holds the nearest valid names."""
 
-    def __init__(self, name: str, course: str, suggestions: list[str]):
+    def __init__(self, name: str, course: str, suggestions: list[str], places: str = ""):
         self.name = name
         self.course = course
         self.suggestions = suggestions
         hint = f"; did you mean {', '.join(suggestions)}?" if suggestions else ""
-        super().__init__(f"course {course!r} has no place {name!r}{hint}")
+        known = f" (places: {places})" if places and not suggestions else ""
+        super().__init__(f"course {course!r} has no place {name!r}{hint}{known}")
 
     def __str__(self) -> str:  # KeyError would otherwise quote the message
         return self.args[0]

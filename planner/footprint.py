@@ -89,8 +89,7 @@ class PlanningGrid:
 
     def cell_of(self, name: str) -> Cell:
         """The (row, col) to plan to for a place name (snapped); unknown names raise UnknownPlaceError."""
-        self.course.place(name)
-        return self.place_cells[name]
+        return self.place_cells[self.course.place(name).name]
 
     def snap(self, cell: Cell) -> Cell:
         """The nearest reachable (main-network) cell to any (row, col), e.g. a cart's measured position."""

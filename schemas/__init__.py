@@ -48,13 +48,14 @@ from .messages import (
     Stop,
 )
 from .stamp import Stamper
+from .typed import LOCATION_FORMS, location_argv, parse_location
 
 __all__ = [
-    "CART_MODES", "ERROR_LEVELS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS", "ORDER_STATUSES",
+    "CART_MODES", "ERROR_LEVELS", "LOCATION_FORMS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS", "ORDER_STATUSES",
     "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES", "STOP_ACTIONS", "TERMINAL_RIDE_STATES",
     "CartState", "CartSummary", "ErrorItem", "FleetStatus", "FleetStatusQuery", "HistoryItem", "Incident",
     "InvalidIdError", "Keys", "Location", "Message", "NotMsgpackError", "Order", "PayloadTooLargeError", "Pose",
     "RideAccepted", "RideCancel", "RideEvent", "RideRejected", "RideRequest", "RideStatus", "RideStatusQuery",
     "RideSummary", "SchemaError", "Stamper", "Stop", "UnknownTypeError", "VersionError", "check_id", "decode",
-    "encode",
+    "encode", "location_argv", "parse_location",
 ]

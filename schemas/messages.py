@@ -26,6 +26,7 @@ from .fields import (
     floats,
     integer,
     opt,
+    point2,
     points2,
     real,
     secret,
@@ -239,7 +240,8 @@ class HistoryItem(Struct):
 
 @structure
 class CartSummary(Struct):
-    """One cart in a FleetStatus. Position in course metres; battery 0..1; None where unknown."""
+    """One cart in a FleetStatus. Position in course metres; battery 0..1; None where unknown. ``place`` is the
+    course's named place nearest to the cart and ``place_m`` its distance in metres."""
 
     cart_id: str = spec(check_id)
     online: bool = spec(boolean)
@@ -253,11 +255,13 @@ class CartSummary(Struct):
     order_id: str | None = spec(opt(check_id), None)
     last_seen_ts: float | None = spec(opt(TS), None)
     odometer_m: float | None = spec(opt(real(0.0, 1.0e9)), None)
+    place: str | None = spec(opt(text(64)), None)
+    place_m: float | None = spec(opt(real(0.0, 1.0e7)), None)
 
 
 @structure
 class RideSummary(Struct):
-    """One ride in a FleetStatus."""
+    """One ride in a FleetStatus. ``rider``: the name the rider gave, if any."""
 
     ride_id: str = spec(check_id)
     state: str = spec(choice(*RIDE_STATES))
@@ -266,6 +270,7 @@ class RideSummary(Struct):
     dropoff: Location = spec(check_location)
     eta_s: float | None = spec(opt(SECONDS), None)
     created_ts: float = spec(TS, 0.0)
+    rider: str | None = spec(opt(text(64)), None)
 
 
 @structure
@@ -324,7 +329,9 @@ class RideRequest(Message):
 @message("ride_accepted")
 class RideAccepted(Message):
     """The ride is accepted (and journaled). ``cart_id`` is None while queued; ``eta_s`` is the expected wait
-    until pickup in seconds; ``queue_position`` counts rides ahead (0 = next) while queued."""
+    until pickup in seconds; ``queue_position`` counts rides ahead (0 = next) while queued. ``pickup_xy`` and
+    ``dropoff_xy`` are where the cart will stop, course metres: a point asked for on ground a cart cannot stand
+    on (a green, beside a tree) is moved to the nearest ground it can reach."""
 
     request_id: str = spec(check_id)
     ride_id: str = spec(check_id)
@@ -332,6 +339,8 @@ class RideAccepted(Message):
     cart_id: str | None = spec(opt(check_id), None)
     eta_s: float | None = spec(opt(SECONDS), None)
     queue_position: int | None = spec(opt(integer(0, 1_000_000)), None)
+    pickup_xy: tuple[float, float] | None = spec(opt(point2), None)
+    dropoff_xy: tuple[float, float] | None = spec(opt(point2), None)
 
 
 @message("ride_rejected")
@@ -365,7 +374,7 @@ class RideStatusQuery(Message):
 
 @message("ride_status")
 class RideStatus(Message):
-    """A ride's current state and its history of transitions."""
+    """A ride's current state and its history of transitions. ``rider``: the name the rider gave, if any."""
 
     ride_id: str = spec(check_id)
     request_id: str = spec(check_id)
@@ -379,6 +388,7 @@ class RideStatus(Message):
     updated_ts: float = spec(TS, 0.0)
     reason: str | None = spec(opt(text(500)), None)
     history: tuple[HistoryItem, ...] = spec(array(struct_check(HistoryItem), 200), ())
+    rider: str | None = spec(opt(text(64)), None)
 
 
 @message("ride_event")

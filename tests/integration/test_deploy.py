@@ -353,6 +353,9 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
         wait_until(lambda: k.dispatcher_alive in c1_dispatcher.seen(), 10, "cart-01 to see the dispatcher")
         assert tokens(c1rx, k.dispatcher_alive) == [k.dispatcher_alive]
         assert tokens(kiosk, k.all_carts_alive, timeout=1.0) == [], "the kiosk could list the carts"
+        # a cart may ask for its own token (is another agent running as me?), not for another cart's
+        assert tokens(c1rx, k.cart_alive("cart-01")) == [k.cart_alive("cart-01")]
+        assert tokens(c1rx, k.cart_alive("cart-02"), timeout=1.0) == [], "a cart could see another cart's token"
         disp_token.undeclare()
         wait_until(lambda: k.dispatcher_alive in c1_dispatcher.seen("DELETE"), 10, "the dispatcher's token to go")
 

@@ -93,19 +93,21 @@ def test_the_recording_verifies_and_shows_map_poses_and_routes(recorded_run):
     from rerun.chunk import RrdReader
 
     entities = set(RrdReader(str(rrd)).stream().collect().schema().entity_paths())
-    assert {"/map", "/fleet/carts", "/fleet/routes", "/events"} <= entities
-    labels, strips, routes = set(), 0, 0
+    assert {"/map", "/places", "/legend", "/fleet/carts", "/fleet/routes", "/log/rides"} <= entities
+    assert len(RrdReader(str(rrd)).blueprints()) == 1, "the recording carries its layout"
+    labels, markers, routes = set(), 0, 0
     for chunk in RrdReader(str(rrd)).stream().filter(content="/fleet/**"):
         batch = chunk.to_record_batch()
         names = batch.schema.names
-        if chunk.entity_path == "/fleet/carts" and "LineStrips2D:labels" in names:
-            for row in batch.column("LineStrips2D:labels").to_pylist():
-                labels.update(str(v).split()[0] for v in row or [])
-            strips += batch.num_rows
+        if chunk.entity_path == "/fleet/carts" and "Points2D:labels" in names:
+            for row in batch.column("Points2D:labels").to_pylist():
+                labels.update(line.split()[0] for v in row or [] for line in str(v).split("\n")
+                              if line.startswith("cart-"))
+            markers += batch.num_rows
         if chunk.entity_path == "/fleet/routes" and "LineStrips2D:strips" in names:
             routes += sum(len(r or []) for r in batch.column("LineStrips2D:strips").to_pylist())
     assert {"cart-01", "cart-02", "cart-03"} <= labels
-    assert strips >= 50  # cart boxes logged every tick
+    assert markers >= 50  # carts logged whenever they moved
     assert routes >= 10  # at least one route per ride
 
 

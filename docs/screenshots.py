@@ -1,0 +1,206 @@
+"""Screenshots of the operator's view, live and recorded, as a person sees them: ``make screenshots``.
+
+    .venv/bin/python docs/screenshots.py [--out docs/images] [--carts 8] [--keep DIR]
+
+It runs ``fleet-demo`` with a recording (``--rrd``) and a live view (``--rerun-grpc``), opens the rerun web viewer
+in headless Chromium (Debian's ``/usr/bin/chromium``, driven by playwright from the ``docs`` extra; playwright's
+own browser download is not used) and saves:
+
+- ``live-view.png``: the viewer connected to the running dispatcher, once the fleet is busy;
+- ``live-view-zoomed.png``: the same, zoomed in on the clubhouse (the carts' true outlines);
+- ``recording.png``: the recording, opened after the demo was stopped (it ends at that moment).
+
+Everything stays on this machine: the viewer's servers and the recording's file server bind 127.0.0.1, rerun runs
+with its analytics off (:mod:`dispatcher.viewer`), and the browser is refused every request to another host.
+The machine is slow under a software renderer: the script waits for the picture to settle, which takes minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import re
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+import time
+import urllib.parse
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from dispatcher.launch import Process, free_port, wait_until  # noqa: E402
+from dispatcher.viewer import config_home, disable_analytics, private_env, rerun_binary  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
+VIEWPORT = {"width": 1600, "height": 900}
+BUSY_CARTS = 5  # take the live screenshot once this many carts have a job
+
+
+def log(text: str) -> None:
+    print(f"[screenshots] {text}", flush=True)
+
+
+class QuietFiles(SimpleHTTPRequestHandler):
+    """Serves the recording to the web viewer (which fetches it from another port: CORS)."""
+
+    def end_headers(self):
+        self.send_header("Access-Control-Allow-Origin", "*")
+        super().end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
+def only_local(route) -> None:
+    host = urllib.parse.urlparse(route.request.url).hostname
+    if host in ("127.0.0.1", "localhost"):
+        route.continue_()
+    else:
+        route.abort()
+
+
+def settle(page, path: Path, clip: dict, max_s: float, every_s: float = 10.0) -> None:
+    """Screenshot ``page`` into ``path`` once ``clip`` (the course view) looks the same twice in a row."""
+    last = None
+    deadline = time.monotonic() + max_s
+    while True:
+        time.sleep(every_s)
+        shot = page.screenshot(clip=clip, timeout=1_200_000)
+        if shot == last or time.monotonic() > deadline:
+            break
+        last = shot
+    page.screenshot(path=str(path), timeout=600_000)
+
+
+TOP_BAR, TIME_BAR, TITLE = 36, 32, 24  # pixels of the viewer's top panel, time panel and a view's title bar
+
+
+def course_rect() -> tuple[float, float, float, float]:
+    """(x, y, width, height) of the course view's drawing area on the page, from the layout's shares
+    (dispatcher.viz.blueprint: left column 1.9 of 2.9, course 5.2 of 6.2 of it)."""
+    width = VIEWPORT["width"] * 1.9 / 2.9
+    height = (VIEWPORT["height"] - TOP_BAR - TIME_BAR) * 5.2 / 6.2 - TITLE
+    return 0.0, TOP_BAR + TITLE, width, height
+
+
+def course_clip() -> dict:
+    x, y, w, h = course_rect()
+    return {"x": x, "y": y, "width": w, "height": h}
+
+
+def zoom_on(page, x_frac: float, y_frac: float, steps: int = 10) -> None:
+    """Zoom the course view in around a point given as fractions of the map (0, 0 = top left)."""
+    x0, y0, w, h = course_rect()
+    scale = min(w / 1000.0, h / 720.0)  # the default course is 1000 x 720 m, drawn centred
+    x = x0 + (w - 1000.0 * scale) / 2 + 1000.0 * scale * x_frac
+    y = y0 + (h - 720.0 * scale) / 2 + 720.0 * scale * y_frac
+    page.mouse.move(x, y)
+    for _ in range(steps):
+        page.mouse.wheel(0, -300)
+        time.sleep(1.5)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default=str(ROOT / "docs" / "images"), help="where the PNGs go (default docs/images)")
+    p.add_argument("--carts", type=int, default=8, help="carts in the demo (default 8)")
+    p.add_argument("--keep", help="keep the demo's recording and logs in this directory")
+    args = p.parse_args(argv)
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        print("screenshots: playwright is missing: pip install -e '.[docs]' (make screenshots does it)", file=sys.stderr)
+        return 2
+    if not Path(CHROMIUM).exists():
+        print(f"screenshots: {CHROMIUM} is missing: apt-get install chromium", file=sys.stderr)
+        return 2
+    binary = rerun_binary()
+    if binary is None:
+        print("screenshots: the rerun viewer is missing: pip install -e '.[viz]'", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="fairway-shots-"))
+    work.mkdir(parents=True, exist_ok=True)
+    rrd = work / "fleet.rrd"
+    grpc, web = free_port(), free_port()
+    disable_analytics(binary, config_home())
+    procs: list[Process] = []
+    httpd = None
+    try:
+        demo = Process("fleet-demo", ["fleet-demo", "--carts", str(args.carts), "--rides", "5000", "--speedup", "10",
+                                      "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--rrd", str(rrd),
+                                      "--rerun-grpc",
+                                      f"127.0.0.1:{grpc}", "--workdir", str(work / "demo")], work / "demo.log",
+                       env=private_env())
+        procs.append(demo)
+        log(f"demo started (log {demo.log_path}); waiting for the dispatcher")
+        demo.wait_log("live view:", 300)
+        viewer = Process("rerun-web", [binary, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
+                                       f"rerun+http://127.0.0.1:{grpc}/proxy"], work / "viewer.log",
+                         env=private_env())
+        procs.append(viewer)
+        viewer.wait_log("Hosting a web-viewer", 60)
+        log(f"waiting until {BUSY_CARTS} carts have a job")
+        wait_until(lambda: busy_carts(demo.log_text()) >= BUSY_CARTS or not demo.alive(), 900, "a busy fleet", 1.0)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
+            try:
+                page = browser.new_page(viewport=VIEWPORT)
+                page.route("**/*", only_local)
+                live = f"rerun+http://127.0.0.1:{grpc}/proxy"
+                page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(live, safe='')}")
+                log("live view: loading (a software renderer is slow: minutes)")
+                time.sleep(30)
+                page.screenshot(timeout=1_200_000)  # returns once the viewer draws frames again
+                time.sleep(30)
+                page.screenshot(path=str(out / "live-view.png"), timeout=600_000)
+                log(f"wrote {out / 'live-view.png'}")
+                zoom_on(page, 0.5, 0.88)
+                time.sleep(20)
+                page.screenshot(path=str(out / "live-view-zoomed.png"), timeout=600_000)
+                log(f"wrote {out / 'live-view-zoomed.png'}")
+                page.close()
+                demo.signal(signal.SIGINT)  # the demo stops every process: the recording ends here
+                wait_until(lambda: not demo.alive(), 120, "the demo to stop", 0.5)
+                log(f"demo stopped; recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+                httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietFiles, directory=str(work)))
+                threading.Thread(target=httpd.serve_forever, daemon=True).start()
+                url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}"
+                page = browser.new_page(viewport=VIEWPORT)
+                page.route("**/*", only_local)
+                page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
+                log("recording: loading, waiting for the picture to settle")
+                settle(page, out / "recording.png", course_clip(), max_s=600)
+                log(f"wrote {out / 'recording.png'}")
+            finally:
+                browser.close()
+    finally:
+        if httpd is not None:
+            httpd.shutdown()
+        for proc in reversed(procs):
+            proc.stop()
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+def busy_carts(text: str) -> int:
+    """Carts with a job in the demo's latest fleet line ("carts: 3 driving, 1 dwelling, 2 idle")."""
+    lines = re.findall(r"\| carts: (.*)", text)
+    if not lines:
+        return 0
+    return sum(int(n) for n, mode in re.findall(r"(\d+) (\w+)", lines[-1]) if mode in ("driving", "dwelling",
+                                                                                        "waiting", "charging"))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

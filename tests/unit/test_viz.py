@@ -1,0 +1,241 @@
+"""The operator's view (dispatcher.viz): what a recording holds, read back with rerun's own reader.
+
+No network: the real dispatcher core and cart cores (tests/unit/fleet_sim.py) drive a FleetViz that writes an
+.rrd file, which is read back with ``rerun.chunk.RrdReader`` (the blueprint store and the recording).
+"""
+
+from __future__ import annotations
+
+import socket
+
+import pyarrow as pa
+import pytest
+
+from dispatcher import viz
+from dispatcher.core import PublishEvent
+from dispatcher.edge import TwinWatch
+
+from .fleet_sim import Fleet
+
+rr_chunk = pytest.importorskip("rerun.chunk")
+
+
+def run_fleet(tmp_path, steps: int = 300, rides=(("a", "d"), ("c", "b"))):
+    """Three carts, two rides, the viz ticking with the core; returns (fleet, viz, path of the recording)."""
+    f = Fleet({"cart-01": "a", "cart-02": "clubhouse", "cart-03": "d"}, speedup=20.0)
+    path = tmp_path / "fleet.rrd"
+    v = viz.FleetViz(f.course, rrd_path=str(path), speedup=f.speedup)
+    for i, (a, b) in enumerate(rides):
+        acc = f.request(a, b, f"r{i}")
+        f.core.rides[acc.ride_id].rider = f"Rider {i}"
+    done = 0
+    for _ in range(steps):
+        f.step(0.1)
+        for batch in f.batches[done:]:  # what the edge does with the core's ride events
+            for c in batch:
+                if isinstance(c, PublishEvent):
+                    v.event(c.event, f.t, f.core.rides.get(c.event.ride_id))
+        done = len(f.batches)
+        v.log_tick(f.core, f.t)
+    return f, v, path
+
+
+def columns(chunk) -> dict:
+    """A chunk's columns by name, timestamps as int64 nanoseconds."""
+    batch = chunk.to_record_batch()
+    cols = {n: batch.column(n) for n in batch.schema.names}
+    return {n: c.cast(pa.int64()) if pa.types.is_timestamp(c.type) else c for n, c in cols.items()}
+
+
+def rows(path, entity: str) -> list[dict]:
+    """Every row logged to ``entity``, as dicts of column -> value, oldest first."""
+    out = []
+    for chunk in rr_chunk.RrdReader(str(path)).stream().filter(content=entity):
+        if chunk.entity_path != entity:
+            continue
+        cols = columns(chunk)
+        for i in range(chunk.to_record_batch().num_rows):
+            out.append({n: c[i].as_py() for n, c in cols.items()})
+    return sorted(out, key=lambda r: r.get("wall") or 0)
+
+
+def blueprint_rows(path) -> list[tuple[str, dict]]:
+    reader = rr_chunk.RrdReader(str(path))
+    stores = reader.blueprints()
+    assert len(stores) == 1, "the recording must carry its layout"
+    out = []
+    for chunk in reader.stream(store=stores[0]):
+        cols = columns(chunk)
+        for i in range(chunk.to_record_batch().num_rows):
+            out.append((chunk.entity_path, {n: c[i].as_py() for n, c in cols.items()}))
+    return out
+
+
+def matches(expr: str, path: str) -> bool:
+    """A rerun view-contents expression (``/a/**`` or an exact path) matches the entity path."""
+    expr = expr.strip().lstrip("+ ").strip()
+    if expr.endswith("/**"):
+        base = expr[:-3]
+        return path == base or path.startswith(base + "/")
+    return path == expr
+
+
+def course_view(path) -> list[str]:
+    """The content expressions of the view called Course in the recording's blueprint."""
+    bp = blueprint_rows(path)
+    names = {e: r for e, r in bp if any(k.endswith(":display_name") for k in r)}
+    course = [e for e, r in names.items() if any(v == ["Course"] for k, v in r.items() if k.endswith(":display_name"))]
+    assert course, f"no view called Course in the blueprint: {sorted(names)}"
+    view_id = course[0].rsplit("/", 1)[-1]
+    exprs = []
+    for entity, r in bp:
+        if entity == f"/view/{view_id}/ViewContents":
+            for k, v in r.items():
+                if k.endswith(":query") and v:
+                    exprs += v
+    assert exprs, "the Course view has no contents"
+    return exprs
+
+
+def test_a_recording_opens_with_the_course_view_holding_map_carts_routes_and_rides(tmp_path):
+    _f, v, path = run_fleet(tmp_path)
+    v.close()
+    exprs = course_view(path)
+    for entity in ("/map", "/places", "/fleet/carts", "/fleet/routes", "/rides/pickups", "/rides/dropoffs",
+                   "/traffic/reservations", "/traffic/holds", "/incidents"):
+        assert any(matches(e, entity) for e in exprs), (entity, exprs)
+    carts = rows(path, "/fleet/carts")
+    labels = {line.split()[0] for r in carts for text in (r.get("Points2D:labels") or []) for line in text.split("\n")
+              if line.startswith("cart-")}
+    assert labels == {"cart-01", "cart-02", "cart-03"}
+    # every cart is drawn as one row: rim (with the label), marker, heading and true outline together
+    last = carts[-1]
+    assert len(last["Points2D:positions"]) == 6 and len(last["Arrows2D:vectors"]) == 3
+    assert len(last["LineStrips2D:strips"]) == 3
+    assert all(r < 0 for r in last["Points2D:radii"]), "markers must have a fixed size on screen (UI points)"
+    assert rows(path, "/fleet/routes"), "routes of the rides"
+    texts = [r["TextLog:text"] for r in rows(path, "/log/rides")]
+    texts = [t[0] for t in texts]
+    assert any("Rider 0" in t and "a → d" in t and "cart-" in t for t in texts), texts[:5]
+
+
+def test_the_legend_and_place_names_are_in_the_recording(tmp_path):
+    f, v, path = run_fleet(tmp_path, steps=5, rides=())
+    v.close()
+    labels = [label for label in rows(path, "/places")[-1]["Points2D:labels"] if label]
+    assert "b" in labels and "c" in labels
+    assert "charger-1, charger-2" in labels  # side by side: one label for both
+    carts = [label for label in rows(path, "/fleet/carts")[-1]["Points2D:labels"] if label]
+    # a place where carts stand is named in their label, not twice
+    assert any(label.startswith("at a\n") for label in carts) and "a" not in labels
+    img = viz.legend_image(f.course)
+    assert img.shape[1] > 3 * img.shape[0], "a wide legend under the course view"
+
+
+def test_idle_carts_are_not_logged_again_every_tick(tmp_path):
+    f = Fleet({"cart-01": "a", "cart-02": "b"}, speedup=20.0)
+    path = tmp_path / "idle.rrd"
+    v = viz.FleetViz(f.course, rrd_path=str(path))
+    t0 = f.t
+    for _ in range(60):  # 6 s: nothing moves, no keyframe is due (KEYFRAME_S = 10)
+        f.step(0.1)
+        v.log_tick(f.core, f.t)
+    v.close()
+    assert f.t - t0 < viz.KEYFRAME_S
+    assert len(rows(path, "/fleet/carts")) == 1
+    assert len(rows(path, "/fleet/routes")) == 1
+    assert len(rows(path, "/metrics/rides_waiting")) <= 6 / viz.METRICS_S + 1
+
+
+class NoWalk(dict):
+    """A dict that fails the test when walked: the viz must not look at every ride the core remembers."""
+
+    def _fail(self, *args):
+        raise AssertionError("log_tick walked core.rides (finished rides included)")
+
+    values = items = keys = __iter__ = _fail
+
+
+def test_a_tick_walks_the_open_rides_not_the_finished_ones(tmp_path):
+    f = Fleet({"cart-01": "a"}, speedup=20.0)
+    v = viz.FleetViz(f.course, rrd_path=str(tmp_path / "walk.rrd"))
+    f.request("a", "d", "r1")
+    f.core.rides = NoWalk(f.core.rides)
+    for _ in range(30):
+        f.step(0.1)
+        v.log_tick(f.core, f.t)
+    v.close()
+
+
+def test_carts_parked_together_share_one_label_naming_their_place(tmp_path):
+    f = Fleet({"cart-01": "a"}, speedup=20.0)
+    v = viz.FleetViz(f.course, rrd_path=str(tmp_path / "labels.rrd"))
+    xy = viz.np.array([[20.5, 20.5], [26.5, 20.5], [300.0, 20.0]])
+    labels, hidden = v._cart_labels(xy, ["cart-01 idle", "cart-02 idle", "cart-03 driving"])
+    assert labels[1] == "" and "cart-01 idle\ncart-02 idle" in labels[0] and labels[2] == "cart-03 driving"
+    assert labels[0].startswith("at a\n") and hidden == frozenset({"a"})
+    v.close()
+
+
+def test_ride_lines_say_who_from_where_to_where_which_cart_and_the_wait():
+    f = Fleet({"cart-01": "b"}, speedup=10.0)
+    acc = f.request("a", "d", "r1", passengers=2)
+    ride = f.core.rides[acc.ride_id]
+    ride.rider = "Ito"
+    f.run_until(lambda: ride.state == "completed", 600)
+    lines = {}
+    for e in f.events[ride.ride_id]:
+        at = next(t for s, t in ride.history if s == e.state)
+        lines[e.state] = viz.ride_line(ride, e, 10.0, at)
+    head = f"{ride.ride_id} Ito (2) a → d: "
+    assert lines["requested"] is None and lines["to_pickup"] is None  # steps that follow another at once
+    assert lines["assigned"].startswith(head + "cart-01 assigned, pickup in ")
+    picked, done = (next(t for s, t in ride.history if s == k) for k in ("boarding", "completed"))
+    waited = round((picked - ride.created_ts) * 10.0)
+    assert lines["boarding"] == head + f"picked up by cart-01 after waiting {waited} s"
+    assert lines["completed"] == head + f"dropped off by cart-01: waited {waited} s, rode {round((done - picked) * 10.0)} s"
+
+
+def test_the_live_view_binds_only_loopback_and_refuses_a_port_in_use():
+    with pytest.raises(ValueError, match="binds only to this machine"):
+        viz.check_grpc_address("0.0.0.0:9876")
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        viz.check_grpc_address("127.0.0.1:abc")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(ValueError, match="already in use"):
+            viz.check_grpc_address(f"127.0.0.1:{port}")
+    assert viz.check_grpc_address(f"localhost:{port}") == ("127.0.0.1", port)
+
+
+def test_two_agents_with_one_cart_id_are_told_apart_from_a_restart():
+    w = TwinWatch(window_s=10.0)
+    assert w.check("cart-01", "aaa", 0.0) == (True, None)
+    assert w.check("cart-01", "aaa", 1.0) == (True, None)
+    assert w.check("cart-01", "bbb", 2.0) == (True, None)  # a restart, as far as anyone can tell yet
+    assert w.check("cart-01", "bbb", 3.0) == (True, None)
+    assert w.check("cart-01", "aaa", 3.5) == (True, "aaa")  # the old one still reports: two agents
+    assert w.check("cart-01", "bbb", 4.0) == (False, None)  # the newcomer is refused, told once
+    assert w.check("cart-01", "aaa", 4.5) == (True, None)
+    assert w.check("cart-01", "bbb", 30.0) == (True, None)  # the first one has gone quiet: the other is the cart
+    assert w.check("cart-02", "ccc", 30.0) == (True, None)
+
+
+def test_every_fleet_status_counter_is_explained_in_the_protocol():
+    """docs/protocol.md says what each counter of FleetStatus counts: every name the dispatcher counts under."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    code = "\n".join(p.read_text() for p in (root / "dispatcher").glob("*.py"))
+    names = set(re.findall(r"\bcount\(\"([a-z_]+)\"", code)) | set(re.findall(r"_count\(\"([a-z_]+)\"", code))
+    names |= {"carts_online", "rides_waiting", "rides_completed", "rides_cancelled", "rides_failed"}
+    assert len(names) > 20, names
+    doc = (root / "docs" / "protocol.md").read_text()
+    table = doc[doc.index("| counter | counts |"):]
+    table = table[:table.index("\n\n")]
+    documented = set(re.findall(r"`([a-z_]+)`", table))
+    assert names - documented == set(), f"counters without a definition in docs/protocol.md: {names - documented}"
+    assert "rejected_<code>" in table
