@@ -8,7 +8,8 @@ the file embeds the blueprint):
   holds, open rides' pickups and drop-offs, near misses and incidents; the **legend** under it;
 - right: **Rides and notices** (text log) and **Carts** (a table: mode, battery, where, ride and rider; the timed
   holds), and time series: rides waiting and near misses, the wait of waiting rides, route
-  planning time, the CPU of the dispatcher's main loop (and of its whole process: zenoh and rerun threads too).
+  planning time, how busy the dispatcher's main loop is (share of wall time it spends working; on a loaded machine
+  that includes waiting for a core) and the CPU of its whole process (zenoh and rerun threads too).
 
 Entities, in map pixel coordinates (x = course x / resolution, y = rows - course y / resolution: the map image and
 everything on it share one 2-D space; image y points down, so a heading is drawn with its sign flipped):
@@ -29,8 +30,8 @@ everything on it share one 2-D space; image y points down, so a heading is drawn
 - ``/metrics/*``: Scalars (units in the names: ``_s`` simulated seconds, ``_ms`` milliseconds, ``_pct`` percent).
 
 Timeline: ``wall`` (unix time); the viewer follows the newest data (a recording opens at its end). Markers, lines and arrows have radii in UI points, so carts can be found at full
-zoom-out. Each tick logs only what changed since the last one (positions, modes, routes, the reservation table,
-open rides, incidents), walking the carts and the open rides only, never the finished rides the core keeps; the
+zoom-out. Each tick logs only what changed since the last one (positions, modes, routes, the reservation table at
+most twice a second, open rides, incidents), walking the carts and the open rides only, never the finished rides the core keeps; the
 whole picture is logged again every KEYFRAME_S, so a viewer that connects after the server dropped old data
 (its memory limit) still sees everything. rerun is imported only when a sink is asked for, so a dispatcher
 without ``--rrd``/``--rerun-grpc`` never loads it.
@@ -61,6 +62,7 @@ NEAR_PLACE_M = 60.0  # a labelled cart this close to a named place names it in i
 KEYFRAME_S = 10.0  # everything is logged again this often (wall seconds)
 CLOSE_S = 3.0  # at most this long to flush the sinks when the dispatcher stops (wall seconds)
 METRICS_S = 1.0  # time series and the Carts table at most this often (wall seconds)
+TRAFFIC_S = 0.5  # the reservation table (long trajectories, often revised) at most this often (wall seconds)
 LABELS_S = 0.5  # carts are regrouped for their labels at most this often, unless a mode changes (wall seconds)
 ORDER_COLORS = {"ride": (0, 230, 255), "charge": (255, 230, 40)}
 OTHER_ORDER = (235, 235, 235)  # park and make-way orders
@@ -134,7 +136,7 @@ def blueprint(course, legend_size: tuple[int, int] | None = None):
         rrb.Horizontal(series("Rides waiting, near misses", "/metrics/rides_waiting", "/metrics/near_misses"),
                        series("Mean wait (sim. s)", "/metrics/wait_s")),
         rrb.Horizontal(series("Route planning (ms)", "/metrics/planning_ms"),
-                       series("CPU (% of a core)", "/metrics/loop_cpu_pct", "/metrics/process_cpu_pct")),
+                       series("Loop busy, CPU (%)", "/metrics/loop_busy_pct", "/metrics/process_cpu_pct")),
         row_shares=[1.6, 1.0, 1.0])
     left = rrb.Vertical(course_view, legend, row_shares=[5.2, 1.0])
     return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[1.9, 1.0]),
@@ -224,6 +226,7 @@ class FleetViz:
         self._seen: dict[str, object] = {}  # what was logged last, per entity group
         self._next_keyframe = 0.0
         self._next_metrics = 0.0
+        self._next_traffic = 0.0
         self._near_seen = 0
         self._notice_seen = 0
         self._plans_seen = 0
@@ -399,7 +402,9 @@ class FleetViz:
         """Reservations (the future part of every planned trajectory, and its timed holds) and near misses."""
         rr = self.rr
         table = traffic.table
-        if self._changed("table", table.version, force):
+        due = force or now >= self._next_traffic
+        if due and self._changed("table", table.version, force):
+            self._next_traffic = now + TRAFFIC_S
             t_now = traffic.fleet_time(now)
             strips, labels, holds, hold_labels = [], [], [], []
             for owner, traj in table.trajectories.items():
@@ -473,7 +478,7 @@ class FleetViz:
         if busy is not None:
             if self._busy is not None and now > self._busy[0]:
                 wall = now - self._busy[0]
-                rec.log("/metrics/loop_cpu_pct", rr.Scalars(100.0 * (busy - self._busy[1]) / wall))
+                rec.log("/metrics/loop_busy_pct", rr.Scalars(100.0 * (busy - self._busy[1]) / wall))
                 rec.log("/metrics/process_cpu_pct", rr.Scalars(100.0 * (cpu - self._busy[2]) / wall))
             self._busy = (now, busy, cpu)
 

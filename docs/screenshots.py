@@ -2,13 +2,13 @@
 
     .venv/bin/python docs/screenshots.py [--out docs/images] [--carts 8] [--keep DIR]
 
-It runs ``fleet-demo`` with a recording (``--rrd``) and a live view (``--rerun-grpc``), opens the rerun web viewer
-in headless Chromium (Debian's ``/usr/bin/chromium``, driven by playwright from the ``docs`` extra; playwright's
-own browser download is not used) and saves:
+It runs ``fleet-demo`` with a live view (``--rerun-grpc``), then a short one with a recording (``--rrd``), opens
+the rerun web viewer in headless Chromium (Debian's ``/usr/bin/chromium``, driven by playwright from the ``docs``
+extra; playwright's own browser download is not used) and saves:
 
 - ``live-view.png``: the viewer connected to the running dispatcher, once the fleet is busy;
 - ``live-view-zoomed.png``: the same, zoomed in on the clubhouse (the carts' true outlines);
-- ``recording.png``: the recording, opened after the demo was stopped (it ends at that moment).
+- ``recording.png``: the recording, opened after that demo was stopped while busy (it ends at that moment).
 
 Everything stays on this machine: the viewer's servers and the recording's file server bind 127.0.0.1, rerun runs
 with its analytics off (:mod:`dispatcher.viewer`), and the browser is refused every request to another host.
@@ -67,16 +67,17 @@ def only_local(route) -> None:
         route.abort()
 
 
-def settle(page, path: Path, clip: dict, max_s: float, every_s: float = 10.0) -> None:
-    """Screenshot ``page`` into ``path`` once ``clip`` (the course view) looks the same twice in a row."""
-    last = None
+def settle(page, path: Path, clip: dict, max_s: float, every_s: float = 20.0, same: int = 3) -> None:
+    """Screenshot ``page`` into ``path`` once ``clip`` (the course view) has looked the same ``same`` times in a
+    row (the viewer has taken the whole recording and shows its end)."""
+    shots: list[bytes] = []
     deadline = time.monotonic() + max_s
-    while True:
+    time.sleep(60)
+    while time.monotonic() < deadline:
         time.sleep(every_s)
-        shot = page.screenshot(clip=clip, timeout=1_200_000)
-        if shot == last or time.monotonic() > deadline:
+        shots.append(page.screenshot(clip=clip, timeout=1_200_000))
+        if len(shots) >= same and len(set(shots[-same:])) == 1:
             break
-        last = shot
     page.screenshot(path=str(path), timeout=600_000)
 
 
@@ -96,7 +97,7 @@ def course_clip() -> dict:
     return {"x": x, "y": y, "width": w, "height": h}
 
 
-def zoom_on(page, x_frac: float, y_frac: float, steps: int = 10) -> None:
+def zoom_on(page, x_frac: float, y_frac: float, steps: int = 4) -> None:
     """Zoom the course view in around a point given as fractions of the map (0, 0 = top left)."""
     x0, y0, w, h = course_rect()
     scale = min(w / 1000.0, h / 720.0)  # the default course is 1000 x 720 m, drawn centred
@@ -104,8 +105,8 @@ def zoom_on(page, x_frac: float, y_frac: float, steps: int = 10) -> None:
     y = y0 + (h - 720.0 * scale) / 2 + 720.0 * scale * y_frac
     page.mouse.move(x, y)
     for _ in range(steps):
-        page.mouse.wheel(0, -300)
-        time.sleep(1.5)
+        page.mouse.wheel(0, -120)  # one notch of a mouse wheel
+        time.sleep(2.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,42 +137,35 @@ def main(argv: list[str] | None = None) -> int:
     procs: list[Process] = []
     httpd = None
     try:
-        demo = Process("fleet-demo", ["fleet-demo", "--carts", str(args.carts), "--rides", "5000", "--speedup", "10",
-                                      "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--rrd", str(rrd),
-                                      "--rerun-grpc",
-                                      f"127.0.0.1:{grpc}", "--workdir", str(work / "demo")], work / "demo.log",
-                       env=private_env())
-        procs.append(demo)
-        log(f"demo started (log {demo.log_path}); waiting for the dispatcher")
-        demo.wait_log("live view:", 300)
         viewer = Process("rerun-web", [binary, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web),
                                        f"rerun+http://127.0.0.1:{grpc}/proxy"], work / "viewer.log",
                          env=private_env())
         procs.append(viewer)
         viewer.wait_log("Hosting a web-viewer", 60)
-        log(f"waiting until {BUSY_CARTS} carts have a job")
-        wait_until(lambda: busy_carts(demo.log_text()) >= BUSY_CARTS or not demo.alive(), 900, "a busy fleet", 1.0)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
             try:
+                # 1. The live view: the viewer connects to the running dispatcher once its fleet is busy.
+                live = demo(args, work / "live", ["--rerun-grpc", f"127.0.0.1:{grpc}", "--rrd", ""], procs)
                 page = browser.new_page(viewport=VIEWPORT)
                 page.route("**/*", only_local)
-                live = f"rerun+http://127.0.0.1:{grpc}/proxy"
-                page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(live, safe='')}")
+                url = f"rerun+http://127.0.0.1:{grpc}/proxy"
+                page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                 log("live view: loading (a software renderer is slow: minutes)")
                 time.sleep(30)
-                page.screenshot(timeout=1_200_000)  # returns once the viewer draws frames again
+                shoot(page)  # returns once the viewer draws frames again
                 time.sleep(30)
-                page.screenshot(path=str(out / "live-view.png"), timeout=600_000)
-                log(f"wrote {out / 'live-view.png'}")
+                shoot(page, out / "live-view.png")
                 zoom_on(page, 0.5, 0.88)
                 time.sleep(20)
-                page.screenshot(path=str(out / "live-view-zoomed.png"), timeout=600_000)
-                log(f"wrote {out / 'live-view-zoomed.png'}")
+                shoot(page, out / "live-view-zoomed.png")
                 page.close()
-                demo.signal(signal.SIGINT)  # the demo stops every process: the recording ends here
-                wait_until(lambda: not demo.alive(), 120, "the demo to stop", 0.5)
-                log(f"demo stopped; recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+                stop(live)
+                # 2. A recording: a short run stopped while its fleet is busy (it ends at that moment), opened after.
+                recorded = demo(args, work / "recorded", ["--rrd", str(rrd)], procs)
+                time.sleep(60)
+                stop(recorded)
+                log(f"recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
                 httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietFiles, directory=str(work)))
                 threading.Thread(target=httpd.serve_forever, daemon=True).start()
                 url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}"
@@ -179,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                 page.route("**/*", only_local)
                 page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                 log("recording: loading, waiting for the picture to settle")
-                settle(page, out / "recording.png", course_clip(), max_s=600)
+                settle(page, out / "recording.png", course_clip(), max_s=900)
                 log(f"wrote {out / 'recording.png'}")
             finally:
                 browser.close()
@@ -187,10 +181,46 @@ def main(argv: list[str] | None = None) -> int:
         if httpd is not None:
             httpd.shutdown()
         for proc in reversed(procs):
-            proc.stop()
+            proc.stop(timeout=180.0 if proc.name == "fleet-demo" else 5.0)  # the demo stops its own processes
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
     return 0
+
+
+def demo(args, work: Path, extra: list[str], procs: list[Process]) -> Process:
+    """A fleet-demo with a steady stream of rides, returned once it has BUSY_CARTS carts with a job."""
+    work.mkdir(parents=True, exist_ok=True)
+    proc = Process("fleet-demo", ["fleet-demo", "--carts", str(args.carts), "--rides", "5000", "--speedup", "10",
+                                  "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--workdir",
+                                  str(work / "demo"), *extra], work / "demo.log", env=private_env())
+    procs.append(proc)
+    log(f"demo started (log {proc.log_path}); waiting until {BUSY_CARTS} carts have a job")
+    wait_until(lambda: busy_carts(proc.log_text()) >= BUSY_CARTS or not proc.alive(), 900, "a busy fleet", 1.0)
+    if not proc.alive():
+        raise RuntimeError(f"the demo stopped: {proc.log_text()[-2000:]}")
+    return proc
+
+
+def shoot(page, path: Path | None = None, tries: int = 4) -> None:
+    """A screenshot, waiting as long as it takes the viewer to draw a frame (a busy software renderer may not for
+    many minutes)."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    for attempt in range(tries):
+        try:
+            page.screenshot(path=str(path) if path else None, timeout=900_000)
+            if path:
+                log(f"wrote {path}")
+            return
+        except PlaywrightTimeout:
+            log(f"no frame drawn in 15 minutes (attempt {attempt + 1} of {tries})")
+    raise RuntimeError("the viewer drew no frame: the machine is too busy for a software renderer")
+
+
+def stop(proc: Process) -> None:
+    """Ctrl-C: the demo stops every process it started (a recording ends at that moment)."""
+    proc.signal(signal.SIGINT)
+    wait_until(lambda: not proc.alive(), 180, "the demo to stop", 0.5)
 
 
 def busy_carts(text: str) -> int:
