@@ -40,7 +40,8 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
-VIEWPORT = {"width": 1600, "height": 900}
+LIVE_VIEWPORT = {"width": 1280, "height": 720}  # a live view redraws all the time: fewer pixels for the software
+RECORDING_VIEWPORT = {"width": 1600, "height": 900}  # renderer
 BUSY_CARTS = 5  # take the live screenshot once this many carts have a job
 
 
@@ -84,22 +85,22 @@ def settle(page, path: Path, clip: dict, max_s: float, every_s: float = 20.0, sa
 TOP_BAR, TIME_BAR, TITLE = 36, 32, 24  # pixels of the viewer's top panel, time panel and a view's title bar
 
 
-def course_rect() -> tuple[float, float, float, float]:
+def course_rect(viewport: dict) -> tuple[float, float, float, float]:
     """(x, y, width, height) of the course view's drawing area on the page, from the layout's shares
     (dispatcher.viz.blueprint: left column 1.9 of 2.9, course 5.2 of 6.2 of it)."""
-    width = VIEWPORT["width"] * 1.9 / 2.9
-    height = (VIEWPORT["height"] - TOP_BAR - TIME_BAR) * 5.2 / 6.2 - TITLE
+    width = viewport["width"] * 1.9 / 2.9
+    height = (viewport["height"] - TOP_BAR - TIME_BAR) * 5.2 / 6.2 - TITLE
     return 0.0, TOP_BAR + TITLE, width, height
 
 
-def course_clip() -> dict:
-    x, y, w, h = course_rect()
+def course_clip(viewport: dict) -> dict:
+    x, y, w, h = course_rect(viewport)
     return {"x": x, "y": y, "width": w, "height": h}
 
 
-def zoom_on(page, x_frac: float, y_frac: float, steps: int = 4) -> None:
+def zoom_on(page, viewport: dict, x_frac: float, y_frac: float, steps: int = 4) -> None:
     """Zoom the course view in around a point given as fractions of the map (0, 0 = top left)."""
-    x0, y0, w, h = course_rect()
+    x0, y0, w, h = course_rect(viewport)
     scale = min(w / 1000.0, h / 720.0)  # the default course is 1000 x 720 m, drawn centred
     x = x0 + (w - 1000.0 * scale) / 2 + 1000.0 * scale * x_frac
     y = y0 + (h - 720.0 * scale) / 2 + 720.0 * scale * y_frac
@@ -145,35 +146,39 @@ def main(argv: list[str] | None = None) -> int:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
             try:
-                # 1. The live view: the viewer connects to the running dispatcher once its fleet is busy.
-                live = demo(args, work / "live", ["--rerun-grpc", f"127.0.0.1:{grpc}", "--rrd", ""], procs)
-                page = browser.new_page(viewport=VIEWPORT)
+                # 1. The live view: the viewer connects as soon as the dispatcher serves it (a short history to
+                # catch up with on a software renderer); the picture is taken once the fleet is busy.
+                live = demo(args, work / "live", ["--rerun-grpc", f"127.0.0.1:{grpc}", "--rrd", ""], procs,
+                            until="live view:")
+                page = browser.new_page(viewport=LIVE_VIEWPORT)
                 page.route("**/*", only_local)
                 url = f"rerun+http://127.0.0.1:{grpc}/proxy"
                 page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
-                log("live view: loading (a software renderer is slow: minutes)")
+                log("live view: connected; waiting for a busy fleet")
+                busy(live)
                 time.sleep(30)
                 shoot(page)  # returns once the viewer draws frames again
-                time.sleep(30)
+                time.sleep(20)
                 shoot(page, out / "live-view.png")
-                zoom_on(page, 0.5, 0.88)
+                zoom_on(page, LIVE_VIEWPORT, 0.5, 0.88)
                 time.sleep(20)
                 shoot(page, out / "live-view-zoomed.png")
                 page.close()
                 stop(live)
                 # 2. A recording: a short run stopped while its fleet is busy (it ends at that moment), opened after.
                 recorded = demo(args, work / "recorded", ["--rrd", str(rrd)], procs)
+                busy(recorded)
                 time.sleep(60)
                 stop(recorded)
                 log(f"recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
                 httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietFiles, directory=str(work)))
                 threading.Thread(target=httpd.serve_forever, daemon=True).start()
                 url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}"
-                page = browser.new_page(viewport=VIEWPORT)
+                page = browser.new_page(viewport=RECORDING_VIEWPORT)
                 page.route("**/*", only_local)
                 page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                 log("recording: loading, waiting for the picture to settle")
-                settle(page, out / "recording.png", course_clip(), max_s=900)
+                settle(page, out / "recording.png", course_clip(RECORDING_VIEWPORT), max_s=1800)
                 log(f"wrote {out / 'recording.png'}")
             finally:
                 browser.close()
@@ -187,18 +192,23 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def demo(args, work: Path, extra: list[str], procs: list[Process]) -> Process:
-    """A fleet-demo with a steady stream of rides, returned once it has BUSY_CARTS carts with a job."""
+def demo(args, work: Path, extra: list[str], procs: list[Process], until: str = "carts online") -> Process:
+    """A fleet-demo with a steady stream of rides, returned once its log says ``until``."""
     work.mkdir(parents=True, exist_ok=True)
     proc = Process("fleet-demo", ["fleet-demo", "--carts", str(args.carts), "--rides", "5000", "--speedup", "10",
                                   "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--workdir",
                                   str(work / "demo"), *extra], work / "demo.log", env=private_env())
     procs.append(proc)
-    log(f"demo started (log {proc.log_path}); waiting until {BUSY_CARTS} carts have a job")
+    log(f"demo started (log {proc.log_path})")
+    proc.wait_log(until, 600)
+    return proc
+
+
+def busy(proc: Process) -> None:
+    """Wait until the demo's fleet has BUSY_CARTS carts with a job."""
     wait_until(lambda: busy_carts(proc.log_text()) >= BUSY_CARTS or not proc.alive(), 900, "a busy fleet", 1.0)
     if not proc.alive():
         raise RuntimeError(f"the demo stopped: {proc.log_text()[-2000:]}")
-    return proc
 
 
 def shoot(page, path: Path | None = None, tries: int = 4) -> None:

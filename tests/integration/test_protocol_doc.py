@@ -648,8 +648,10 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
             assert ok and fleet["carts"] == [] and fleet["rides"] == [], fleet
             ok, reply = rider.query("ride/status", payload, "ride_status")
             assert not ok and reply["code"] == "bad_request" and "empty" in reply["message"], reply
-        # §5.2: counters (rejections counted by code, bad queries in bad_messages) and metrics.
-        fleet = rider.fleet()
+        # §5.2: counters (rejections counted by code, bad queries in bad_messages) and metrics; a plain fleet query
+        # is answered from a snapshot up to 5 s old (§10).
+        fleet = wait_until(lambda: (f := rider.fleet())["counters"].get("rejected_bad_request", 0) >= 9 and f, 10,
+                           "the fleet status to count the refusals")
         counters, metrics = fleet["counters"], fleet["metrics"]
         assert counters["rejected_bad_request"] >= 9 and counters["bad_messages"] >= 9, counters
         assert counters["rejected_invalid_location"] >= 4 and counters["rejected_unknown_ride"] >= 2, counters
@@ -830,7 +832,8 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
         # §5.2: what the fleet status counted, measured and shows of the cart.
         wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "completed" and s["mode"] == "idle",
                    10, "the cart to finish ride 3's order")
-        fleet = rider.fleet()
+        fleet = wait_until(lambda: (f := rider.fleet())["counters"].get("rides_completed", 0) >= 2 and f, 10,
+                           "the fleet status to count the completed rides (a snapshot up to 5 s old, §10)")
         counters, metrics = fleet["counters"], fleet["metrics"]
         for name, least in (("assignments", 4), ("rides_completed", 2), ("rides_cancelled", 1), ("late_replans", 1),
                             ("orders_replanned", 1), ("carts_failed", 1), ("rides_requeued", 1), ("carts_online", 1)):
