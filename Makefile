@@ -2,13 +2,12 @@
 #   make demo   - a live local fleet on a built-in course (COURSE=default|crescent-hill; creates .venv when missing)
 #   make test   - the whole test suite                      (creates .venv when missing)
 #   make bench  - benchmarks, written to docs/benchmarks.md
-#   make screenshots - pictures of the live view and a recording, into docs/images (needs Debian's chromium)
+#   make screenshots - pictures of the rider page, the live view and a recording, into docs/images (Debian's chromium)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-bench
-DOCS_STAMP := $(VENV)/.installed-docs
 # rerun's viewer sends usage analytics unless its config says no (it does not read RERUN_ANALYTICS): keep its
 # config inside the venv, switched off there by `rerun analytics disable` (see dispatcher/viewer.py).
 export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
@@ -16,47 +15,55 @@ export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
 COURSE ?= default
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
-.PHONY: demo test unit integration bench lint courses clean venv screenshots
+.PHONY: demo test unit integration bench lint courses clean venv browser screenshots screenshots-web screenshots-viewer
 
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
 	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "fairway needs Python >= 3.11; set PYTHON=/path/to/python3.11"; exit 1; }
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test]'
 	@mkdir -p $(VENV)/xdg
 	@CI=1 $(VENV)/bin/rerun analytics disable > /dev/null
 	@touch $(STAMP)
 
-$(DOCS_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,docs]'
-	@touch $(DOCS_STAMP)
-
 $(BENCH_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,test,bench]'
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test,bench]'
 	@touch $(BENCH_STAMP)
 
 demo: $(STAMP)
+	@echo "The rider page is served while the demo runs: watch for 'rider page: http://127.0.0.1:PORT/' below."
 	$(VENV)/bin/fleet-demo $(DEMO_ARGS) --course $(COURSE)
 	@echo
 	@echo "Watch the recording with:  $(VENV)/bin/fleet-view demo.rrd"
 	@echo "  (the rerun viewer with its usage analytics off and its servers on 127.0.0.1 only:"
 	@echo "   CI=1 XDG_CONFIG_HOME=$(VENV)/xdg $(VENV)/bin/rerun --bind 127.0.0.1 --port auto demo.rrd)"
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(PY) -m ruff check .
 	$(PY) -m pytest tests/unit tests/integration
 
 unit: $(STAMP)
 	$(PY) -m pytest tests/unit
 
-integration: $(STAMP)
+integration: $(STAMP) browser
 	$(PY) -m pytest tests/integration
+
+# Debian's chromium for the rider page's browser tests (installed where possible, else they are skipped).
+browser:
+	@sh tests/ensure-chromium.sh
+
+# Regenerate the screenshots in docs/images: the rider page's (phone and kiosk, from the browser tests) and the
+# rerun viewer's (live view and a recording, through the web viewer; several minutes on a software renderer).
+screenshots: screenshots-web screenshots-viewer
+
+screenshots-web: $(STAMP) browser
+	FAIRWAY_SCREENSHOTS=1 $(PY) -m pytest tests/integration/test_web.py -k "arrival or kiosk"
 
 bench: $(BENCH_STAMP)
 	$(PY) -m bench.run
 
-screenshots: $(DOCS_STAMP)
+screenshots-viewer: $(STAMP) browser
 	@test -x /usr/bin/chromium || { echo "make screenshots needs Debian's chromium: apt-get install chromium"; exit 2; }
 	$(PY) docs/screenshots.py --out docs/images
 

@@ -2,8 +2,8 @@
 
 All decisions are the core's (:mod:`dispatcher.core`); this module only moves bytes. Zenoh callbacks run on
 their own threads and only enqueue; one main loop decodes, calls the core, writes the journal (committed before
-anything else of the batch leaves), then publishes orders and ride events (BLOCK) and replies. Poses come through
-a ring channel (only the newest matter). A malformed or hostile payload is rejected, logged and counted; nothing
+anything else of the batch leaves), then publishes orders and ride events (BLOCK) and replies. Poses are taken in
+by their own callback (only the newest matters, and it decides nothing by itself). A malformed or hostile payload is rejected, logged and counted; nothing
 a client sends can raise out of the loop or stall it (the event queue is bounded; when it is full, queries are
 answered "unavailable" at once).
 """
@@ -33,7 +33,7 @@ ENCODING = "application/msgpack"
 MAX_QUEUE = 5000
 SNAPSHOT_S = 0.5  # (wall) how often the fleet status that plain fleet queries are answered from is refreshed
 SNAPSHOT_MAX_AGE_S = 5.0  # (wall) an older snapshot is not served: the query waits for the loop
-POSE_RING = 4096
+BUSY_S = 0.2  # (wall) a loop step longer than this so far: plain fleet queries are answered from the snapshot
 QUERY_KINDS = {"request": RideRequest, "cancel": RideCancel, "status": RideStatusQuery, "fleet": FleetStatusQuery,
                "ops_cancel": RideCancel}
 TWIN_WINDOW_S = 10.0
@@ -99,6 +99,7 @@ class DispatcherNode:
         # A plain fleet-status query is answered from the latest snapshot (taken after the journal commit of the
         # loop step it describes), in the Zenoh callback, so it is answered at once even while the loop works.
         self._snapshot: tuple[float, bytes | None] = (-1e18, None)
+        self._busy_since: float | None = None  # monotonic start of the loop step under way (None: waiting)
 
     # --- callbacks (zenoh threads): enqueue only ------------------------------------------------------------
     def _enqueue(self, item) -> bool:
@@ -117,7 +118,11 @@ class DispatcherNode:
         self._snapshot = (time.monotonic(), payload)
 
     def _fast_fleet(self, query: zenoh.Query) -> bool:
-        """Answer a fleet-status query for open rides from the snapshot, if it is fresh; False otherwise."""
+        """While the loop is busy with a long step, answer a fleet-status query for open rides from the snapshot,
+        if it is fresh enough; False otherwise (then the loop answers it, exactly, as soon as it gets to it)."""
+        busy = self._busy_since
+        if busy is None or time.monotonic() - busy < BUSY_S:
+            return False
         taken, payload = self._snapshot
         if payload is None or time.monotonic() - taken > SNAPSHOT_MAX_AGE_S:
             return False
@@ -169,8 +174,7 @@ class DispatcherNode:
                 entities.append(s.declare_queryable(key, self._on_query(kind)))
             entities.append(s.liveliness().declare_subscriber(self.keys.all_carts_alive, self._on_alive, history=True))
             entities.append(s.declare_subscriber(self.keys.all_states, self._on_state))
-            poses = s.declare_subscriber(self.keys.all_poses, zenoh.handlers.RingChannel(POSE_RING))
-            entities.append(poses)
+            entities.append(s.declare_subscriber(self.keys.all_poses, self._on_pose))
             log.info("dispatcher %s serving site %s", self.core.cfg.dispatcher_id, self.keys.site)
             print("READY", flush=True)
             next_tick = time.monotonic()
@@ -194,34 +198,50 @@ class DispatcherNode:
                 except queue.Empty:
                     pass
                 t0 = time.perf_counter()
+                self._busy_since = time.monotonic()
                 now = time.time()
                 commands = []
                 self.core.begin_work()
                 for item in batch:
+                    t = time.perf_counter()
                     commands += self._handle(item, now)
+                    self._spent(f"loop_{item[0]}_s", t)
                 self.core.end_work()
-                self._drain_poses(poses, now)
                 if time.monotonic() >= next_tick:
                     next_tick += self.tick_s
                     if time.monotonic() - next_tick > 1.0:
                         next_tick = time.monotonic()  # fell far behind: do not try to catch up
+                    t = time.perf_counter()
                     commands += self._guarded("tick", self.core.tick, now)
+                    self._spent("loop_tick_s", t)
                     if self.journal.writes:
                         self.core.metrics["journal_commit_ms_mean"] = self.journal.commit_ms / max(self.journal.batches, 1)
                     self.core.metrics["loop_busy_s"] = self.loop_busy_s
                     if self.viz is not None:
+                        t = time.perf_counter()
                         self._guarded("rerun logging", self.viz.log_tick, self.core, now)
+                        self._spent("loop_rerun_s", t)
                     if self.on_tick is not None:
                         self.on_tick(now)
+                t = time.perf_counter()
                 self._execute(commands)
+                self._spent("loop_journal_publish_s", t)
                 if time.monotonic() - self._snapshot[0] >= SNAPSHOT_S:
+                    t = time.perf_counter()
                     self._take_snapshot()
+                    self._spent("loop_snapshot_s", t)
+                self._busy_since = None
                 self.loop_busy_s += time.perf_counter() - t0
         finally:
             for e in reversed(entities):
                 with contextlib.suppress(zenoh.ZError):
                     e.undeclare()
             self._drain_unanswered()
+
+    def _spent(self, metric: str, since: float) -> None:
+        """Add the wall time since ``since`` (perf_counter) to a metric of the main loop's parts (FleetStatus)."""
+        m = self.core.metrics
+        m[metric] = m.get(metric, 0.0) + (time.perf_counter() - since)
 
     def _router_link(self) -> bool:
         """Whether our client session has a router (about a microsecond)."""
@@ -241,19 +261,28 @@ class DispatcherNode:
             self.core.count("internal_errors")
             return []
 
-    def _drain_poses(self, channel, now: float) -> None:
-        for _ in range(POSE_RING):
-            sample = channel.try_recv()
-            if sample is None:
-                return
-            try:
-                pose = schemas.decode(sample.payload.to_bytes(), expect=Pose)
-                if pose.cart_id != self.keys.cart_of(str(sample.key_expr)):
-                    raise schemas.SchemaError("cart_id does not match the key it was published on", "cart_id")
-            except schemas.SchemaError as exc:
-                self._count_bad("pose", exc)
-                continue
-            self.core.cart_pose(pose, now)
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        """A pose is validated and taken in right here, in its Zenoh callback, not queued for the main loop: only
+        the newest pose matters and it decides nothing by itself (the core reads it when it plans), so the
+        dispatcher's view of a cart stays fresh even while its loop is busy planning (a pose replaces a cart's
+        immutable Pose object and a float: safe against the loop, which only reads them)."""
+        t = time.perf_counter()
+        try:
+            size = len(sample.payload)
+            if size > schemas.MAX_PAYLOAD:
+                raise schemas.SchemaError(f"{size} bytes is over the {schemas.MAX_PAYLOAD} byte limit")
+            pose = schemas.decode(sample.payload.to_bytes(), expect=Pose)
+            if pose.cart_id != self.keys.cart_of(str(sample.key_expr)):
+                raise schemas.SchemaError("cart_id does not match the key it was published on", "cart_id")
+        except schemas.SchemaError as exc:
+            self._count_bad("pose", exc)
+            return
+        try:
+            self.core.cart_pose(pose, time.time())
+        except Exception:  # a bug must not silence the poses: log it, count it, go on
+            log.exception("internal error taking in a pose")
+            self.core.count("internal_errors")
+        self._spent("loop_poses_s", t)
 
     def _count_bad(self, what: str, exc, count: bool = True) -> None:
         self.rejected += 1

@@ -1,10 +1,10 @@
-"""Screenshots of the operator's view, live and recorded, as a person sees them: ``make screenshots``.
+"""Screenshots of the operator's view, live and recorded, as a person sees them: ``make screenshots-viewer``.
 
     .venv/bin/python docs/screenshots.py [--out docs/images] [--carts 8] [--keep DIR]
 
 It runs ``fleet-demo`` with a live view (``--rerun-grpc``), then a short one with a recording (``--rrd``), opens
-the rerun web viewer in headless Chromium (Debian's ``/usr/bin/chromium``, driven by playwright from the ``docs``
-extra; playwright's own browser download is not used) and saves:
+the rerun web viewer in headless Chromium (Debian's ``/usr/bin/chromium``, driven by playwright from the ``test``
+extra, as the rider page's browser tests; playwright's own browser download is not used) and saves:
 
 - ``live-view.png``: the viewer connected to the running dispatcher, once the fleet is busy;
 - ``live-view-zoomed.png``: the same, zoomed in on the clubhouse (the carts' true outlines);
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        print("screenshots: playwright is missing: pip install -e '.[docs]' (make screenshots does it)", file=sys.stderr)
+        print("screenshots: playwright is missing: pip install -e '.[test]' (make venv does it)", file=sys.stderr)
         return 2
     if not Path(CHROMIUM).exists():
         print(f"screenshots: {CHROMIUM} is missing: apt-get install chromium", file=sys.stderr)
@@ -196,7 +196,7 @@ def demo(args, work: Path, extra: list[str], procs: list[Process], until: str = 
     """A fleet-demo with a steady stream of rides, returned once its log says ``until``."""
     work.mkdir(parents=True, exist_ok=True)
     proc = Process("fleet-demo", ["fleet-demo", "--carts", str(args.carts), "--rides", "5000", "--speedup", "10",
-                                  "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--workdir",
+                                  "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--web-port", "0", "--workdir",
                                   str(work / "demo"), *extra], work / "demo.log", env=private_env())
     procs.append(proc)
     log(f"demo started (log {proc.log_path})")
