@@ -793,16 +793,37 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
                 return [o for o in cart.received if o["cancel"]]
 
         order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
-        cancel = wait_until(lambda: next((o for o in cancels() if o["order_id"] == order2["order_id"]), None), 10,
-                            "the cancel order at the cart")
-        assert cancel["cart_id"] == "cart-01" and cancel["order_update_id"] > order2["order_update_id"], cancel
-        wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
-                   "the cart to end the cancelled order")
-        last = cart.last_published()
-        # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
-        # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
-        cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
-        assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
+
+        def stand_down() -> dict | None:
+            """What replaced ride 2's order at the cart: a park order to a spot beside it, off the path (§7.3, with
+            traffic on and a free spot), or else a cancel of that order."""
+            with cart.lock:
+                later = cart.received[cart.received.index(order2) + 1:]
+            return next((o for o in later if (o["cancel"] and o["order_id"] == order2["order_id"])
+                         or (not o["cancel"] and o["ride_id"] is None)), None)
+
+        after = wait_until(stand_down, 10, "the park or cancel order that ends ride 2's order at the cart")
+        assert after["cart_id"] == "cart-01", after
+        if after["cancel"]:
+            assert after["order_update_id"] > order2["order_update_id"], after
+            wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
+                       "the cart to end the cancelled order")
+            last = cart.last_published()
+            # A report sent before the cancel arrived may make the dispatcher cancel once more (a higher update id,
+            # which the cart records, §8.3 rule 4): the cart shows the update id of one of the cancels.
+            cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
+            assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
+        else:
+            # The pull-off: a new order (another id, so it replaces ride 2's at once, §8.3 rule 5) ending in a park
+            # stop, a short way from where the cart was.
+            assert after["order_id"] != order2["order_id"] and after["stops"][-1]["action"] == "park", after
+            assert math.dist(after["waypoints"][0], after["waypoints"][-1]) <= 60.0, after
+            wait_until(lambda: (s := cart.last_published()) and s["order_id"] == after["order_id"]
+                       and s["order_status"] == "completed" and s["mode"] == "idle", 20,
+                       "the cart to pull off and park")
+            fleet_counters = wait_until(lambda: (c := rider.fleet()["counters"]).get("pull_offs_after_cancel") and c,
+                                        10, "the pull-off to be counted")
+            assert fleet_counters["pull_offs_after_cancel"] >= 1, fleet_counters
         wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None, 10,
                    "the cart to be free after the cancel")
         ok, st2 = rider.status(ride2)
