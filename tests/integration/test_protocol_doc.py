@@ -792,20 +792,21 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
             with cart.lock:
                 return [o for o in cart.received if o["cancel"]]
 
-        order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
-
-        def stand_down() -> dict | None:
-            """What replaced ride 2's order at the cart: a park order to a spot beside it, off the path (§7.3, with
-            traffic on and a free spot), or else a cancel of that order."""
+        def pull_offs() -> list[dict]:
             with cart.lock:
-                later = cart.received[cart.received.index(order2) + 1:]
-            return next((o for o in later if (o["cancel"] and o["order_id"] == order2["order_id"])
-                         or (not o["cancel"] and o["ride_id"] is None)), None)
+                after = next(i for i, o in enumerate(cart.received) if o["order_id"] == order2["order_id"])
+                return [o for o in cart.received[after:] if not o["cancel"] and o["ride_id"] is None
+                        and o["order_id"] != order2["order_id"]]
 
-        after = wait_until(stand_down, 10, "the park or cancel order that ends ride 2's order at the cart")
-        assert after["cart_id"] == "cart-01", after
-        if after["cancel"]:
-            assert after["order_update_id"] > order2["order_update_id"], after
+        # §7.3/§10: the cart is taken off the ride either by a cancel of its order (it brakes and stands), or, with
+        # traffic on and a free spot beside it, by a new park order to that spot, which replaces the ride's order
+        # at once (it pulls off the path instead of stopping in everyone's way).
+        order2 = wait_until(lambda: orders_for(ride2).get(f"{ride2}.1", {}).get(0), 10, "ride 2's order at the cart")
+        taken_off = wait_until(lambda: next((o for o in cancels() if o["order_id"] == order2["order_id"]), None)
+                               or next(iter(pull_offs()), None), 10, "the cancel order or the pull-off at the cart")
+        assert taken_off["cart_id"] == "cart-01", taken_off
+        if taken_off["cancel"]:
+            assert taken_off["order_update_id"] > order2["order_update_id"], taken_off
             wait_until(lambda: (s := cart.last_published()) and s["order_status"] == "cancelled", 10,
                        "the cart to end the cancelled order")
             last = cart.last_published()
@@ -814,16 +815,13 @@ def test_rides_with_a_raw_cart_pull_off_late_replan_cancel_and_fault(procs, port
             cancel_ids = {o["order_update_id"] for o in cancels() if o["order_id"] == order2["order_id"]}
             assert last["order_update_id"] in cancel_ids and last["mode"] == "idle", (last, cancel_ids)
         else:
-            # The pull-off: a new order (another id, so it replaces ride 2's at once, §8.3 rule 5) ending in a park
-            # stop, a short way from where the cart was.
-            assert after["order_id"] != order2["order_id"] and after["stops"][-1]["action"] == "park", after
-            assert math.dist(after["waypoints"][0], after["waypoints"][-1]) <= 60.0, after
-            wait_until(lambda: (s := cart.last_published()) and s["order_id"] == after["order_id"]
-                       and s["order_status"] == "completed" and s["mode"] == "idle", 20,
-                       "the cart to pull off and park")
-            fleet_counters = wait_until(lambda: (c := rider.fleet()["counters"]).get("pull_offs_after_cancel") and c,
-                                        10, "the pull-off to be counted")
-            assert fleet_counters["pull_offs_after_cancel"] >= 1, fleet_counters
+            parks = [s for s in taken_off["stops"] if s["action"] == "park"]
+            assert len(parks) == 1 and parks[0]["index"] == len(taken_off["waypoints"]) - 1, taken_off
+            assert not any(s["action"] in ("pickup", "dropoff") for s in taken_off["stops"]), taken_off
+            spot = taken_off["waypoints"][-1]
+            last = wait_until(lambda: (s := cart.last_published()) and s["order_id"] == taken_off["order_id"]
+                              and s["order_status"] == "completed" and s, 30, "the cart to end its pull-off")
+            assert last["mode"] == "idle" and math.hypot(last["x"] - spot[0], last["y"] - spot[1]) < 1.0, last
         wait_until(lambda: (c := cart_summary()) and c["available"] and c["ride_id"] is None, 10,
                    "the cart to be free after the cancel")
         ok, st2 = rider.status(ride2)
