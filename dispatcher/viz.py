@@ -361,7 +361,7 @@ class FleetViz:
                 j = int(np.argmin(d))
                 if d[j] <= NEAR_PLACE_M:
                     name = self._places[j].name
-                    labels[i] = f"{'at' if d[j] <= AT_PLACE_M else 'near'} {name}\n{label}"
+                    labels[i] = f"{label} · {'at' if d[j] <= AT_PLACE_M else 'near'} {name}"
                     hidden.add(name)
         return labels, frozenset(hidden)
 
@@ -547,11 +547,12 @@ def _same(a, b) -> bool:
 
 
 def _group_labels(xy: np.ndarray, texts: list[str], radius_m: float, fold: bool = False,
-                  most: int = 4) -> list[str]:
+                  most: int = 3) -> list[str]:
     """One label per group of items linked by gaps of at most ``radius_m`` (the group's label goes on its first
     item, the others get ""), so that carts parked together, or places side by side, do not pile their labels on
     top of each other. Empty texts take no part. ``fold``: join the names in short (``charger-1 … charger-4``),
-    else one per line, at most ``most`` lines."""
+    else one after the other, at most ``most`` of them. A label is one line: the viewer shows only the first line
+    of a label on the map (the rest is cut to "…")."""
     from scipy.sparse.csgraph import connected_components
 
     from planner.course import fold_names
@@ -569,7 +570,7 @@ def _group_labels(xy: np.ndarray, texts: list[str], radius_m: float, fold: bool 
         if fold:
             text = fold_names(names)
         else:
-            text = "\n".join(names if len(names) <= most else [*names[:most - 1], f"… and {len(names) - most + 1} more"])
+            text = ", ".join(names if len(names) <= most else [*names[:most - 1], f"{len(names) - most + 1} more"])
         labels[int(members[0])] = text
     return labels
 

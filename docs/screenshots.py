@@ -105,9 +105,13 @@ def zoom_on(page, viewport: dict, x_frac: float, y_frac: float, steps: int = 4) 
     x = x0 + (w - 1000.0 * scale) / 2 + 1000.0 * scale * x_frac
     y = y0 + (h - 720.0 * scale) / 2 + 720.0 * scale * y_frac
     page.mouse.move(x, y)
-    for _ in range(steps):
-        page.mouse.wheel(0, -120)  # one notch of a mouse wheel
-        time.sleep(2.0)
+    page.keyboard.down("Control")  # the viewer zooms on Ctrl + wheel (a plain wheel pans)
+    try:
+        for _ in range(steps):
+            page.mouse.wheel(0, -120)  # one notch of a mouse wheel
+            time.sleep(2.0)
+    finally:
+        page.keyboard.up("Control")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(ROOT / "docs" / "images"), help="where the PNGs go (default docs/images)")
     p.add_argument("--carts", type=int, default=8, help="carts in the demo (default 8)")
     p.add_argument("--keep", help="keep the demo's recording and logs in this directory")
+    p.add_argument("--only", choices=("live", "recording"), help="make only the live or only the recording's pictures")
     args = p.parse_args(argv)
     try:
         from playwright.sync_api import sync_playwright
@@ -146,40 +151,42 @@ def main(argv: list[str] | None = None) -> int:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS)
             try:
-                # 1. The live view: the viewer connects as soon as the dispatcher serves it (a short history to
-                # catch up with on a software renderer); the picture is taken once the fleet is busy.
-                live = demo(args, work / "live", ["--rerun-grpc", f"127.0.0.1:{grpc}", "--rrd", ""], procs,
-                            until="live view:")
-                page = browser.new_page(viewport=LIVE_VIEWPORT)
-                page.route("**/*", only_local)
-                url = f"rerun+http://127.0.0.1:{grpc}/proxy"
-                page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
-                log("live view: connected; waiting for a busy fleet")
-                busy(live)
-                time.sleep(30)
-                shoot(page)  # returns once the viewer draws frames again
-                time.sleep(20)
-                shoot(page, out / "live-view.png")
-                zoom_on(page, LIVE_VIEWPORT, 0.5, 0.88)
-                time.sleep(20)
-                shoot(page, out / "live-view-zoomed.png")
-                page.close()
-                stop(live)
-                # 2. A recording: a short run stopped while its fleet is busy (it ends at that moment), opened after.
-                recorded = demo(args, work / "recorded", ["--rrd", str(rrd)], procs)
-                busy(recorded)
-                time.sleep(60)
-                stop(recorded)
-                log(f"recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
-                httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietFiles, directory=str(work)))
-                threading.Thread(target=httpd.serve_forever, daemon=True).start()
-                url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}"
-                page = browser.new_page(viewport=RECORDING_VIEWPORT)
-                page.route("**/*", only_local)
-                page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
-                log("recording: loading, waiting for the picture to settle")
-                settle(page, out / "recording.png", course_clip(RECORDING_VIEWPORT), max_s=1800)
-                log(f"wrote {out / 'recording.png'}")
+                if args.only in (None, "live"):
+                    # 1. The live view: the viewer connects as soon as the dispatcher serves it (a short history to
+                    # catch up with on a software renderer); the picture is taken once the fleet is busy.
+                    live = demo(args, work / "live", ["--rerun-grpc", f"127.0.0.1:{grpc}", "--rrd", ""], procs,
+                                until="live view:")
+                    page = browser.new_page(viewport=LIVE_VIEWPORT)
+                    page.route("**/*", only_local)
+                    url = f"rerun+http://127.0.0.1:{grpc}/proxy"
+                    page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
+                    log("live view: connected; waiting for a busy fleet")
+                    busy(live)
+                    time.sleep(30)
+                    shoot(page)  # returns once the viewer draws frames again
+                    time.sleep(20)
+                    shoot(page, out / "live-view.png")
+                    zoom_on(page, LIVE_VIEWPORT, 0.5, 0.88)
+                    time.sleep(20)
+                    shoot(page, out / "live-view-zoomed.png")
+                    page.close()
+                    stop(live)
+                if args.only in (None, "recording"):
+                    # 2. A recording: a short run stopped while its fleet is busy (it ends at that moment), opened after.
+                    recorded = demo(args, work / "recorded", ["--rrd", str(rrd)], procs)
+                    busy(recorded)
+                    time.sleep(60)
+                    stop(recorded)
+                    log(f"recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+                    httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietFiles, directory=str(work)))
+                    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+                    url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}"
+                    page = browser.new_page(viewport=RECORDING_VIEWPORT)
+                    page.route("**/*", only_local)
+                    page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
+                    log("recording: loading, waiting for the picture to settle")
+                    settle(page, out / "recording.png", course_clip(RECORDING_VIEWPORT), max_s=1800)
+                    log(f"wrote {out / 'recording.png'}")
             finally:
                 browser.close()
     finally:

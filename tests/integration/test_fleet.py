@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -101,8 +102,7 @@ def test_the_recording_verifies_and_shows_map_poses_and_routes(recorded_run):
         names = batch.schema.names
         if chunk.entity_path == "/fleet/carts" and "Points2D:labels" in names:
             for row in batch.column("Points2D:labels").to_pylist():
-                labels.update(line.split()[0] for v in row or [] for line in str(v).split("\n")
-                              if line.startswith("cart-"))
+                labels.update(name for v in row or [] for name in re.findall(r"cart-\d+", str(v)))
             markers += batch.num_rows
         if chunk.entity_path == "/fleet/routes" and "LineStrips2D:strips" in names:
             routes += sum(len(r or []) for r in batch.column("LineStrips2D:strips").to_pylist())

@@ -6,6 +6,7 @@ No network: the real dispatcher core and cart cores (tests/unit/fleet_sim.py) dr
 
 from __future__ import annotations
 
+import re
 import socket
 
 import pyarrow as pa
@@ -105,8 +106,7 @@ def test_a_recording_opens_with_the_course_view_holding_map_carts_routes_and_rid
                    "/traffic/reservations", "/traffic/holds", "/incidents"):
         assert any(matches(e, entity) for e in exprs), (entity, exprs)
     carts = rows(path, "/fleet/carts")
-    labels = {line.split()[0] for r in carts for text in (r.get("Points2D:labels") or []) for line in text.split("\n")
-              if line.startswith("cart-")}
+    labels = {name for r in carts for text in (r.get("Points2D:labels") or []) for name in re.findall(r"cart-\d+", text)}
     assert labels == {"cart-01", "cart-02", "cart-03"}
     # every cart is drawn as one row: rim (with the label), marker, heading and true outline together
     last = carts[-1]
@@ -127,7 +127,7 @@ def test_the_legend_and_place_names_are_in_the_recording(tmp_path):
     assert "charger-1, charger-2" in labels  # side by side: one label for both
     carts = [label for label in rows(path, "/fleet/carts")[-1]["Points2D:labels"] if label]
     # a place where carts stand is named in their label, not twice
-    assert any(label.startswith("at a\n") for label in carts) and "a" not in labels
+    assert any(label.endswith(" · at a") and "\n" not in label for label in carts) and "a" not in labels
     img = viz.legend_image(f.course)
     assert img.shape[1] > 3 * img.shape[0], "a wide legend under the course view"
 
@@ -172,8 +172,12 @@ def test_carts_parked_together_share_one_label_naming_their_place(tmp_path):
     v = viz.FleetViz(f.course, rrd_path=str(tmp_path / "labels.rrd"))
     xy = viz.np.array([[20.5, 20.5], [26.5, 20.5], [300.0, 20.0]])
     labels, hidden = v._cart_labels(xy, ["cart-01 idle", "cart-02 idle", "cart-03 driving"])
-    assert labels[1] == "" and "cart-01 idle\ncart-02 idle" in labels[0] and labels[2] == "cart-03 driving"
-    assert labels[0].startswith("at a\n") and hidden == frozenset({"a"})
+    # one line each (the viewer cuts a label's later lines): the carts first, then the place
+    assert labels[1] == "" and labels[0] == "cart-01 idle, cart-02 idle · at a" and labels[2] == "cart-03 driving"
+    assert hidden == frozenset({"a"})
+    many = viz.np.array([[300.0 + 5 * i, 20.0] for i in range(5)])
+    labels, _ = v._cart_labels(many, [f"cart-0{i} idle" for i in range(5)])
+    assert labels[0].startswith("cart-00 idle, cart-01 idle, 3 more") and "\n" not in labels[0], labels
     v.close()
 
 
