@@ -237,7 +237,7 @@ def shoot(page, path: Path | None = None, tries: int = 4) -> None:
 def stop(proc: Process) -> None:
     """Ctrl-C: the demo stops every process it started (a recording ends at that moment)."""
     proc.signal(signal.SIGINT)
-    wait_until(lambda: not proc.alive(), 180, "the demo to stop", 0.5)
+    wait_until(lambda: not proc.alive(), 600, "the demo to stop", 0.5)  # it ends its processes one by one
 
 
 def busy_carts(text: str) -> int:
