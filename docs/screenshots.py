@@ -112,6 +112,7 @@ def zoom_on(page, viewport: dict, x_frac: float, y_frac: float, steps: int = 4) 
             time.sleep(2.0)
     finally:
         page.keyboard.up("Control")
+    page.mouse.move(viewport["width"] * 0.75, TOP_BAR / 2)  # off the map: no hover tooltip in the picture
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                     shoot(page)  # returns once the viewer draws frames again
                     time.sleep(20)
                     shoot(page, out / "live-view.png")
-                    zoom_on(page, LIVE_VIEWPORT, 0.5, 0.88)
+                    zoom_on(page, LIVE_VIEWPORT, 0.5, 0.93, steps=3)  # the clubhouse, its parking and chargers
                     time.sleep(20)
                     shoot(page, out / "live-view-zoomed.png")
                     page.close()
@@ -235,8 +236,9 @@ def shoot(page, path: Path | None = None, tries: int = 4) -> None:
 
 
 def stop(proc: Process) -> None:
-    """Ctrl-C: the demo stops every process it started (a recording ends at that moment)."""
-    proc.signal(signal.SIGINT)
+    """SIGTERM, the demo's clean stop: it ends every process it started (a recording ends at that moment). Not
+    SIGINT: a shell that starts this script in the background makes it and its children ignore SIGINT."""
+    proc.signal(signal.SIGTERM)
     wait_until(lambda: not proc.alive(), 600, "the demo to stop", 0.5)  # it ends its processes one by one
 
 
