@@ -135,6 +135,7 @@ class TrafficManager:
                 sweeps.setdefault(j, []).extend(c for c in sweeps[i] if c not in sweeps.get(j, []))
                 j += 1
         turns = set(sweeps)
+        ignore = (*ignore, *self.close_behind(cart_id, wp, sweeps))
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
                                ignore=ignore, sweeps=sweeps)
         self.plans += 1
@@ -172,6 +173,36 @@ class TrafficManager:
         del self.delays[:-500]
         arrival = tuple(float(max(0.0, v - t0)) for v in sched.t_in)
         return Plan(wp, out_stops, schedule, wall, True, sched.delay_s, len(sched.holds), arrival=arrival)
+
+    def close_behind(self, cart_id: str, waypoints: np.ndarray, sweeps=None) -> tuple[str, ...]:
+        """Carts standing for good (a reservation without end: idle, held, or the stretch a lost cart may stand on)
+        already within the separation of the route's start that the route leads away from: it never comes closer to them than it starts (less 0.3 m for the spacing of its
+        points) and, once clear of them, never comes back within the separation. Every route from where two
+        carts stand too close together would conflict at its first point; these are not kept clear of, so that
+        either can pull away (a cart that stopped short beside an idle one, a pull-off beside a held cart).
+        ``sweeps`` (waypoint index -> [(centre, radius)], as in :meth:`plan`): a turn whose circle comes closer
+        to the standing cart than the start does is not leading away."""
+        wp = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+        circles = [(c, r) for group in (sweeps or {}).values() for c, r in group]
+        reach = self.separation + 1.0
+        out = []
+        for owner in self.table.owners_near(wp[:1], reach):
+            traj = self.table.get(owner)
+            if owner == cart_id or traj is None or not np.isinf(traj.windows[1]).all():
+                continue  # only carts that stay where they are (or within a stretch they may stand on) for good
+            d = traj.tree.query(wp)[0] if len(traj.xy) > 1 else np.hypot(wp[:, 0] - traj.xy[0, 0],
+                                                                          wp[:, 1] - traj.xy[0, 1])
+            if d[0] >= reach:
+                continue
+            clear = np.nonzero(d >= reach)[0]
+            first_clear = int(clear[0]) if len(clear) else len(d)
+            if first_clear == len(d) or np.any(d[first_clear:] < reach) or np.min(d[:first_clear]) < d[0] - 0.3:
+                continue
+            if circles and np.min(traj.tree.query([c for c, _r in circles])[0]
+                                  - np.array([r for _c, r in circles])) < d[0] - 0.3:
+                continue
+            out.append(owner)
+        return tuple(out)
 
     def needed_elsewhere(self, cart_id: str, xy: tuple[float, float], wall: float) -> bool:
         """True when another cart's reserved future passes within the separation of where this one stands."""
@@ -341,6 +372,7 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
 
 
 # --- the dispatcher's traffic policy ----------------------------------------------------------------------------
+OFF_RESERVATION_M = 1.5  # a held cart this far from every point of its reservation is reserved where it is
 HOLD_S = 1.0e6  # (sim) schedule time of a stop-short wait: it ends only when a replan releases the cart
 STALL_NOTICE_S = 120.0  # (sim) a ride waiting this long for a clear route is reported to the operator
 TURN_S_PER_RAD = 12.0 / math.pi  # half a circle of 2.4 m radius at 0.8 m/s (9.4 s), plus slowing and pulling away
@@ -352,6 +384,7 @@ MAX_REPAIRS = 3  # local repairs of one route (each around the next conflict) be
 DETOUR_BEFORE_M = 30.0  # a local repair leaves the route this far before it comes near the cart in the way
 DETOUR_AFTER_M = 20.0  # and joins it again this far past
 DETOUR_MARGIN_M = 40.0  # within this much room around that stretch
+WIDE_MARGIN_M = 200.0  # round a cart standing for good where no local repair exists: the leg within this much room
 BRAKE_M = 11.0  # braking distance from 5.5 m/s at 1.5 m/s^2 (10.1 m), rounded up
 
 
@@ -387,6 +420,8 @@ class TrafficPolicy:
         # (wall) how much later than the dispatcher a cut-off cart may notice that it is cut off (both sides drop a
         # dead link after the same lease; keep-alives every quarter lease make them differ by up to 0.5 s)
         self.lost_skew_s = lost_skew_s
+        # (wall) how late a stop-short update may reach a moving cart, beyond what the stopping point allows for
+        self.late_update_s = 0.5
         self.manager = TrafficManager(core.cfg.speedup, now, late_margin_s=core.cfg.late_margin_s)
         # Far enough off the paths that a cart turning round on a path (a sweep of 2 turning radii) passes clear.
         self.clear_m = self.manager.separation + 1.5 + 2 * TURN_RADIUS_M
@@ -462,6 +497,10 @@ class TrafficPolicy:
             # of the cart in the way where there is room (alongside a path, on the rough); then the next conflict.
             repairs += 1
             detour = self.local_detour(cart, built, plan)
+            if detour is None and self._for_good(plan.blocker):
+                # No way round near it: a cart standing for good (lost on the path, held) is gone round from the
+                # stop before it to the stop after, over the whole leg if need be.
+                detour = self.local_detour(cart, built, plan, wide=True)
             if detour is None:
                 break
             detour["stops"] = self.with_turn(cart, detour["wp"], detour["stops"])
@@ -483,10 +522,16 @@ class TrafficPolicy:
         self.lost_carts.discard(cart.cart_id)
         return built
 
-    def local_detour(self, cart, built: dict, plan: Plan) -> dict | None:
+    def _for_good(self, owner: str | None) -> bool:
+        """Whether ``owner``'s reservation has no end (a cart standing, held, or lost where it may stand)."""
+        traj = self.table.get(owner) if owner else None
+        return traj is not None and bool(np.isinf(traj.windows[1]).all())
+
+    def local_detour(self, cart, built: dict, plan: Plan, wide: bool = False) -> dict | None:
         """The route with its stretch past the cart in the way (``plan.blocker``) planned again in a window around
         it: from ``DETOUR_BEFORE_M`` before the route comes near that cart to ``DETOUR_AFTER_M`` past, within
-        ``DETOUR_MARGIN_M`` of that stretch (no stop in between), on a copy of that window only with standing
+        ``DETOUR_MARGIN_M`` of that stretch (no stop in between; ``wide``: from the stop before to the stop after,
+        within ``WIDE_MARGIN_M``), on a copy of that window only with standing
         carts blocked out and the blocker's route made dearer (see :func:`blocked_grid`). None when no such
         repair exists (a stop lies where the blocker is, or there is no way round in the window)."""
         core = self.core
@@ -511,12 +556,15 @@ class TrafficPolicy:
         along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
         k1 = max(int(np.searchsorted(along, along[a] - DETOUR_BEFORE_M)), prev)
         k2 = min(int(np.searchsorted(along, along[b] + DETOUR_AFTER_M)), nxt)
+        margin = DETOUR_MARGIN_M
+        if wide:
+            k1, k2, margin = prev, nxt, WIDE_MARGIN_M
         if k2 <= k1 + 1:
             return None
         course, planner = core.course, core.planner
         seg = wp[k1 : k2 + 1]
-        lo = course.xy_to_cell(*(seg.min(axis=0) - DETOUR_MARGIN_M))
-        hi = course.xy_to_cell(*(seg.max(axis=0) + DETOUR_MARGIN_M))
+        lo = course.xy_to_cell(*(seg.min(axis=0) - margin))
+        hi = course.xy_to_cell(*(seg.max(axis=0) + margin))
         rows, cols = planner.grid.cost.shape
         window = (max(min(lo[0], hi[0]), 0), min(max(lo[0], hi[0]) + 1, rows),
                   max(min(lo[1], hi[1]), 0), min(max(lo[1], hi[1]) + 1, cols))
@@ -646,14 +694,21 @@ class TrafficPolicy:
         core._apply_built(rec, built, cart, now)
         rec.update_id += 1
         core._persist_order(rec)
-        self.manager.hold(cart.cart_id, wp[: k + 1], now)
+        # Reserved beyond the stopping point by the braking distance again: an update that reaches the cart later
+        # than planned finds it past its wait, and it stops as soon as it can, a few metres further on (§9).
+        speed = cart.pose.speed if cart.pose else 0.0
+        along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
+        extra = speed * speed / (2.0 * self.manager.limits.max_decel_mps2) + speed * self.late_update_s * \
+            core.cfg.speedup + 1.0
+        k_res = int(min(np.searchsorted(along, along[k] + extra), len(wp) - 1)) if speed > 0.3 else k
+        self.manager.hold(cart.cart_id, wp[: k_res + 1], now)
         self.held[cart.cart_id] = now
         self._held_since.setdefault(cart.cart_id, now)
         core._count("traffic_hold_short")
         core._notice(now, "warning", f"{cart.cart_id} stops short and waits: no route clear of the other carts "
                      f"({why}); retried every {3 * core.cfg.retry_s:.0f} s")
         core._publish_order(rec)
-        self.clear_way(cart.cart_id, np.vstack([[cart.xy], wp[: k + 1]]), now, f"{cart.cart_id} waits in its way")
+        self.clear_way(cart.cart_id, np.vstack([[cart.xy], wp[: k_res + 1]]), now, f"{cart.cart_id} waits in its way")
         return True
 
     def stop_short_index(self, cart, rec, wp: np.ndarray, now: float) -> int:
@@ -905,11 +960,18 @@ class TrafficPolicy:
                 self.held.pop(cid, None)
                 continue
             traj = self.table.get(cid)
-            if (cart.online and cart.pose is not None and cart.pose.speed < 0.05 and traj is not None
-                    and len(traj.xy) > 0 and math.dist(traj.xy[-1], cart.xy) > 0.3
-                    and cart.state is not None and cart.state.mode == "waiting"):
-                # It has stopped at its wait (not at a pickup on the way): reserve where it really stands.
-                self.manager.hold(cid, np.array([cart.xy]), now)
+            if cart.online and cart.xy is not None and traj is not None and len(traj.xy) > 0:
+                off = float(np.min(np.hypot(traj.xy[:, 0] - cart.xy[0], traj.xy[:, 1] - cart.xy[1])))
+                if off > OFF_RESERVATION_M:
+                    # It is where its reservation does not reach (its update came late, it stopped further on):
+                    # reserve that too, and plan again the routes that pass there.
+                    self.manager.hold(cid, np.vstack([traj.xy, [cart.xy]]), now)
+                    core._count("traffic_off_reservation")
+                    self.clear_way(cid, np.array([cart.xy]), now, f"{cid} stopped beyond its reserved way")
+                elif (cart.pose is not None and cart.pose.speed < 0.05 and math.dist(traj.xy[-1], cart.xy) > 0.3
+                        and cart.state is not None and cart.state.mode == "waiting"):
+                    # It has stopped at its wait (not at a pickup on the way): reserve where it really stands.
+                    self.manager.hold(cid, np.array([cart.xy]), now)
             if cart.online and cart.xy is not None and now - since >= 3 * core.cfg.retry_s and budget():
                 self.held[cid] = now
                 if (not core._replan(cart, rec, now, "retrying after a stop short") and cid in self._held_since

@@ -205,10 +205,10 @@ class Course:
         return {k: v[0] for k, v in keys.items() if len(v) == 1}  # an ambiguous spelling matches nothing
 
     def suggest_places(self, name: str, n: int = 3) -> list[str]:
-        """Valid place names spelled like ``name``, closest first, at most ``n`` (empty when none is close)."""
+        """Valid place names spelled like ``name`` (difflib's similarity ratio of their ``_place_key``), at most
+        ``n``, closest first and, between equally close names, in alphabetical order (empty when none is close)."""
         by_key = {_place_key(p): p for p in sorted(self.places)}
-        close = difflib.get_close_matches(_place_key(name), list(by_key), n=n, cutoff=0.6)
-        return [by_key[k] for k in close]
+        return [by_key[k] for k in _closest(_place_key(name), sorted(by_key), n, 0.6)]
 
     def place_summary(self, limit: int = 12) -> str:
         """The course's place names in short: numbered runs folded ("tee-1 … tee-9"), e.g. for an error message."""
@@ -452,3 +452,15 @@ def save_course(course: Course, toml_path: str | FsPath) -> FsPath:
         attribution_path(toml_path).write_text(
             f"{course.name}: {image_path.name} and {toml_path.name}\n\n{course.attribution}\n", encoding="utf-8")
     return toml_path
+
+
+def _closest(word: str, names: list[str], n: int, cutoff: float) -> list[str]:
+    """What ``difflib.get_close_matches`` returns, but with ties in alphabetical order (it puts them in reverse)."""
+    matcher = difflib.SequenceMatcher()
+    matcher.set_seq2(word)
+    scored = []
+    for x in names:
+        matcher.set_seq1(x)
+        if matcher.real_quick_ratio() >= cutoff and matcher.quick_ratio() >= cutoff and matcher.ratio() >= cutoff:
+            scored.append((-matcher.ratio(), x))
+    return [x for _, x in sorted(scored)[:n]]

@@ -198,7 +198,7 @@ def test_the_rider_is_shown_wherever_the_ride_is_and_the_fleet_says_where_carts_
     ride_id = re.search(r"(ride-\d+) Nakamura parking → tee-1: accepted", text).group(1)
     says(ride(site, "status", ride_id), "Nakamura", "parking → tee-1")
     wait_until(lambda: "Nakamura" in ride(site, "status").stdout, 30, "the open rides to list the rider")
-    fleet = ride(site, "fleet")
+    fleet = ride(site, "fleet", "--operator")  # the table of carts (a rider sees counts only)
     says(fleet, "cart-01")
     assert re.search(r"(at|m from) [a-z]+(-\d)?", fleet.stdout), fleet.stdout
     assert "counters (docs/protocol.md" in fleet.stdout

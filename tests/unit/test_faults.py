@@ -308,3 +308,80 @@ def test_14_a_cart_stopped_short_that_drops_off_the_network_is_still_released_wh
     assert f.run_until(lambda: f.done(ride), max_s=300), (f.states(ride), f.core.traffic.held)
     assert f.states(ride)[-1] == "completed"
     assert not lifecycle_errors(f.states(ride))
+
+
+def test_15_a_stop_short_that_reaches_the_cart_late_is_reserved_where_the_cart_really_stops():
+    # The head-on run in real processes on a loaded machine: the stop-short update reached a cart at full speed
+    # 0.4 s after it was sent; the cart stopped beyond the reserved way, and another cart was planned through there.
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"})
+    ride = f.request("clubhouse", "d", "r1").ride_id
+    cid = f.ride(ride).cart_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_dropoff")
+    assert f.run_until(lambda: f.carts[cid].vehicle.pose().speed > 4.5, max_s=60)
+    late: list = []
+    real_apply = f.apply
+
+    def slow_network(commands):  # orders to the cart arrive 0.8 s late (8 simulated seconds: about 40 m)
+        keep = [c for c in commands if isinstance(c, PublishOrder) and c.cart_id == cid]
+        late.extend((f.t + 0.8, c) for c in keep)
+        return real_apply([c for c in commands if c not in keep])
+
+    f.apply = slow_network
+    cart = f.core.carts[cid]
+    assert f.core.traffic.hold(cart, f.core.orders[cart.order_id], f.t, "a test: no clear route")
+    f.apply(f.core._take())
+    while late:
+        f.step(0.1)
+        for due, c in [x for x in late if x[0] <= f.t]:
+            late.remove((due, c))
+            real_apply([c])
+    f.apply = real_apply
+    assert f.run_until(lambda: f.carts[cid].vehicle.pose().speed < 0.01, max_s=30)
+    f.step(1.0)
+    v = f.carts[cid].vehicle
+    traj = f.core.traffic.table.get(cid)
+    off = float(np.min(np.hypot(traj.xy[:, 0] - v.x, traj.xy[:, 1] - v.y)))
+    assert off < 1.5, f"the cart stands {off:.1f} m from every point reserved for it"
+
+
+def test_16_a_ride_given_away_by_a_cart_lost_on_the_path_goes_round_the_stretch_it_may_stand_on():
+    # test_fleet's hung cart, on the default course at speed-up 20: the cart hung 2 s into a 900 m trip and was
+    # noticed 2 s later, so the stretch where it may stand covers 220 m of the path out; the only free cart could
+    # not be routed round it within a local repair's window, and the ride waited for good.
+    from planner import load_course
+
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "parking"}, speedup=20.0, on_course=load_course("default"))
+    ride = f.request("green-6", "tee-7", "r1").ride_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_pickup")
+    hung = f.ride(ride).cart_id
+    f.step(2.0)
+    f.freeze(hung)
+    f.step(2.0)  # the lease runs out
+    f.take_offline(hung, cut_off=False)
+    stretch = f.core.traffic.table.get(hung)
+    assert len(stretch.xy) > 100  # metres of path it may stand on
+    assert f.run_until(lambda: f.ride(ride).cart_id not in (None, hung), max_s=10), f.states(ride)
+    other = f.ride(ride).cart_id
+    route = np.asarray(f.core.orders[f.core.carts[other].order_id].waypoints)
+    gap = stretch.tree.query(route)[0].min()
+    assert gap >= f.core.traffic.separation, f"the new route passes {gap:.1f} m from where {hung} may stand"
+    assert f.run_until(lambda: f.done(ride), max_s=120)
+    assert f.states(ride)[-1] == "completed" and boarded_by(f, ride) == {other}
+
+
+def test_17_a_ride_whose_cart_is_stopped_short_before_the_pickup_still_has_a_deadline():
+    # The head-on run in real processes: a cart on its way to a pickup was stopped short behind an idle cart that
+    # could not make way, for good; the stop-short order carried no planned pickup time, so the ride's deadline
+    # never came and the free cart standing at the pickup never got the ride.
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"}, cfg=cfg(pickup_overdue_s=60.0))
+    ride = f.request("d", "a", "r1").ride_id
+    stuck = f.ride(ride).cart_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_pickup")
+    f.step(1.0)
+    cart = f.core.carts[stuck]
+    f.core._replan = lambda *args, **kw: False  # no clear route, ever
+    assert f.core.traffic.hold(cart, f.core.orders[cart.order_id], f.t, "a test: no clear route")
+    f.apply(f.core._take())
+    assert f.run_until(lambda: f.ride(ride).cart_id not in (None, stuck), max_s=120), f.states(ride)
+    assert f.core.counters.get("rides_overdue", 0) >= 1
+    assert any("late at the pickup" in text for _t, _l, text in f.core.notices)
