@@ -258,8 +258,11 @@ class RideFollower:
                     entity.undeclare()
 
 
-def _fmt_eta(eta):
-    return "" if eta is None else f", pickup in {eta:.0f} s"
+def _fmt_eta(eta, state: str | None = None):
+    """``eta_s`` as words: until the drop-off while ``to_dropoff``, else until the pickup (§5.2)."""
+    if eta is None:
+        return ""
+    return f", {'drop-off' if state == 'to_dropoff' else 'pickup'} in {eta:.0f} s"
 
 
 def _who(rider: str | None) -> str:
@@ -282,7 +285,7 @@ def snapped_note(what: str, asked, stop_xy) -> str | None:
 def ride_text(ride) -> str:
     """One ride (RideSummary or RideStatus) as a line: id, rider, from -> to, state, cart, ETA."""
     return (f"{ride_head(ride.ride_id, ride.rider, ride.pickup, ride.dropoff)}: {ride.state}"
-            f"{', cart ' + ride.cart_id if ride.cart_id else ''}{_fmt_eta(ride.eta_s)}")
+            f"{', cart ' + ride.cart_id if ride.cart_id else ''}{_fmt_eta(ride.eta_s, ride.state)}")
 
 
 def print_fleet(fs: FleetStatus) -> None:
@@ -333,7 +336,7 @@ def follow(client: Client, ride_id: str, quiet_s: float = 30.0, grace_s: float =
 
     def show_event(ev: RideEvent) -> int | None:
         extra = f", cart {ev.cart_id}" if ev.cart_id else ""
-        return show(ev.event_index, ev.state, f"{extra}{_fmt_eta(ev.eta_s)}{' - ' + ev.reason if ev.reason else ''}")
+        return show(ev.event_index, ev.state, f"{extra}{_fmt_eta(ev.eta_s, ev.state)}{' - ' + ev.reason if ev.reason else ''}")
 
     try:
         while True:
@@ -356,7 +359,7 @@ def follow(client: Client, ride_id: str, quiet_s: float = 30.0, grace_s: float =
                    else f"no event for {quiet_s:.0f} s")
             st = client.status(ride_id)
             if len(st.history) <= n and not pending:
-                print(f"{time.strftime('%H:%M:%S')} {ride_id}{who} {st.state} ({why}){_fmt_eta(st.eta_s)}", flush=True)
+                print(f"{time.strftime('%H:%M:%S')} {ride_id}{who} {st.state} ({why}){_fmt_eta(st.eta_s, st.state)}", flush=True)
             for i in range(n, len(st.history)):
                 ev = pending.pop(i, None)
                 done = show_event(ev) if ev else show(i, st.history[i].state, f" ({why}: from the ride's history)")

@@ -200,6 +200,22 @@ def test_ride_lines_say_who_from_where_to_where_which_cart_and_the_wait():
     assert lines["completed"] == head + f"dropped off by cart-01: waited {waited} s, rode {round((done - picked) * 10.0)} s"
 
 
+def test_fleet_ride_lines_name_the_rider_and_what_the_eta_is_counted_to():
+    """eta_s counts to the drop-off while to_dropoff, else to the pickup (protocol §5.2): the line says which."""
+    from dispatcher.ride_cli import ride_text
+    from schemas import Location, RideStatus
+
+    def status(state, eta, rider):
+        return RideStatus(ride_id="ride-000007", request_id="r1", state=state, cart_id="cart-01",
+                          pickup=Location(place="a"), dropoff=Location(x=3.0, y=4.5), eta_s=eta, rider=rider)
+
+    assert ride_text(status("to_dropoff", 29.4, "Ito")) == "ride-000007 Ito a → (3.0, 4.5): to_dropoff, cart " \
+        "cart-01, drop-off in 29 s"
+    assert ride_text(status("assigned", 12.6, None)) == "ride-000007 a → (3.0, 4.5): assigned, cart cart-01, " \
+        "pickup in 13 s"
+    assert ride_text(status("completed", None, "Ito")) == "ride-000007 Ito a → (3.0, 4.5): completed, cart cart-01"
+
+
 def test_the_live_view_binds_only_loopback_and_refuses_a_port_in_use():
     with pytest.raises(ValueError, match="binds only to this machine"):
         viz.check_grpc_address("0.0.0.0:9876")
