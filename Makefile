@@ -8,16 +8,20 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-bench
+# The planner's numba kernels compiled into their on-disk cache:
+KERNELS_STAMP := $(VENV)/.kernels
 # rerun's viewer sends usage analytics unless its config says no (it does not read RERUN_ANALYTICS): keep its
 # config inside the venv, switched off there by `rerun analytics disable` (see dispatcher/viewer.py).
+# The planner's table cache of what make runs (tests, demo, benchmarks) lives in the venv too, not in ~/.cache.
 export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
+export FAIRWAY_CACHE ?= $(CURDIR)/$(VENV)/cache
 
 COURSE ?= default
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
 .PHONY: demo test unit integration bench lint courses clean venv browser screenshots screenshots-web screenshots-viewer
 
-venv: $(STAMP)
+venv: $(STAMP) $(KERNELS_STAMP)
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
@@ -27,11 +31,16 @@ $(STAMP): pyproject.toml
 	@CI=1 $(VENV)/bin/rerun analytics disable > /dev/null
 	@touch $(STAMP)
 
+# Compile the numba kernels once (a process then loads them in milliseconds); again whenever the planner changes.
+$(KERNELS_STAMP): $(STAMP) $(wildcard planner/*.py)
+	$(PY) -m planner.warm
+	@touch $(KERNELS_STAMP)
+
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test,bench]'
 	@touch $(BENCH_STAMP)
 
-demo: $(STAMP)
+demo: $(STAMP) $(KERNELS_STAMP)
 	@echo "The rider page is served while the demo runs: watch for 'rider page: http://127.0.0.1:PORT/' below."
 	$(VENV)/bin/fleet-demo $(DEMO_ARGS) --course $(COURSE)
 	@echo
@@ -39,14 +48,14 @@ demo: $(STAMP)
 	@echo "  (the rerun viewer with its usage analytics off and its servers on 127.0.0.1 only:"
 	@echo "   CI=1 XDG_CONFIG_HOME=$(VENV)/xdg $(VENV)/bin/rerun --bind 127.0.0.1 --port auto demo.rrd)"
 
-test: $(STAMP) browser
+test: $(STAMP) $(KERNELS_STAMP) browser
 	$(PY) -m ruff check .
 	$(PY) -m pytest tests/unit tests/integration
 
-unit: $(STAMP)
+unit: $(STAMP) $(KERNELS_STAMP)
 	$(PY) -m pytest tests/unit
 
-integration: $(STAMP) browser
+integration: $(STAMP) $(KERNELS_STAMP) browser
 	$(PY) -m pytest tests/integration
 
 # Debian's chromium for the rider page's browser tests (installed where possible, else they are skipped).
@@ -57,13 +66,13 @@ browser:
 # rerun viewer's (live view and a recording, through the web viewer; several minutes on a software renderer).
 screenshots: screenshots-web screenshots-viewer
 
-screenshots-web: $(STAMP) browser
+screenshots-web: $(STAMP) $(KERNELS_STAMP) browser
 	FAIRWAY_SCREENSHOTS=1 $(PY) -m pytest tests/integration/test_web.py -k "arrival or kiosk"
 
-bench: $(BENCH_STAMP)
+bench: $(BENCH_STAMP) $(KERNELS_STAMP)
 	$(PY) -m bench.run
 
-screenshots-viewer: $(STAMP) browser
+screenshots-viewer: $(STAMP) $(KERNELS_STAMP) browser
 	@test -x /usr/bin/chromium || { echo "make screenshots needs Debian's chromium: apt-get install chromium"; exit 2; }
 	$(PY) docs/screenshots.py --out docs/images
 

@@ -1,8 +1,8 @@
 """Run every benchmark and write docs/benchmarks.md.
 
     python -m bench.run                 # everything
-    python -m bench.run --only schemas  # one part (planner, schemas, cart, dispatcher, traffic, fleetload, courses,
-                                        # recovery, web, viz)
+    python -m bench.run --only schemas  # one part (planner, families, startup, schemas, cart, dispatcher, traffic,
+                                        #   fleetload, courses, recovery, web, viz)
     python -m bench.run --quick         # fewer repetitions, for a smoke run
 
 Each part is a module of this package with ``run(quick: bool) -> list[Section]``. Its result is kept in
@@ -21,7 +21,8 @@ import traceback
 
 from .report import DOCS, Section, machine
 
-PARTS = ("planner", "schemas", "cart", "dispatcher", "traffic", "fleetload", "courses", "recovery", "web", "viz")
+PARTS = ("planner", "families", "startup", "schemas", "cart", "dispatcher", "traffic", "fleetload", "courses",
+         "recovery", "web", "viz")
 
 
 def main(argv: list[str] | None = None) -> int:

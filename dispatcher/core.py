@@ -465,9 +465,9 @@ class Dispatcher:
 
     def settling_s(self, now: float) -> float:
         """Wall seconds until the dispatcher acts on cart reports and assigns rides again (0: it does now; while it
-        has no link to the carts, at least a settle time)."""
+        has no link to the carts, or while its planner's tables are being prepared, at least a settle time)."""
         wait = max(0.0, max(self.settle_until, self.grace_until) - now)
-        return max(wait, self.cfg.settle_s) if self.blind else wait
+        return max(wait, self.cfg.settle_s) if self.blind or not self.planner.ready else wait
 
     def fleet_summary(self, msg: FleetSummaryQuery, token, now: float) -> list:
         """A rider's view: counts, and how soon the nearest free cart could reach ``msg.pickup``."""
@@ -932,7 +932,8 @@ class Dispatcher:
 
     def _dispatch(self, now: float) -> None:
         """Match waiting rides to free carts by travel time (one matching round) and send the orders."""
-        if self._settling(now) or self._catching_up:
+        # Rides wait (queued) while settling, catching up, or until the planner has its tables.
+        if self._settling(now) or self._catching_up or not self.planner.ready:
             self._match_due = True  # once that is over
             return
         waiting = self._waiting(now)

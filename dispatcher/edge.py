@@ -115,7 +115,8 @@ class DispatcherNode:
 
     def __init__(self, session: zenoh.Session | Link, keys: schemas.Keys, core: Dispatcher, journal: Journal,
                  viz=None, tick_s: float = 0.1, on_tick: Callable[[float], None] | None = None,
-                 rider: zenoh.Session | Link | None = None, client: bool = False):
+                 rider: zenoh.Session | Link | None = None, client: bool = False,
+                 on_serving: Callable[[], None] | None = None):
         self.fleet = session if isinstance(session, Link) else Link("fleet", session)
         if rider is None:
             self.rider = self.fleet
@@ -127,6 +128,7 @@ class DispatcherNode:
         self.viz = viz
         self.tick_s = tick_s
         self.on_tick = on_tick
+        self.on_serving = on_serving  # called once every key is declared, before the first event is handled
         self.events: queue.Queue = queue.Queue(MAX_QUEUE)
         self.stamp = core.stamp  # one sender, one sequence
         self.rejected = 0
@@ -271,6 +273,15 @@ class DispatcherNode:
             self._put(self.keys.dispatcher_clash, schemas.encode(report))
 
     # --- main loop ----------------------------------------------------------------------------------------
+    def _check_frozen(self, last_wall: float, last_cpu: float) -> tuple[float, float]:
+        """Tell the core it was frozen when more wall time than CPU time (of the whole process) went by since
+        (``last_wall``, ``last_cpu``), beyond a queue wait; returns the new reference (monotonic s, CPU s)."""
+        wall, cpu = time.monotonic(), time.process_time()
+        gap = (wall - last_wall) - (cpu - last_cpu)
+        if gap > FREEZE_S + 0.2:
+            self._execute(self.core.resumed(time.time(), gap))
+        return wall, cpu
+
     def run(self, stop: threading.Event) -> None:
         try:
             for link, roles in self._links():
@@ -280,17 +291,17 @@ class DispatcherNode:
                      self.fleet.session.info.zid(),
                      "" if self.rider is self.fleet else f", rider session {self.rider.session.info.zid()}")
             print("READY", flush=True)
+            if self.on_serving is not None:
+                self.on_serving()
             next_tick = time.monotonic()
             next_watch = next_tick + WATCH_S
-            last_wall, last_cpu = time.monotonic(), time.thread_time()
+            last_wall, last_cpu = time.monotonic(), time.process_time()
             while not stop.is_set() and self.fatal is None:
                 # Not running although not waiting either (wall time passed, no CPU time, beyond the queue wait):
-                # frozen (SIGSTOP) or starved; what came and went meanwhile needs re-learning.
-                wall, cpu = time.monotonic(), time.thread_time()
-                gap = (wall - last_wall) - (cpu - last_cpu)
-                last_wall, last_cpu = wall, cpu
-                if gap > FREEZE_S + 0.2:
-                    self._execute(self.core.resumed(time.time(), gap))
+                # frozen (SIGSTOP) or starved; what came and went meanwhile needs re-learning. The whole process's
+                # CPU time: a loop that waits for the planner's warm-up thread (an import it is running, the GIL)
+                # is not frozen, the process works meanwhile.
+                last_wall, last_cpu = self._check_frozen(last_wall, last_cpu)
                 if self.client:  # our own (fleet) session's link to the router: blind while it is down
                     self._execute(self.core.set_blind(not self.fleet.connected(), time.time()))
                 timeout = max(0.0, next_tick - time.monotonic())
@@ -301,6 +312,10 @@ class DispatcherNode:
                         batch.append(self.events.get_nowait())
                 except queue.Empty:
                     pass
+                # Again before the batch is handled: a process stopped while it waited must not act (match, route)
+                # on what it knew before the stop while it works off what came meanwhile (chaos run: a ride assigned
+                # through a cart lost during a 6 s SIGSTOP, 2 s before the check at the top of the next step).
+                last_wall, last_cpu = self._check_frozen(last_wall, last_cpu)
                 t0 = time.perf_counter()
                 self._busy_since = time.monotonic()
                 now = time.time()

@@ -20,8 +20,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from planner.kinematics import Limits
 from planner.pulloffs import PullOffs
@@ -349,6 +347,8 @@ def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float,
             seeds = np.ones((r1 - r0, c1 - c0), dtype=bool)
             inside = (rows_c >= r0) & (rows_c < r1) & (cols_c >= c0) & (cols_c < c1)
             seeds[rows_c[inside] - r0, cols_c[inside] - c0] = False
+            from scipy import ndimage  # (imported on first use: it costs a start-up 0.2 s)
+
             near = ndimage.distance_transform_edt(seeds) <= radius_m / res
             cost[r0:r1, c0:c1][near] *= corridor_factor
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 2)
@@ -541,6 +541,8 @@ class TrafficPolicy:
             return None
         n = len(wp)
         j = min(max(plan.conflict_index or 0, 0), n - 1)
+        from scipy.spatial import cKDTree  # (imported on first use: it costs a start-up 0.2 s)
+
         dist, _ = cKDTree(blocker._all()[0]).query(wp)
         near = dist < self.separation + 1.0  # where the table would find the conflict
         a = b = j

@@ -235,9 +235,10 @@ class Course:
         return [p for p in self.places.values() if p.kind == kind]
 
     # --- planning ------------------------------------------------------------------------------------------
-    def planning_grid(self, half_width_m: float | None = None, margin_m: float | None = None):
-        """The footprint-inflated planning grid for a cart of this half-width plus a safety margin, metres (cached;
-        the defaults are planner.footprint's CART_HALF_WIDTH_M and CART_MARGIN_M)."""
+    def planning_grid(self, half_width_m: float | None = None, margin_m: float | None = None, cache=None):
+        """The footprint-inflated planning grid for a cart of this half-width plus a safety margin, metres (kept on
+        the course; the defaults are planner.footprint's CART_HALF_WIDTH_M and CART_MARGIN_M; with ``cache``, a
+        planner.tables.TableCache, read from disk or built and written there)."""
         from .footprint import CART_HALF_WIDTH_M, CART_MARGIN_M, PlanningGrid
 
         half_width_m = CART_HALF_WIDTH_M if half_width_m is None else half_width_m
@@ -245,7 +246,7 @@ class Course:
         key = (float(half_width_m), float(margin_m))
         grid = self._planning.get(key)
         if grid is None:
-            grid = PlanningGrid(self, *key)
+            grid = PlanningGrid(self, *key, cache=cache)
             self._planning[key] = grid
         return grid
 

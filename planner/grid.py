@@ -11,12 +11,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
 
-from . import _kernels
 from .errors import CostGridError, ImpassableError, OutsideGridError
 
 Cell = tuple[int, int]
+SQRT2 = float(np.sqrt(2.0))
 
 
 class CostGrid:
@@ -37,35 +36,76 @@ class CostGrid:
         self.flat = arr.reshape(-1)
         self.rows, self.cols = arr.shape
         self.resolution_m = float(resolution_m)
-        min_cost, bad, finite = _kernels.grid_stats(self.flat)
+        bad = int(np.count_nonzero(~(arr >= 0.0)))  # NaN or negative (numpy, so no kernel is loaded yet)
         if bad:
             raise CostGridError(f"cost grid has {bad} NaN or negative entries; use np.inf for impassable cells")
-        self.min_cost = float(min_cost) if finite else 0.0
-        self.passable_cells = int(finite)
+        passable = arr[arr < np.inf]
+        self.min_cost = float(passable.min()) if passable.size else 0.0
+        self.max_cost = float(passable.max()) if passable.size else 0.0
+        self.passable_cells = int(passable.size)
+        self._moves: np.ndarray | None = None
+        self._digest: str | None = None
         self._labels: np.ndarray | None = None
-        self._coarse: dict[int, CostGrid] = {}
         self.landmarks = None  # a planner.landmarks.Landmarks once prepare_landmarks() ran
         self._block_graphs: dict[int, object] = {}
-        self.auto_block_graph = False  # build the guide graph on first use (set for long-lived course grids)
 
-    def block_graph(self, factor: int, build: bool | None = None):
+    @property
+    def digest(self) -> str:
+        """Digest of the grid's shape and costs (keys its tables in a :class:`planner.tables.TableCache`)."""
+        if self._digest is None:
+            from .tables import grid_digest
+
+            self._digest = grid_digest(self.cost)
+        return self._digest
+
+    def block_graph(self, factor: int, build: bool = True, cache=None):
         """The block graph that guides segmented search at this block size (see planner.blockgraph), built on
-        first use when ``build`` (default: ``auto_block_graph``), else None if not built yet."""
+        first use (or None if not built yet and not ``build``); with ``cache`` (a TableCache) read from it or
+        built and written to it."""
         graph = self._block_graphs.get(factor)
-        if graph is None and (self.auto_block_graph if build is None else build):
+        if graph is None and build:
             from .blockgraph import BlockGraph
 
-            graph = self._block_graphs[factor] = BlockGraph(self, factor)
+            graph = BlockGraph.cached(self, factor, cache) if cache is not None else BlockGraph(self, factor)
+            self._block_graphs[factor] = graph
         return graph
 
-    def prepare_landmarks(self, count: int = 8):
-        """Precompute the landmark heuristic (one forward and one reverse Dijkstra per landmark); exact A* on
-        this grid then uses it by default. Returns the Landmarks."""
+    def set_block_graph(self, graph) -> None:
+        """Install a block graph built elsewhere (another thread, or from a cache) for its block size."""
+        self._block_graphs[graph.factor] = graph
+
+    def prepare_landmarks(self, count: int = 8, cache=None):
+        """Precompute the landmark heuristic (one forward and one reverse Dijkstra per landmark), or read it from
+        ``cache`` (a TableCache; written there when built); exact A* on this grid then uses it by default.
+        Returns the Landmarks."""
         from .landmarks import Landmarks
 
         if self.landmarks is None or self.landmarks.count != count:
-            self.landmarks = Landmarks(self, count)
+            self.landmarks = Landmarks.cached(self, count, cache) if cache is not None else Landmarks(self, count)
         return self.landmarks
+
+    @property
+    def moves(self) -> np.ndarray:
+        """Per cell, the byte of legal moves (see :func:`planner._kernels.move_mask`), built on first use."""
+        from . import _kernels  # (on first use: numba costs a start-up 0.4 s)
+        if self._moves is None:
+            self._moves = _kernels.move_mask(self.flat, self.rows, self.cols)
+        return self._moves
+
+    def bucket_scale(self, mode: int) -> float:
+        """Buckets per cost unit for the search queue in ``mode`` (see :func:`planner._kernels.search_kernel`):
+        the ring of buckets must span the largest rise of f in one move, sqrt 2 x the largest cost, plus the
+        heuristic's largest change (sqrt 2 x the cheapest cost for the octile distance; up to the cost of the
+        move back, plus float32 slack, for landmarks)."""
+        from . import _kernels  # (on first use: numba costs a start-up 0.4 s)
+        from .workspace import BUCKETS
+
+        rise = SQRT2 * self.max_cost
+        if mode == _kernels.OCTILE:
+            rise += SQRT2 * self.min_cost
+        elif mode == _kernels.LANDMARKS:
+            rise = 2.0 * rise + 1.0
+        return (BUCKETS - 2) / max(rise, 1e-9)
 
     @classmethod
     def of(cls, cost: Any) -> CostGrid:
@@ -114,30 +154,21 @@ class CostGrid:
         8-neighbour reachability equals 4-connectivity of the passable cells.
         """
         if self._labels is None:
+            from scipy import ndimage
+
             self._labels, _ = ndimage.label(self.cost < np.inf)
         return self._labels
+
+    def set_components(self, labels: np.ndarray) -> None:
+        """Install component labels computed before (from a cache): they must be those of this grid."""
+        if labels.shape != self.cost.shape:
+            raise CostGridError(f"component labels of shape {labels.shape} do not fit the {self.shape} grid")
+        self._labels = labels
 
     def connected(self, a: Cell, b: Cell) -> bool:
         """True when a path joins the two (passable) cells."""
         lab = self.components
         return bool(lab[a[0], a[1]] != 0 and lab[a[0], a[1]] == lab[b[0], b[1]])
-
-    def coarse(self, factor: int) -> CostGrid:
-        """A grid coarsened by ``factor`` (cached): each block costs its cheapest passable cell.
-
-        A block is passable when any of its cells is; the block cost is the minimum so that a route along a
-        narrow cheap cart path shows up at the coarse level. Used only to *guide* segmented search.
-        """
-        grid = self._coarse.get(factor)
-        if grid is None:
-            rows = -(-self.rows // factor)
-            cols = -(-self.cols // factor)
-            padded = np.full((rows * factor, cols * factor), np.inf)
-            padded[: self.rows, : self.cols] = self.cost
-            blocks = padded.reshape(rows, factor, cols, factor).min(axis=(1, 3))
-            grid = CostGrid(blocks, self.resolution_m * factor)
-            self._coarse[factor] = grid
-        return grid
 
     def nearest_passable(self, cell: Cell, toward: Cell | None = None, component_of: Cell | None = None) -> Cell:
         """The passable cell nearest (Euclidean, in cells) to ``cell``, which may lie outside the grid.

@@ -8,7 +8,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage
 
 
 class PullOffs:
@@ -19,15 +18,27 @@ class PullOffs:
     """
 
     def __init__(self, course, grid, clearance_m: float, search_m: float = 40.0):
-        cheap = np.zeros(course.terrain.shape, dtype=bool)
-        for t in course.terrains:
-            if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
-                cheap |= course.terrain == t.id
-        dist = ndimage.distance_transform_edt(~cheap, sampling=course.resolution_m)
-        self.ok = (dist >= clearance_m) & (grid.grid.components == grid.main_component)
         self.course = course
+        self.grid = grid
+        self.clearance_m = clearance_m
         self.search_cells = int(math.ceil(search_m / course.resolution_m))
+        self._ok: np.ndarray | None = None
         self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # cell -> spots nearest first
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Cells far enough off the paths and reachable (computed on first use, not while the dispatcher starts)."""
+        if self._ok is None:
+            from scipy import ndimage  # (imported on first use: it costs a start-up 0.2 s)
+
+            course = self.course
+            cheap = np.zeros(course.terrain.shape, dtype=bool)
+            for t in course.terrains:
+                if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
+                    cheap |= course.terrain == t.id
+            dist = ndimage.distance_transform_edt(~cheap, sampling=course.resolution_m)
+            self._ok = (dist >= self.clearance_m) & (self.grid.grid.components == self.grid.main_component)
+        return self._ok
 
     def near(self, cell: tuple[int, int], taken: np.ndarray | None = None, spacing_m: float = 0.0
              ) -> tuple[int, int] | None:

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels, workspace
+from . import workspace
 from .errors import NoPathError, PlanningError
 from .grid import Cell, CostGrid
 
@@ -58,68 +58,71 @@ def path_cost(grid: Any, cells: np.ndarray) -> float:
 
 def step_costs(grid: CostGrid, cells: np.ndarray) -> np.ndarray:
     """Per-cell cost of entering ``cells[i]`` from ``cells[i-1]`` (0 for the first cell; inf for illegal moves)."""
-    cells = np.asarray(cells, dtype=np.int64)
+    from . import _kernels
+    cells = np.ascontiguousarray(cells, dtype=np.int64).reshape(-1, 2)
     out = np.zeros(cells.shape[0], dtype=np.float64)
-    if cells.shape[0] < 2:
-        return out
-    d = np.diff(cells, axis=0)
-    ad = np.abs(d)
-    ok = (ad.max(axis=1) == 1)
-    r, c = cells[1:, 0], cells[1:, 1]
-    inside = (r >= 0) & (r < grid.rows) & (c >= 0) & (c < grid.cols)
-    ok &= inside
-    rr = np.clip(r, 0, grid.rows - 1)
-    cc = np.clip(c, 0, grid.cols - 1)
-    w = grid.cost[rr, cc]
-    diag = ad.sum(axis=1) == 2
-    pr, pc = cells[:-1, 0], cells[:-1, 1]
-    side1 = grid.cost[np.clip(pr, 0, grid.rows - 1), cc]
-    side2 = grid.cost[rr, np.clip(pc, 0, grid.cols - 1)]
-    ok &= ~diag | ((side1 < np.inf) & (side2 < np.inf))
-    out[1:] = np.where(ok, np.where(diag, SQRT2, 1.0) * w, np.inf)
+    if cells.shape[0] >= 2:
+        _kernels.step_costs_kernel(grid.flat, grid.rows, grid.cols, cells, out)
     return out
 
 
 HEURISTICS = ("auto", "octile", "landmarks")
+_NO_LANDMARKS = np.zeros((1, 2), dtype=np.float32)
+_NONE = np.zeros(0, dtype=np.int64)
 
 
-def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto") -> tuple[np.ndarray, int]:
-    """Run the A* kernel between flat cells; return (cells, expanded) or raise NoPathError.
+def _search(grid: CostGrid, s: int, t: int, mode: int, lm=None, act=_NONE, reverse: bool = False,
+            targets: np.ndarray = _NONE, stop_at: int = 0, fence: np.ndarray | None = None
+            ) -> tuple[workspace.Workspace, int, int]:
+    """Run :func:`planner._kernels.search_kernel` in this thread's workspace, growing the queue (or widening its
+    buckets) and rerunning when a search needs it. ``fence``: flat cells the search treats as closed (it never
+    enters them). Returns (workspace, status, expanded)."""
+    from . import _kernels
+    ws = workspace.get(grid.rows * grid.cols)
+    hcache = ws.ensure_hcache() if mode == _kernels.LANDMARKS else ws.g
+    table = lm.table if lm is not None else _NO_LANDMARKS
+    inv_delta = grid.bucket_scale(mode)
+    expanded = 0
+    while True:
+        gen = ws.next_gen()
+        if fence is not None:
+            ws.stamp[fence] = -gen
+            ws.g[fence] = -np.inf  # never "reached more cheaply" (landmark searches may reopen closed cells)
+        status, n = _kernels.search_kernel(
+            grid.flat, grid.moves, grid.cols, s, t, mode, grid.min_cost, table, act, _LM_MARGIN, reverse, inv_delta,
+            targets, stop_at, ws.g, ws.parent, ws.stamp, hcache, ws.mark, *ws.queue, gen,
+        )
+        expanded += n
+        if status == _kernels.HEAP_FULL:
+            ws.grow_heap()
+        elif status == _kernels.OUT_OF_RANGE:
+            inv_delta /= 2.0
+        else:
+            return ws, status, n
+
+
+def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto", fence: np.ndarray | None = None
+               ) -> tuple[np.ndarray, int]:
+    """Run A* between flat cells; return (cells, expanded) or raise NoPathError.
 
     ``heuristic``: "octile" (octile distance x cheapest cost), "landmarks" (needs grid.prepare_landmarks()), or
-    "auto" (landmarks when prepared, else octile).
+    "auto" (landmarks when prepared, else octile). ``fence``: flat cells not to enter (see :func:`_search`).
     """
+    from . import _kernels
     if heuristic not in HEURISTICS:
         raise PlanningError(f"heuristic must be one of {', '.join(HEURISTICS)}, got {heuristic!r}")
     lm = grid.landmarks if heuristic != "octile" else None
     if heuristic == "landmarks" and lm is None:
         raise PlanningError("heuristic='landmarks' needs grid.prepare_landmarks() first")
-    ws = workspace.get(grid.rows * grid.cols)
-    total_expanded = 0
     if lm is not None:
-        act = lm.active(s, t)
-        hcache = ws.ensure_hcache()
-    while True:
-        gen = ws.next_gen()
-        if lm is not None:
-            status, expanded = _kernels.astar_landmark_kernel(
-                grid.flat, grid.rows, grid.cols, s, t, lm.table, act, _LM_MARGIN,
-                ws.g, ws.parent, ws.stamp, ws.pos, hcache, ws.heap_f, ws.heap_g, ws.heap_n, gen,
-            )
-        else:
-            status, expanded = _kernels.astar_kernel(
-                grid.flat, grid.rows, grid.cols, s, t, grid.min_cost,
-                ws.g, ws.parent, ws.stamp, ws.pos, ws.heap_f, ws.heap_g, ws.heap_n, gen,
-            )
-        total_expanded += expanded
-        if status == _kernels.HEAP_FULL:
-            ws.grow_heap()
-            continue
-        if status == _kernels.NO_PATH:
-            sr, sc = divmod(s, grid.cols)
-            tr, tc = divmod(t, grid.cols)
-            raise NoPathError(f"no path from cell ({sr}, {sc}) to cell ({tr}, {tc}) ({expanded} cells searched)")
-        return _kernels.trace_path(ws.parent, s, t, grid.cols), expanded
+        ws, status, expanded = _search(grid, s, t, _kernels.LANDMARKS, lm, lm.active(s, t), fence=fence)
+    else:
+        ws, status, expanded = _search(grid, s, t, _kernels.OCTILE, fence=fence)
+    if status == _kernels.NO_PATH:
+        sr, sc = divmod(s, grid.cols)
+        tr, tc = divmod(t, grid.cols)
+        raise NoPathError(f"no path from cell ({sr}, {sc}) to cell ({tr}, {tc}) ({expanded} cells searched)")
+    return _kernels.trace_path(ws.parent, s, t, grid.cols), expanded
 
 
 def astar(cost: Any, start: Any, goal: Any, heuristic: str = "auto") -> Path:
@@ -155,11 +158,12 @@ def distance_field(cost: Any, source: Any, reverse: bool = False) -> np.ndarray:
     With ``reverse=True`` it is the cost *from* every cell *to* ``source`` instead (the two differ because a move
     is charged by the cell it enters). One call answers "how far is every cart from this pickup".
     """
+    from . import _kernels
     grid, source, _ = _resolve(cost, source, None)
     s = grid.check(source, "source")
-    ws = _dijkstra(grid, s, reverse, np.empty(0, dtype=np.int64), 0)
+    ws, _, _ = _search(grid, s, -1, _kernels.DIJKSTRA, reverse=reverse)
     out = np.empty(grid.rows * grid.cols, dtype=np.float64)
-    _kernels.extract_field(ws.g, ws.stamp, ws.pos, ws.gen, out)
+    _kernels.extract_field(ws.g, ws.stamp, ws.gen, out)
     return out.reshape(grid.rows, grid.cols)
 
 
@@ -170,6 +174,7 @@ def costs_to(cost: Any, cells: Any, goal: Any) -> np.ndarray:
     cost of asking for a few carts near a pickup is far less than a full field. Cells outside the grid or on
     impassable ground get inf.
     """
+    from . import _kernels
     grid, goal, _ = _resolve(cost, goal, None)
     t = grid.check(goal, "goal")
     arr = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
@@ -178,22 +183,8 @@ def costs_to(cost: Any, cells: Any, goal: Any) -> np.ndarray:
     if not valid:
         return out
     flat = np.array([arr[i, 0] * grid.cols + arr[i, 1] for i in valid], dtype=np.int64)
-    ws = _dijkstra(grid, t, True, flat, len(set(flat.tolist())))
+    ws, _, _ = _search(grid, t, -1, _kernels.DIJKSTRA, reverse=True, targets=flat, stop_at=len(set(flat.tolist())))
     got = np.empty(flat.size, dtype=np.float64)
-    _kernels.gather_settled(ws.g, ws.stamp, ws.pos, ws.gen, flat, got)
+    _kernels.gather_settled(ws.g, ws.stamp, ws.gen, flat, got)
     out[valid] = got
     return out
-
-
-def _dijkstra(grid: CostGrid, s: int, reverse: bool, targets: np.ndarray, stop_at: int) -> workspace.Workspace:
-    ws = workspace.get(grid.rows * grid.cols)
-    while True:
-        gen = ws.next_gen()
-        status, _ = _kernels.dijkstra_kernel(
-            grid.flat, grid.rows, grid.cols, s, reverse, ws.g, ws.stamp, ws.pos, ws.mark,
-            ws.heap_f, ws.heap_g, ws.heap_n, gen, targets, stop_at,
-        )
-        if status == _kernels.HEAP_FULL:
-            ws.grow_heap()
-            continue
-        return ws

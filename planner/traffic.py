@@ -20,12 +20,14 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from ._kernels import safe_intervals_kernel, sipp_kernel
 from .kinematics import Limits, pass_times
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 CART_RADIUS_M = math.hypot(1.2, 0.6)  # half length 1.2 m, half width 0.6 m
 SAFETY_MARGIN_M = 1.0
@@ -72,6 +74,8 @@ class Trajectory:
     @property
     def tree(self) -> cKDTree:
         if self._tree is None:
+            from scipy.spatial import cKDTree  # (imported on first use: it costs a start-up 0.2 s)
+
             self._tree = cKDTree(self._all()[0])
         return self._tree
 
@@ -264,6 +268,8 @@ class ReservationTable:
                 g_out = np.concatenate([g[2] for g in gathered])
                 g_j = np.concatenate([g[3] for g in gathered])
                 g_own = np.repeat(np.arange(len(gathered), dtype=np.int64), [len(g[3]) for g in gathered])
+                from scipy.spatial import cKDTree  # (imported on first use: it costs a start-up 0.2 s)
+
                 pairs = cKDTree(pts).sparse_distance_matrix(cKDTree(g_xy), rmax, output_type="ndarray")
                 i, g, d = pairs["i"], pairs["j"], pairs["v"]
                 own = g_own[g]
@@ -414,6 +420,7 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     a conflict (stopping and starting take time the pass only estimates) the pass is repeated with wider time
     margins.
     """
+    from ._kernels import safe_intervals_kernel, sipp_kernel
     limits = limits or Limits()
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
     skip = {owner, *ignore}
