@@ -2,6 +2,7 @@
 #   make demo   - a live local fleet on a built-in course (COURSE=default|crescent-hill; creates .venv when missing)
 #   make test   - the whole test suite                      (creates .venv when missing)
 #   make bench  - benchmarks, written to docs/benchmarks.md
+#   make screenshots - pictures of the rider page, the live view and a recording, into docs/images (Debian's chromium)
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 PY     := $(VENV)/bin/python
@@ -9,16 +10,16 @@ STAMP  := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-bench
 # The planner's numba kernels compiled into their on-disk cache:
 KERNELS_STAMP := $(VENV)/.kernels
-# Keep rerun's analytics off and its config inside the venv; no test reaches outside the machine. The planner's
-# table cache of what make runs (tests, demo, benchmarks) lives in the venv too, not in ~/.cache.
-export RERUN_ANALYTICS := false
+# rerun's viewer sends usage analytics unless its config says no (it does not read RERUN_ANALYTICS): keep its
+# config inside the venv, switched off there by `rerun analytics disable` (see dispatcher/viewer.py).
+# The planner's table cache of what make runs (tests, demo, benchmarks) lives in the venv too, not in ~/.cache.
 export XDG_CONFIG_HOME := $(CURDIR)/$(VENV)/xdg
 export FAIRWAY_CACHE ?= $(CURDIR)/$(VENV)/cache
 
 COURSE ?= default
 DEMO_ARGS ?= --carts 6 --rides 30 --speedup 10 --rrd demo.rrd
 
-.PHONY: demo test unit integration bench lint courses clean venv browser screenshots
+.PHONY: demo test unit integration bench lint courses clean venv browser screenshots screenshots-web screenshots-viewer
 
 venv: $(STAMP) $(KERNELS_STAMP)
 
@@ -27,6 +28,7 @@ $(STAMP): pyproject.toml
 	@$(PY) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "fairway needs Python >= 3.11; set PYTHON=/path/to/python3.11"; exit 1; }
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test]'
 	@mkdir -p $(VENV)/xdg
+	@CI=1 $(VENV)/bin/rerun analytics disable > /dev/null
 	@touch $(STAMP)
 
 # Compile the numba kernels once (a process then loads them in milliseconds); again whenever the planner changes.
@@ -42,7 +44,9 @@ demo: $(STAMP) $(KERNELS_STAMP)
 	@echo "The rider page is served while the demo runs: watch for 'rider page: http://127.0.0.1:PORT/' below."
 	$(VENV)/bin/fleet-demo $(DEMO_ARGS) --course $(COURSE)
 	@echo
-	@echo "Open the recording with:  $(VENV)/bin/rerun demo.rrd"
+	@echo "Watch the recording with:  $(VENV)/bin/fleet-view demo.rrd"
+	@echo "  (the rerun viewer with its usage analytics off and its servers on 127.0.0.1 only:"
+	@echo "   CI=1 XDG_CONFIG_HOME=$(VENV)/xdg $(VENV)/bin/rerun --bind 127.0.0.1 --port auto demo.rrd)"
 
 test: $(STAMP) $(KERNELS_STAMP) browser
 	$(PY) -m ruff check .
@@ -58,12 +62,19 @@ integration: $(STAMP) $(KERNELS_STAMP) browser
 browser:
 	@sh tests/ensure-chromium.sh
 
-# Regenerate the rider page's screenshots in docs/images (phone and kiosk), from the browser tests.
-screenshots: $(STAMP) $(KERNELS_STAMP) browser
+# Regenerate the screenshots in docs/images: the rider page's (phone and kiosk, from the browser tests) and the
+# rerun viewer's (live view and a recording, through the web viewer; several minutes on a software renderer).
+screenshots: screenshots-web screenshots-viewer
+
+screenshots-web: $(STAMP) $(KERNELS_STAMP) browser
 	FAIRWAY_SCREENSHOTS=1 $(PY) -m pytest tests/integration/test_web.py -k "arrival or kiosk"
 
 bench: $(BENCH_STAMP) $(KERNELS_STAMP)
 	$(PY) -m bench.run
+
+screenshots-viewer: $(STAMP) $(KERNELS_STAMP) browser
+	@test -x /usr/bin/chromium || { echo "make screenshots needs Debian's chromium: apt-get install chromium"; exit 2; }
+	$(PY) docs/screenshots.py --out docs/images
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

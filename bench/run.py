@@ -2,7 +2,7 @@
 
     python -m bench.run                 # everything
     python -m bench.run --only schemas  # one part (planner, families, startup, schemas, cart, dispatcher, traffic,
-                                        #   fleetload, courses, recovery, web)
+                                        #   fleetload, courses, recovery, web, viz)
     python -m bench.run --quick         # fewer repetitions, for a smoke run
 
 Each part is a module of this package with ``run(quick: bool) -> list[Section]``. Its result is kept in
@@ -22,7 +22,7 @@ import traceback
 from .report import DOCS, Section, machine
 
 PARTS = ("planner", "families", "startup", "schemas", "cart", "dispatcher", "traffic", "fleetload", "courses",
-         "recovery", "web")
+         "recovery", "web", "viz")
 
 
 def main(argv: list[str] | None = None) -> int:

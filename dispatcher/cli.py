@@ -75,7 +75,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true", help="build the planner's tables in memory only")
     p.add_argument("--no-traffic", action="store_true", help="plan every cart alone (no space-time reservations: "
                    "carts may meet head-on; for comparison only)")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="debug, info, warning or error (default info)")
     return p
 
 
@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    os.environ.setdefault("RERUN_ANALYTICS", "false")
+    os.environ.pop("FORCE_RERUN_ANALYTICS", None)  # rerun's analytics stay off in this process (see viewer.py)
+    os.environ.setdefault("CI", "1")
     try:
         schemas.check_id(args.site, "site")
         schemas.check_id(args.id, "dispatcher id")
@@ -126,8 +127,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("use --listen (be the router) or --connect (use a router), not both")
         if not (0.01 <= args.speedup <= 1000):
             raise ConfigError(f"--speedup must be between 0.01 and 1000, got {args.speedup}")
-        if args.rerun_grpc and not args.rerun_grpc.rpartition(":")[2].isdigit():
-            raise ConfigError(f"--rerun-grpc {args.rerun_grpc!r}: use HOST:PORT, e.g. 127.0.0.1:9876")
+        grpc = None
+        if args.rerun_grpc:
+            from .viz import check_grpc_address
+
+            try:
+                grpc = check_grpc_address(args.rerun_grpc)
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
         if not 0.5 <= args.lockout_s <= 3600:
             raise ConfigError(f"--lockout-s must be between 0.5 and 3600 seconds, got {args.lockout_s}")
         if args.zenoh_config and not args.connect and not args.listen:
@@ -183,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.rrd or args.rerun_grpc:
             from .viz import FleetViz
 
-            viz = FleetViz(course, rrd_path=args.rrd, grpc=args.rerun_grpc)
+            viz = FleetViz(course, rrd_path=args.rrd, grpc=grpc, speedup=args.speedup)
         core.settle_until = time.time() + args.settle_s  # the carts are counted from when we can hear them
         stop = threading.Event()
         for sig in (signal.SIGTERM, signal.SIGINT):

@@ -30,6 +30,7 @@ import zenoh
 import zenoh.ext as zext
 
 import schemas
+from cart_agent.zenoh_session import zenoh_reason
 from schemas import (
     CartState,
     FleetStatusQuery,
@@ -65,6 +66,44 @@ EVENT_HEARTBEAT_S = 1.0  # how often it tells subscribers its last event number 
 EVENT_LINGER_S = 300.0  # a ride's publisher (and its history) stays this long after the ride ended
 MAX_EVENT_PUBLISHERS = 3000
 WATCH_S = 0.5  # how often the sessions are checked for a lock-out
+TWIN_WINDOW_S = 10.0
+
+
+class TwinWatch:
+    """Spots two agent processes running as one cart id: their CartStates interleave two boot ids.
+
+    A cart agent refuses to start when its id is already online (``fleet-cart`` exit 4), but two started at the
+    same moment both get through. A new boot id alone is a restart (the old agent stopped); a boot id reporting
+    again after another took over means two agents at once. Then the one heard first is believed, the other's
+    states are refused for as long as it keeps reporting, and :meth:`check` says so once per pair.
+    """
+
+    def __init__(self, window_s: float = TWIN_WINDOW_S):
+        self.window_s = window_s
+        self.trusted: dict[str, str] = {}  # cart -> the boot id whose states are used
+        self.seen: dict[str, dict[str, list[float]]] = {}  # cart -> boot id -> [first seen, last seen]
+        self.told: set[tuple[str, str, str]] = set()
+
+    def check(self, cart_id: str, boot_id: str, now: float) -> tuple[bool, str | None]:
+        """(use this report?, the trusted boot id when a twin was found for the first time, else None)."""
+        seen = self.seen.setdefault(cart_id, {})
+        for b in [b for b, (_, last) in seen.items() if now - last > self.window_s]:
+            del seen[b]
+        times = seen.setdefault(boot_id, [now, now])
+        times[1] = now
+        trusted = self.trusted.get(cart_id)
+        if trusted is None or trusted not in seen or trusted == boot_id:
+            self.trusted[cart_id] = boot_id
+            return True, None
+        if times[0] == now and len(seen) == 2:  # a new boot id: the agent restarted (for now)
+            self.trusted[cart_id] = boot_id
+            return True, None
+        first = min(seen, key=lambda b: seen[b][0])  # two agents: believe the one heard first
+        self.trusted[cart_id] = first
+        key = (cart_id, *sorted(seen))
+        news = key not in self.told
+        self.told.add(key)
+        return boot_id == first, first if news else None
 
 
 class DispatcherNode:
@@ -93,6 +132,7 @@ class DispatcherNode:
         self.events: queue.Queue = queue.Queue(MAX_QUEUE)
         self.stamp = core.stamp  # one sender, one sequence
         self.rejected = 0
+        self.twins = TwinWatch()
         self.fatal: str | None = None
         self.loop_busy_s = 0.0
         self.client = client
@@ -390,6 +430,18 @@ class DispatcherNode:
                 except schemas.SchemaError as exc:
                     self._count_bad("cart state", exc)
                     return []
+                use, trusted = self.twins.check(st.cart_id, st.boot_id, now)
+                if trusted is not None:
+                    other = st.boot_id if st.boot_id != trusted else "another"
+                    text = (f"two agents report as {st.cart_id} (boot ids {trusted} and {other}): the reports of "
+                            f"{trusted}, heard first, are used and the other's are refused; stop one of them (they "
+                            "both take this cart's orders)")
+                    log.error("%s", text)
+                    self.core.count("duplicate_carts")
+                    self.core.notice(now, "error", text)
+                if not use:
+                    self.core.count("duplicate_reports")
+                    return []
                 return self.core.cart_state(st, now)
         except JournalError:
             raise
@@ -459,7 +511,7 @@ class DispatcherNode:
             elif isinstance(c, PublishEvent):
                 self._publish_event(c.event)
                 if self.viz is not None:
-                    self.viz.event(c.event, time.time())
+                    self.viz.event(c.event, time.time(), self.core.rides.get(c.event.ride_id))
             elif isinstance(c, Reply):
                 self._reply(c.token, c.message, c.ok)
 
@@ -468,7 +520,7 @@ class DispatcherNode:
             (session or self.session).put(key, payload, encoding=ENCODING,
                                           congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as exc:
-            log.warning("could not publish on %s: %s", key, exc)
+            log.warning("could not publish on %s: %s", key, zenoh_reason(exc))
 
     # --- ride events ----------------------------------------------------------------------------------------
     def _event_publisher(self, ride_id: str):
@@ -482,7 +534,8 @@ class DispatcherNode:
                     sample_miss_detection=zext.MissDetectionConfig(heartbeat=EVENT_HEARTBEAT_S,
                                                                    sporadic_heartbeat=None))
             except zenoh.ZError as exc:
-                log.warning("could not declare the event publisher of %s (%s): plain puts instead", ride_id, exc)
+                log.warning("could not declare the event publisher of %s (%s): plain puts instead", ride_id,
+                            zenoh_reason(exc))
                 return None
             self._event_pubs[ride_id] = pub
             while len(self._event_pubs) > MAX_EVENT_PUBLISHERS:
@@ -498,7 +551,7 @@ class DispatcherNode:
             try:
                 pub.put(payload, encoding=ENCODING)
             except zenoh.ZError as exc:
-                log.warning("could not publish the %s event of %s: %s", event.state, event.ride_id, exc)
+                log.warning("could not publish the %s event of %s: %s", event.state, event.ride_id, zenoh_reason(exc))
         if event.state in schemas.TERMINAL_RIDE_STATES:
             self._event_ended.pop(event.ride_id, None)
             self._event_ended[event.ride_id] = time.monotonic()

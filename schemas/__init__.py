@@ -51,14 +51,15 @@ from .messages import (
     Stop,
 )
 from .stamp import Stamper
+from .typed import LOCATION_FORMS, location_argv, parse_location
 
 __all__ = [
-    "CART_MODES", "ERROR_LEVELS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS", "ORDER_STATUSES",
+    "CART_MODES", "ERROR_LEVELS", "LOCATION_FORMS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS", "ORDER_STATUSES",
     "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES", "STOP_ACTIONS", "TERMINAL_RIDE_STATES",
     "CartState", "CartSummary", "ErrorItem", "FleetStatus", "FleetStatusQuery", "FleetSummary", "FleetSummaryQuery",
     "HistoryItem", "Incident",
     "InvalidIdError", "Keys", "Location", "Message", "NotMsgpackError", "Order", "PayloadTooLargeError", "Pose",
     "RideAccepted", "RideCancel", "RideEvent", "RideRejected", "RideRequest", "RideStatus", "RideStatusQuery",
     "RideSummary", "SchemaError", "SessionClash", "Stamper", "Stop", "UnknownTypeError", "VersionError", "check_id",
-    "decode", "encode", "readable_ids",
+    "decode", "encode", "location_argv", "parse_location", "readable_ids",
 ]
