@@ -849,7 +849,9 @@ class Dispatcher:
             if self.traffic is not None and not st.needs_update:
                 self.traffic.reserve_order(cart, old, now)  # it went on driving its order: that is where it is
         else:
-            self._send_order(cart, "ride", self.planner.cell_of_xy(*cart.xy), now, ride=ride, or_hold=True)
+            rec = self._send_order(cart, "ride", self.planner.cell_of_xy(*cart.xy), now, ride=ride, or_hold=True)
+            ride.order_id = rec.order_id  # the ride's order now (a restart must find the cart on it)
+            self._persist_ride(ride)
         return True
 
     def _cancel_cart_order(self, cart_id: str, rec: OrderRecord, update_id: int, now: float) -> None:
@@ -1482,6 +1484,9 @@ class Dispatcher:
             if order.status != "active":
                 continue
             ride = self.rides.get(order.ride_id) if order.ride_id else None
+            if (order.kind == "ride" and ride is not None and ride.open and ride.order_id != order.order_id
+                    and ride.cart_id == order.cart_id):
+                ride.order_id = order.order_id  # a journal from before the ride kept its newest order's id
             if order.kind == "ride" and (ride is None or not ride.open or ride.order_id != order.order_id):
                 continue
             cart = self._cart(order.cart_id)

@@ -405,3 +405,24 @@ def test_18_a_cart_late_on_its_pull_off_is_planned_again_from_where_it_is():
     park = [o for c, o in f.orders_sent if c == cid and o.order_id.startswith("park.")]
     assert park and park[-1].waypoints[-1] == pytest.approx(f.core.orders[f"{ride}.1"].waypoints[-1], abs=1.5)
     assert f.run_until(lambda: f.carts[cid].executor.status == "completed", max_s=60)
+
+
+def test_19_a_cart_back_with_its_rider_is_still_on_the_ride_after_a_dispatcher_restart(tmp_path):
+    # The chaos soak: a cart killed while boarding came back (restarted agent, rider aboard) and got a new order
+    # for the ride; the dispatcher was killed 2 s later. The journal kept the ride on its old order's id, so the
+    # restarted dispatcher took the cart for free, gave it other rides, and the rider's ride never ended.
+    journal = Journal(tmp_path / "rides.sqlite")
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"}, journal=journal)
+    ride = f.request("clubhouse", "d", "r1").ride_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_dropoff")
+    f.step(1.0)
+    f.take_offline("cart-01")
+    f.step(3.0)
+    f.restart_agent("cart-01")  # kill -9, restarted where it stands: no order, rider still aboard
+    assert f.run_until(lambda: f.ride(ride).state == "to_dropoff" and f.ride(ride).cart_id == "cart-01", max_s=30)
+    order_id = f.core.carts["cart-01"].order_id
+    assert order_id is not None and order_id != f"{ride}.1"
+    journal.db.close()
+    g = Fleet({}, recovered=Journal(tmp_path / "rides.sqlite").load(), t0=f.t + 1.0)
+    assert g.core.carts["cart-01"].ride_id == ride and g.core.carts["cart-01"].order_id == order_id
+    assert not g.core._available(g.core.carts["cart-01"], g.core._stranded_carts())
