@@ -30,6 +30,7 @@ checks that the two agree and that the rendered access control lets exactly the 
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import os
 import re
@@ -134,6 +135,14 @@ class Site:
     def key(self, ident: str) -> str:
         return str(Path(self.cert_dir) / f"{ident}.key")
 
+
+
+def _unspecified(host: str) -> bool:
+    """Whether ``host`` is the any-address (every interface, IPv4 or IPv6), not an address one can dial."""
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_unspecified
+    except ValueError:
+        return False
 
 def endpoint(host: str, port: int) -> str:
     return f"tls/[{host}]:{port}" if ":" in host else f"tls/{host}:{port}"
@@ -258,7 +267,7 @@ def load_site(path: str | Path) -> Site:
     for host, what in ((site.listen, "listen"), (site.address, "address")):
         if not re.fullmatch(r"[A-Za-z0-9.:-]+", host):
             raise SiteError(f"[router] {what} {host!r} must be a host name or an IP address")
-    if site.address in ("0.0.0.0", "::"):
+    if _unspecified(site.address):
         raise SiteError("[router] address is what clients dial: use the router's LAN name or address")
     return site
 
@@ -567,7 +576,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"new passwords for: {', '.join(fresh)}")
     if dropped:
         print(f"removed from credentials.txt (can no longer log in): {', '.join(dropped)}")
-    if site.listen in ("0.0.0.0", "::"):
+    if _unspecified(site.listen):
         print("warning: the router listens on every interface; prefer the LAN address", file=sys.stderr)
     print("install: router.json5 credentials.txt dispatcher.json5 fairway.env -> the router/dispatcher host; "
           "cart-<id>.json5 fairway.env -> each cart; kiosk-<id>.json5 -> that kiosk; operator-<id>.json5 -> that "

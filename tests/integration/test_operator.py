@@ -124,7 +124,7 @@ def test_the_live_view_refuses_a_port_in_use_and_any_address_but_loopback(tmp_pa
                   "--no-warmup", "--rerun-grpc", f"127.0.0.1:{taken}")
         says(out, f"port {taken}", "already in use", "pick another port")
         assert out.returncode == 2
-    out = run("fleet-dispatcher", "--db", str(tmp_path / "r.sqlite"), "--no-warmup", "--rerun-grpc", "0.0.0.0:9876")
+    out = run("fleet-dispatcher", "--db", str(tmp_path / "r.sqlite"), "--no-warmup", "--rerun-grpc", "[::]:9876")
     says(out, "127.0.0.1:PORT", "SSH")
     assert out.returncode == 2
 

@@ -218,7 +218,9 @@ def test_fleet_ride_lines_name_the_rider_and_what_the_eta_is_counted_to():
 
 def test_the_live_view_binds_only_loopback_and_refuses_a_port_in_use():
     with pytest.raises(ValueError, match="binds only to this machine"):
-        viz.check_grpc_address("0.0.0.0:9876")
+        viz.check_grpc_address("[::]:9876")  # every interface
+    with pytest.raises(ValueError, match="binds only to this machine"):
+        viz.check_grpc_address("192.168.1.5:9876")
     with pytest.raises(ValueError, match="HOST:PORT"):
         viz.check_grpc_address("127.0.0.1:abc")
     with socket.socket() as s:
