@@ -39,6 +39,7 @@ from schemas import (
     FleetSummary,
     FleetSummaryQuery,
     HistoryItem,
+    OpsCommand,
     Order,
     Pose,
     RideAccepted,
@@ -54,6 +55,7 @@ from schemas import (
 from schemas import Incident as IncidentMsg
 
 from .assignment import match
+from .controls import RECALL, Controls
 from .errors import FitError, LocationError, RouteError
 from .model import (
     ABOARD,
@@ -173,7 +175,6 @@ class Dispatcher:
         self.cfg = config
         self.planner = planner
         self.course = planner.course
-        self.grid = planner.grid
         self.stamp = schemas.Stamper(config.dispatcher_id)
         self.rides: dict[str, Ride] = {}
         self.open_rides: dict[str, Ride] = {}  # the rides not yet ended (what most decisions look at)
@@ -218,8 +219,14 @@ class Dispatcher:
         self._work_until = math.inf  # perf_counter deadline of this step's background planning
         self._catching_up: list[str] = []  # carts whose newest report still waits to be acted on after settling
         self._step_fits = 0  # assignments tried in this step of the loop (the first one is always allowed)
+        self.controls = Controls(self)  # the operators' standing orders (dispatcher/controls.py)
         if recovered:
             self._recover(recovered, now)
+
+    @property
+    def grid(self):
+        """The planning grid in force (the course's, or with the operator's restrictions)."""
+        return self.planner.grid
 
     @property
     def near_misses(self):
@@ -369,9 +376,16 @@ class Dispatcher:
             self._reject(token, "no_capacity", f"the site already has {self.cfg.max_open_rides} open rides; "
                          "try again in a few minutes", request_id=msg.request_id)
             return self._take()
+        paused = self.controls.refusal()
+        if paused is not None:
+            self._count("rides_refused_paused")
+            self._reject(token, "unavailable", paused, request_id=msg.request_id)
+            return self._take()
         try:
-            px, py, _ = resolve_location(self.course, self.grid, msg.pickup)
-            dx, dy, _ = resolve_location(self.course, self.grid, msg.dropoff)
+            px, py, _ = resolve_location(self.course, self.planner.base, msg.pickup)
+            dx, dy, _ = resolve_location(self.course, self.planner.base, msg.dropoff)
+            px, py = self.controls.place_point((px, py), "pickup")
+            dx, dy = self.controls.place_point((dx, dy), "drop-off")
         except LocationError as exc:
             self._reject(token, exc.code, str(exc), request_id=msg.request_id, suggestions=exc.suggestions)
             return self._take()
@@ -475,7 +489,7 @@ class Dispatcher:
         eta = None
         if msg.pickup is not None:
             try:
-                x, y, _ = resolve_location(self.course, self.grid, msg.pickup)
+                x, y, _ = resolve_location(self.course, self.planner.base, msg.pickup)
             except LocationError as exc:
                 self._reject(token, exc.code, str(exc), suggestions=exc.suggestions)
                 return self._take()
@@ -493,7 +507,8 @@ class Dispatcher:
             carts_available=sum(1 for c in self.carts.values() if self._available(c, stranded)),
             rides_open=len(self.open_rides),
             rides_waiting=sum(1 for r in open_rides if r.state in ("queued", "stranded") and r.cart_id is None),
-            pickup_eta_s=eta, settling_s=self.settling_s(now)))
+            pickup_eta_s=eta, settling_s=self.settling_s(now), paused=self.controls.paused,
+            notice=self.controls.rider_notice()[:200]))
         return self._take()
 
     def fleet_snapshot(self, include_finished: bool = False, snapshot: bool = False,
@@ -513,7 +528,7 @@ class Dispatcher:
                 heading=(c.pose.heading if c.pose else st.heading if st else None),
                 ride_id=c.ride_id, order_id=c.order_id, last_seen_ts=c.last_seen_ts or None,
                 odometer_m=st.odometer_m if st else None, place=near[0].name if near else None,
-                place_m=near[1] if near else None))
+                place_m=near[1] if near else None, in_service=self.controls.in_service(c.cart_id)))
         rides = list(self.rides.values()) if include_finished else list(self.open_rides.values())
         rides.sort(key=lambda r: r.created_ts)
         if include_finished:
@@ -537,7 +552,12 @@ class Dispatcher:
             metrics["planning_ms_max"] = float(np.max(ms))
         return FleetStatus(carts=tuple(carts), rides=summaries, incidents=incidents,
                            counters=tuple(sorted(counters.items())), metrics=tuple(sorted(metrics.items())),
-                           settling_s=0.0 if now is None else min(self.settling_s(now), 1.0e7))
+                           settling_s=0.0 if now is None else min(self.settling_s(now), 1.0e7),
+                           controls=self.controls.message())
+
+    def ops_command(self, msg: OpsCommand, token, now: float) -> list:
+        """An operator's command (api/ops/command, which the site's access control reserves to operators)."""
+        return self.controls.command(msg, token, now)
 
     def bad_request(self, token, text: str, now: float, request_id: str | None = None,
                     ride_id: str | None = None) -> list:
@@ -768,6 +788,8 @@ class Dispatcher:
     def _finish_order(self, cart: Cart, rec: OrderRecord, now: float) -> None:
         rec.status = "done"
         self._persist_order(rec)
+        if rec.kind == "ride":
+            self.controls.ride_ended(cart.cart_id)
         if rec.charger:
             self._charger_use.pop(rec.charger, None)
         if cart.order_id == rec.order_id:
@@ -914,9 +936,12 @@ class Dispatcher:
         """Carts lost with a rider aboard that no rescue has picked up yet: they take no other job."""
         return {r.stranded_cart for r in self.open_rides.values() if r.rescue and r.stranded_cart}
 
-    def _available(self, cart: Cart, stranded: set[str] | None = None) -> bool:
+    def _available(self, cart: Cart, stranded: set[str] | None = None, rescue: bool = False) -> bool:
+        """Whether a cart may be given a ride (``rescue``: a rescue, which a recalled cart serves too)."""
         st = cart.state
         if not cart.online or st is None or cart.task not in (None, "park") or st.mode == "fault":
+            return False
+        if not (self.controls.in_service(cart.cart_id) or (rescue and self.controls.out.get(cart.cart_id) == RECALL)):
             return False
         if st.battery < self.cfg.battery_reserve:
             return False
@@ -962,10 +987,13 @@ class Dispatcher:
             self._match_due = True  # once that is over
             return
         waiting = self._waiting(now)
+        if self.controls.paused:
+            waiting = [r for r in waiting if r.rescue]  # a stranded rider is fetched even while paused
         if not waiting:
             return
         stranded = self._stranded_carts()
-        free = [c for c in self.carts.values() if self._available(c, stranded) and c.xy is not None]
+        rescues_only = all(r.rescue for r in waiting)
+        free = [c for c in self.carts.values() if self._available(c, stranded, rescue=rescues_only) and c.xy is not None]
         self._free_seen = {c.cart_id for c in free}
         if not free:
             return
@@ -1258,29 +1286,36 @@ class Dispatcher:
             if st.battery >= self.cfg.battery_reserve or st.mode == "fault" or (
                     st.order_status == "active" and cart.task is None):
                 continue
-            nxt, backoff = self._charge_backoff.get(cart.cart_id, (0.0, CHARGE_BACKOFF_S[0]))
+            nxt, _backoff = self._charge_backoff.get(cart.cart_id, (0.0, CHARGE_BACKOFF_S[0]))
             if now < nxt or not self._budget():
                 continue
-            free = [c for c in self._chargers if c not in self._charger_use]
-            if not free:
-                continue
-            start = self.planner.cell_of_xy(*cart.xy)
-            cells = [self.grid.cell_of(c) for c in free]
-            times = [self.planner.travel_times_to(c, [start])[0] for c in cells]
-            best = int(np.argmin(times))
-            if not math.isfinite(times[best]):
-                continue
-            try:
-                self._send_order(cart, "charge", start, now, target=cells[best], charger=free[best])
-            except RouteError as exc:
-                self._charge_backoff[cart.cart_id] = (now + backoff, min(2 * backoff, CHARGE_BACKOFF_S[1]))
-                self._count("charge_retries")
-                log.info("cannot send %s to a charger yet (next try in %.0f s): %s", cart.cart_id, backoff, exc)
-                continue
-            self._charge_backoff.pop(cart.cart_id, None)
-            self._charger_use[free[best]] = cart.cart_id
-            self._count("charge_orders")
-            self._notice(now, "info", f"{cart.cart_id} battery {st.battery:.0%}: sent to {free[best]}")
+            self._charge_cart(cart, now, f"battery {st.battery:.0%}")
+
+    def _charge_cart(self, cart: Cart, now: float, why: str = "an operator asked") -> str | None:
+        """Send a free cart to the nearest free charger it can reach; the charger's name, or None (no charger
+        free, or no route there yet: tried again after a back-off of 2 s, doubling up to 60 s)."""
+        _nxt, backoff = self._charge_backoff.get(cart.cart_id, (0.0, CHARGE_BACKOFF_S[0]))
+        free = [c for c in self._chargers if c not in self._charger_use]
+        if not free or cart.xy is None:
+            return None
+        start = self.planner.cell_of_xy(*cart.xy)
+        cells = [self.planner.base.cell_of(c) for c in free]
+        times = [self.planner.travel_times_to(c, [start])[0] for c in cells]
+        best = int(np.argmin(times))
+        if not math.isfinite(times[best]):
+            return None
+        try:
+            self._send_order(cart, "charge", start, now, target=cells[best], charger=free[best])
+        except RouteError as exc:
+            self._charge_backoff[cart.cart_id] = (now + backoff, min(2 * backoff, CHARGE_BACKOFF_S[1]))
+            self._count("charge_retries")
+            log.info("cannot send %s to a charger yet (next try in %.0f s): %s", cart.cart_id, backoff, exc)
+            return None
+        self._charge_backoff.pop(cart.cart_id, None)
+        self._charger_use[free[best]] = cart.cart_id
+        self._count("charge_orders")
+        self._notice(now, "info", f"{cart.cart_id} {why}: sent to {free[best]}")
+        return free[best]
 
     # --- losses ---------------------------------------------------------------------------------------------
     def _handle_lost(self, cart: Cart, now: float, why: str = "went offline", faulted: bool = False) -> None:
@@ -1445,6 +1480,8 @@ class Dispatcher:
                 self.traffic.tick(now, self._budget)
                 spent("traffic")
             if not self._catching_up:
+                self.controls.tick(now)
+                spent("controls")
                 self._send_to_charge(now)
                 spent("charging")
                 self._match_if_due(now)
@@ -1467,6 +1504,7 @@ class Dispatcher:
     # --- recovery -------------------------------------------------------------------------------------------
     def _recover(self, rec: Recovered, now: float) -> None:
         self.meta.update(rec.meta)
+        self.controls.load(self.meta.get("controls"), now)  # (restrictions in force before any route is planned)
         for ride in sorted(rec.rides, key=lambda r: r.created_ts):
             self.rides[ride.ride_id] = ride
             self.by_request[ride.request_id] = ride.ride_id

@@ -35,6 +35,7 @@ from schemas import (
     CartState,
     FleetStatusQuery,
     FleetSummaryQuery,
+    OpsCommand,
     Pose,
     RideCancel,
     RideRejected,
@@ -59,7 +60,7 @@ BUSY_S = 0.2  # (wall) a loop step longer than this so far: plain fleet queries 
 QUERIES = {"request": ("ride_request", RideRequest), "cancel": ("ride_cancel", RideCancel),
            "status": ("ride_status", RideStatusQuery), "fleet": ("fleet_status", FleetStatusQuery),
            "summary": ("fleet_summary", FleetSummaryQuery), "ops_cancel": ("ops_ride_cancel", RideCancel),
-           "ops_status": ("ops_ride_status", RideStatusQuery)}
+           "ops_status": ("ops_ride_status", RideStatusQuery), "ops_command": ("ops_command", OpsCommand)}
 NO_PAYLOAD_OK = {"fleet": FleetStatusQuery, "summary": FleetSummaryQuery}  # an empty query means the defaults
 EVENT_CACHE = 64  # events an advanced ride publisher keeps for late or cut-off subscribers (a ride has ~7)
 EVENT_HEARTBEAT_S = 1.0  # how often it tells subscribers its last event number (they notice what they missed)
@@ -489,7 +490,8 @@ class DispatcherNode:
         if kind == "ops_status":
             return self.core.ride_status(msg, query, now, operator=True)
         handler = {"request": self.core.request, "cancel": self.core.cancel, "status": self.core.ride_status,
-                   "fleet": self.core.fleet_status, "summary": self.core.fleet_summary}[kind]
+                   "fleet": self.core.fleet_status, "summary": self.core.fleet_summary,
+                   "ops_command": self.core.ops_command}[kind]
         return handler(msg, query, now)
 
     # --- output -------------------------------------------------------------------------------------------

@@ -60,6 +60,8 @@ class RoutePlanner:
         self.course = course
         self.cache = cache
         self.grid = course.planning_grid(cache=cache)
+        self.base = self.grid  # the course's own planning grid; self.grid is it with the operator's restrictions
+        self.restricted = False
         self.method = method
         self.segments = segments
         self.spacing_m = spacing_m
@@ -152,10 +154,55 @@ class RoutePlanner:
             return
         TrafficManager(1.0, 0.0).plan("warm-up", route.waypoints, [], 0.0)
 
+    # --- the operator's restrictions ------------------------------------------------------------------------
+    def restricted_grid(self, cost: np.ndarray | None, block: np.ndarray | None):
+        """A planning grid for the operator's restrictions (planner.restrictions: ``cost`` with closed areas,
+        ``block`` the cells cart-path-only closes), or the course's own grid when both are None. Nothing changes
+        until it is passed to :meth:`use_grid` (so that a command can be checked before it applies)."""
+        if cost is None and block is None:
+            return self.base
+        from planner import PlanningGrid
+
+        t0 = time.perf_counter()
+        grid = PlanningGrid(self.course, self.base.half_width_m, self.base.margin_m, cost=cost, block=block)
+        log.info("planner: restricted planning grid built in %.0f ms (%d of %d cells open)",
+                 (time.perf_counter() - t0) * 1000.0, grid.grid.passable_cells, self.base.grid.passable_cells)
+        return grid
+
+    def use_grid(self, grid) -> None:
+        """Plan on ``grid`` (from :meth:`restricted_grid`) from now on. Travel-time fields are dropped; while
+        restricted, routes are planned by exact A* with the course's landmark bounds (which stay admissible: a
+        restriction only removes cells), since the guided split's block graph is the course's own."""
+        if grid is not self.base:
+            grid.grid.landmarks = self.base.grid.landmarks
+        self.grid = grid
+        self.restricted = grid is not self.base
+        with self._fields_lock:
+            self._fields.clear()
+
+    def allowed_on(self, grid, cell: tuple[int, int]) -> bool:
+        """Whether a cart may be at ``cell`` on ``grid`` (its main network)."""
+        r, c = cell
+        return bool(grid.grid.inside((r, c)) and grid.grid.components[r, c] == grid.main_component)
+
+    def allowed(self, cell: tuple[int, int]) -> bool:
+        """Whether a cart may be at ``cell`` under the restrictions in force."""
+        return self.allowed_on(self.grid, cell)
+
+    def allowed_near(self, cell: tuple[int, int], grid=None) -> tuple[tuple[int, int], float]:
+        """The cell a cart may use nearest to ``cell`` (on ``grid``, default the one in force), and how far it is in
+        metres (0 when ``cell`` is allowed)."""
+        grid = self.grid if grid is None else grid
+        if self.allowed_on(grid, cell):
+            return cell, 0.0
+        near = grid.snap(cell)
+        return near, math.hypot(near[0] - cell[0], near[1] - cell[1]) * self.course.resolution_m
+
     # --- locations -----------------------------------------------------------------------------------------
     def cell_of_xy(self, x: float, y: float) -> tuple[int, int]:
-        """The reachable planning cell nearest to course metres (x, y)."""
-        return self.grid.snap_xy(x, y)
+        """The reachable planning cell nearest to course metres (x, y), on the course's own grid: a cart standing
+        where the operator's restrictions do not allow is led out by :meth:`plan`."""
+        return self.base.snap_xy(x, y)
 
     def xy_of_cell(self, cell: tuple[int, int]) -> tuple[float, float]:
         return self.course.cell_to_xy(*cell)
@@ -168,8 +215,11 @@ class RoutePlanner:
         course cell (a detour's window); ``start`` and ``goal`` are course cells either way. Raises RouteError when
         there is none."""
         # A one-off grid has no block graph to guide with; before the tables are ready, plan exactly.
-        method = self.method if grid is None and self.ready else "exact"
-        route = self._plan(start, goal, grid, method, origin)
+        method = self.method if grid is None and self.ready and not self.restricted else "exact"
+        if grid is None and self.restricted:
+            route = self._plan_restricted(start, goal)
+        else:
+            route = self._plan(start, goal, grid, method, origin)
         self.planning_ms.append(route.planning_ms)
         self.planned += 1
         del self.planning_ms[:-200]
@@ -200,6 +250,21 @@ class RoutePlanner:
         ms = (time.perf_counter() - t0) * 1000.0
         return Route(wp, length, float(cost) * self.course.resolution_m, ms)
 
+    def _plan_restricted(self, start, goal) -> Route:
+        """A route under the restrictions: to the allowed cell nearest the goal, and, from a start the
+        restrictions do not allow (a cart standing in a closed area or on turf), first the shortest way out on
+        the course's own grid."""
+        goal, _ = self.allowed_near(goal)
+        if self.allowed(start):
+            return self._plan(start, goal, None, "exact")
+        exit_cell, _ = self.allowed_near(start)
+        out = self._plan(start, exit_cell, self.base, "exact")
+        if exit_cell == goal:
+            return out
+        rest = self._plan(exit_cell, goal, None, "exact")
+        wp = rest.waypoints if len(out.waypoints) < 2 else np.vstack([out.waypoints, rest.waypoints[1:]])
+        return Route(wp, out.length_m + rest.length_m, out.cost + rest.cost, out.planning_ms + rest.planning_ms)
+
     def _plan_window(self, start, goal, grid, origin, t0: float) -> Route:
         r0, c0 = origin
         try:
@@ -217,15 +282,22 @@ class RoutePlanner:
     def travel_times_to(self, goal: tuple[int, int], starts: list[tuple[int, int]]) -> np.ndarray:
         """Travel time (s) from each start cell to ``goal`` from one reverse distance field (inf if unreachable).
 
-        Fields are cached per goal cell (most pickups are named places), so a busy tee costs one Dijkstra.
+        Fields are cached per goal cell (most pickups are named places), so a busy tee costs one Dijkstra. Under
+        the operator's restrictions the goal is the allowed cell nearest to it, and a start they do not allow is
+        inf (such a cart is led out before it is given a ride).
         """
+        grid = self.grid  # (the warm-up thread computes fields too: one grid for the whole computation)
+        if grid is not self.base:
+            goal, _ = self.allowed_near(goal)
         with self._fields_lock:
             field = self._fields.get(goal)
             if field is not None:
                 self._fields.move_to_end(goal)
         if field is None:
-            field = distance_field(self.grid, goal, reverse=True).astype(np.float32)
+            field = distance_field(grid, goal, reverse=True).astype(np.float32)
             with self._fields_lock:
+                if grid is not self.grid:
+                    return self.travel_times_to(goal, starts)  # the restrictions changed meanwhile
                 self._fields[goal] = field
                 while len(self._fields) > FIELD_CACHE:
                     self._fields.popitem(last=False)
@@ -236,6 +308,8 @@ class RoutePlanner:
         return cost * self.course.resolution_m / self.cruise_mps
 
     def reachable(self, a: tuple[int, int], b: tuple[int, int]) -> bool:
+        if self.restricted:
+            a, b = self.allowed_near(a)[0], self.allowed_near(b)[0]
         return self.grid.grid.connected(a, b)
 
     def remaining_m(self, waypoints: list[tuple[float, float]], start_index: int, end_index: int) -> float:

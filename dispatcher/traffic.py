@@ -885,6 +885,10 @@ class TrafficPolicy:
         out = [t.xy[-1] for o, t in self.table.trajectories.items() if o != exclude and len(t.xy)]
         return np.asarray(out, dtype=float).reshape(-1, 2)
 
+    def grid_changed(self) -> None:
+        """The planning grid changed (the operator's restrictions): pull-off spots are found on the new one."""
+        self.pull_offs = PullOffs(self.core.course, self.core.planner.grid, self.clear_m)
+
     def pull_off(self, dropoff: tuple[int, int], cart_id: str) -> tuple[int, int] | None:
         """A pull-off spot beside ``dropoff`` (row, col) that no other cart stands on or is sent to."""
         return self.pull_offs.near(dropoff, self.taken_spots(exclude=cart_id), self.separation + 1.0)

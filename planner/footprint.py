@@ -51,7 +51,10 @@ class PlanningGrid:
     """
 
     def __init__(self, course, half_width_m: float = CART_HALF_WIDTH_M, margin_m: float = CART_MARGIN_M,
-                 cache=None):
+                 cache=None, cost: np.ndarray | None = None, block: np.ndarray | None = None):
+        """``cost``: a terrain cost array to use instead of the course's, inflated like it; ``block``: a boolean
+        mask of cells where the cart's centre may not be, applied after the inflation (the operator's
+        restrictions, planner.restrictions). A grid with either is never cached."""
         if half_width_m < 0 or margin_m < 0:
             raise CourseError("cart half-width and margin must be >= 0 metres")
         self.course = course
@@ -60,6 +63,8 @@ class PlanningGrid:
         self.clearance_m = self.half_width_m + self.margin_m
         self.place_cells: dict[str, Cell] = {}
         self.snapped: dict[str, tuple[Cell, Cell, float]] = {}
+        if cost is not None or block is not None:
+            cache = None
         key = f"{tables.course_digest(course)}-{self.half_width_m!r}-{self.margin_m!r}"
         cached = cache.load("planning-grid", key) if cache is not None else None
         if cached is not None and cached["cost"].shape == course.terrain.shape \
@@ -67,7 +72,10 @@ class PlanningGrid:
             self._from_tables(cached)
             log.info("planning grid read from the cache")
             return
-        self.grid = CostGrid(inflate(course.cost, self.clearance_m, course.resolution_m), course.resolution_m)
+        inflated = inflate(course.cost if cost is None else cost, self.clearance_m, course.resolution_m)
+        if block is not None:
+            inflated[block] = np.inf
+        self.grid = CostGrid(inflated, course.resolution_m)
         labels = self.grid.components
         if self.grid.passable_cells == 0:
             raise CourseError(f"{course.source}: no cell has {self.clearance_m} m of clearance for the cart")

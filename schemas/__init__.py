@@ -15,10 +15,12 @@ from .errors import (
 from .fields import check_id
 from .keys import Keys
 from .messages import (
+    AREA_KINDS,
     CART_MODES,
     ERROR_LEVELS,
     MAX_STOPS,
     MAX_WAYPOINTS,
+    OPS_COMMANDS,
     ORDER_STATUSES,
     PROTOCOL_VERSION,
     REGISTRY,
@@ -26,8 +28,10 @@ from .messages import (
     RIDE_STATES,
     STOP_ACTIONS,
     TERMINAL_RIDE_STATES,
+    Area,
     CartState,
     CartSummary,
+    Controls,
     ErrorItem,
     FleetStatus,
     FleetStatusQuery,
@@ -37,6 +41,8 @@ from .messages import (
     Incident,
     Location,
     Message,
+    OpsCommand,
+    OpsResult,
     Order,
     Pose,
     RideAccepted,
@@ -54,11 +60,12 @@ from .stamp import Stamper
 from .typed import LOCATION_FORMS, location_argv, parse_location
 
 __all__ = [
-    "CART_MODES", "ERROR_LEVELS", "LOCATION_FORMS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS", "ORDER_STATUSES",
-    "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES", "STOP_ACTIONS", "TERMINAL_RIDE_STATES",
-    "CartState", "CartSummary", "ErrorItem", "FleetStatus", "FleetStatusQuery", "FleetSummary", "FleetSummaryQuery",
-    "HistoryItem", "Incident",
-    "InvalidIdError", "Keys", "Location", "Message", "NotMsgpackError", "Order", "PayloadTooLargeError", "Pose",
+    "AREA_KINDS", "CART_MODES", "ERROR_LEVELS", "LOCATION_FORMS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS",
+    "OPS_COMMANDS", "ORDER_STATUSES", "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES", "STOP_ACTIONS",
+    "TERMINAL_RIDE_STATES", "Area", "CartState", "CartSummary", "Controls", "ErrorItem", "FleetStatus",
+    "FleetStatusQuery", "FleetSummary", "FleetSummaryQuery", "HistoryItem", "Incident",
+    "InvalidIdError", "Keys", "Location", "Message", "NotMsgpackError", "OpsCommand", "OpsResult", "Order",
+    "PayloadTooLargeError", "Pose",
     "RideAccepted", "RideCancel", "RideEvent", "RideRejected", "RideRequest", "RideStatus", "RideStatusQuery",
     "RideSummary", "SchemaError", "SessionClash", "Stamper", "Stop", "UnknownTypeError", "VersionError", "check_id",
     "decode", "encode", "location_argv", "parse_location", "readable_ids",

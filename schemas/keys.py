@@ -3,7 +3,7 @@
 Layout under ``fairway/{site}`` (``docs/protocol.md`` has who writes and reads each):
 
     api/ride/request  api/ride/cancel  api/ride/status  api/fleet/summary   riders' queryables (the dispatcher's)
-    api/fleet/status  api/ops/ride/cancel  api/ops/ride/status  (api/ops/**)  operators' queryables
+    api/fleet/status  api/ops/ride/cancel  api/ops/ride/status  api/ops/command  (api/ops/**)  operators' queryables
     ride/{ride_id}/event                                                    ride events
     ride/{ride_id}/event/@adv/**                                            their history and heartbeats
     cart/{cart_id}/order  cart/{cart_id}/pose  cart/{cart_id}/state          per-cart traffic
@@ -35,6 +35,7 @@ class Keys:
         self.ops = f"{p}/api/ops/**"  # every operators' key
         self.ops_ride_cancel = f"{p}/api/ops/ride/cancel"  # operators: cancel any ride (no secret needed)
         self.ops_ride_status = f"{p}/api/ops/ride/status"  # operators: any ride's status (no secret needed)
+        self.ops_command = f"{p}/api/ops/command"  # 1.3 operators: out of service, recall, pause, areas, ...
         self.all_ride_events = f"{p}/ride/*/event"
         self.all_ride_events_advanced = f"{p}/ride/*/event/{ADVANCED}/**"
         self.dispatcher_clash = f"{p}/dispatcher/clash"

@@ -35,7 +35,7 @@ from .fields import (
     zenoh_id,
 )
 
-PROTOCOL_VERSION = "1.2"
+PROTOCOL_VERSION = "1.3"
 PROTOCOL_MAJOR = 1
 MAX_WAYPOINTS = 10_000
 MAX_STOPS = 100
@@ -49,7 +49,12 @@ STOP_ACTIONS = ("pickup", "dropoff", "park", "charge", "wait")
 ERROR_LEVELS = ("warning", "urgent", "critical", "fatal")
 SESSIONS = ("fleet", "rider")  # the dispatcher's two Zenoh sessions (docs/protocol.md §1)
 REJECT_CODES = ("bad_request", "invalid_location", "unreachable", "no_capacity", "unknown_ride",
-                "not_cancellable", "duplicate_request", "unavailable", "internal")
+                "not_cancellable", "duplicate_request", "unavailable", "internal", "unknown_cart", "refused")
+# 1.3: the operators' commands on api/ops/command (docs/protocol.md §6.5)
+OPS_COMMANDS = ("out_of_service", "in_service", "recall", "charge", "pause", "resume", "cart_path_only",
+                "close_area", "slow_zone", "lift_area", "controls")
+AREA_KINDS = ("closed", "slow")
+MAX_CORNERS = 200
 
 TS = real(0.0, 1.0e11, "a unix timestamp in seconds")
 SECONDS = real(0.0, 1.0e7, "a duration in seconds")
@@ -259,6 +264,7 @@ class CartSummary(Struct):
     odometer_m: float | None = spec(opt(real(0.0, 1.0e9)), None)
     place: str | None = spec(opt(text(64)), None)
     place_m: float | None = spec(opt(real(0.0, 1.0e7)), None)
+    in_service: bool = spec(boolean, True)  # 1.3: False once an operator took it out of service (or recalled it)
 
 
 @structure
@@ -286,6 +292,34 @@ class Incident(Struct):
     ts: float = spec(TS)
     text: str = spec(text(1000), "")
     resolved: bool = spec(boolean, False)
+
+
+@structure
+class Area(Struct):
+    """(1.3) An area the operator drew: ``closed`` (no cart may enter it) or ``slow`` (a speed limit of
+    ``max_mps`` m/s inside). ``polygon``: its corners in course metres (3-200, in order round the area)."""
+
+    area_id: str = spec(check_id)
+    kind: str = spec(choice(*AREA_KINDS))
+    polygon: tuple[tuple[float, float], ...] = spec(points2(MAX_CORNERS))
+    max_mps: float | None = spec(opt(real(0.5, 15.0)), None)
+    name: str | None = spec(opt(text(64)), None)
+    reason: str = spec(text(200), "")
+    since_ts: float = spec(TS, 0.0)
+
+
+@structure
+class Controls(Struct):
+    """(1.3) The operators' standing orders, as the dispatcher applies them: dispatch paused (new rides refused,
+    waiting ones kept), the fleet recalled to the barn, cart-path-only (carts keep off fairways and rough), the
+    closed areas and slow zones, and the carts taken out of service."""
+
+    paused: bool = spec(boolean, False)
+    pause_reason: str = spec(text(200), "")
+    recalled: bool = spec(boolean, False)
+    cart_path_only: bool = spec(boolean, False)
+    areas: tuple[Area, ...] = spec(array(struct_check(Area), 100), ())
+    out_of_service: tuple[str, ...] = spec(array(check_id, 10_000), ())
 
 
 # --- messages ------------------------------------------------------------------------------------------------
@@ -517,6 +551,7 @@ class FleetStatus(Message):
     counters: tuple[tuple[str, int], ...] = spec(str_map(integer(), 200), ())
     metrics: tuple[tuple[str, float], ...] = spec(str_map(real(-1.0e12, 1.0e12), 200), ())
     settling_s: float = spec(SECONDS, 0.0)  # 1.2: wall seconds until the dispatcher assigns rides again (0: it does)
+    controls: Controls = spec(struct_check(Controls), Controls())  # 1.3: the operators' standing orders
 
     def to_wire(self) -> dict:
         out = Message.to_wire(self)
@@ -553,6 +588,8 @@ class FleetSummary(Message):
     rides_waiting: int = spec(integer(0, 1_000_000))
     pickup_eta_s: float | None = spec(opt(SECONDS), None)
     settling_s: float = spec(SECONDS, 0.0)
+    paused: bool = spec(boolean, False)  # 1.3: the course has paused rides (new ones are refused): see ``notice``
+    notice: str = spec(text(200), "")  # 1.3: what riders are told while paused, or of cart-path-only
 
 
 @message("session_clash")
@@ -565,3 +602,53 @@ class SessionClash(Message):
     old_id: str = spec(zenoh_id)
     new_id: str = spec(zenoh_id)
     locked_out_s: float = spec(SECONDS, 0.0)
+
+
+@message("ops_command")
+class OpsCommand(Message):
+    """(1.3) An operator's command on ``api/ops/command`` (docs/protocol.md §6.5). ``command`` names it;
+    ``cart_id`` for out_of_service, in_service, charge; ``on`` for cart_path_only (True: on, False: lifted);
+    ``polygon`` (course metres) or ``polygon_geo`` ([lat, lon] WGS84 degrees) for close_area and slow_zone, with
+    ``max_mps`` (m/s) for slow_zone and an optional ``name``; ``area_id`` for lift_area; ``reason`` is shown to
+    the operators (and, for pause, to riders); ``operator`` names who gave it (journaled)."""
+
+    command: str = spec(choice(*OPS_COMMANDS))
+    cart_id: str | None = spec(opt(check_id), None)
+    on: bool = spec(boolean, True)
+    polygon: tuple[tuple[float, float], ...] = spec(points2(MAX_CORNERS), ())
+    polygon_geo: tuple[tuple[float, float], ...] = spec(points2(MAX_CORNERS), ())
+    max_mps: float | None = spec(opt(real(0.5, 15.0)), None)
+    area_id: str | None = spec(opt(check_id), None)
+    name: str | None = spec(opt(text(64)), None)
+    reason: str = spec(text(200), "")
+    operator: str | None = spec(opt(text(64)), None)
+
+    def validate(self) -> None:
+        need_cart = ("out_of_service", "in_service", "charge")
+        if self.command in need_cart and self.cart_id is None:
+            raise SchemaError(f"{self.command} needs the cart's id", "cart_id")
+        if self.command in ("close_area", "slow_zone"):
+            if bool(self.polygon) == bool(self.polygon_geo):
+                raise SchemaError(f"{self.command} needs exactly one of polygon (course metres) and polygon_geo "
+                                  "([lat, lon] degrees)", "polygon")
+            if len(self.polygon or self.polygon_geo) < 3:
+                raise SchemaError("a polygon needs at least 3 corners", "polygon")
+        if self.command == "slow_zone" and self.max_mps is None:
+            raise SchemaError("slow_zone needs max_mps, the speed limit in m/s", "max_mps")
+        if self.command == "lift_area" and self.area_id is None:
+            raise SchemaError("lift_area needs the area's id (see the controls command)", "area_id")
+        for i, (lat, lon) in enumerate(self.polygon_geo):
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                raise SchemaError("corners are [lat, lon] in degrees", f"polygon_geo[{i}]")
+
+
+@message("ops_result")
+class OpsResult(Message):
+    """(1.3) The reply to an OpsCommand that was applied: ``text`` says what was done (and what is still under
+    way, e.g. a cart finishing its ride before it parks); ``area_id`` names the new area of close_area and
+    slow_zone; ``controls`` are the standing orders now in force."""
+
+    command: str = spec(choice(*OPS_COMMANDS))
+    text: str = spec(text(2000), "")
+    area_id: str | None = spec(opt(check_id), None)
+    controls: Controls = spec(struct_check(Controls), Controls())

@@ -221,6 +221,13 @@ class Fleet:
                                            operator=operator))
         return next(c for c in cmds if isinstance(c, Reply) and c.token is token)
 
+    def ops(self, command: str, **fields) -> schemas.Message:
+        """An operator's command (api/ops/command): the OpsResult, or the RideRejected that refused it."""
+        token = object()
+        msg = schemas.decode(schemas.encode(schemas.OpsCommand(command=command, **fields)))
+        cmds = self.apply(self.core.ops_command(msg, token, self.t))
+        return next(c.message for c in cmds if isinstance(c, Reply) and c.token is token)
+
     def states(self, ride_id: str) -> list[str]:
         return [e.state for e in self.events.get(ride_id, [])]
 
