@@ -1,6 +1,6 @@
 """The operators' standing orders: carts out of service, recall, pause, cart-path-only, closed areas, slow zones.
 
-An operator's OpsCommand (``api/ops/command``, docs/protocol.md §6.5) changes them; :class:`Controls` checks the
+An operator's OpsCommand (``api/ops/command``, docs/protocol.md §6.1) changes them; :class:`Controls` checks the
 command against the rides and carts as they stand, applies it or refuses it with the reason, journals the result
 (the journal's ``meta`` table, key ``controls``: a restarted dispatcher applies them again before it plans a
 route) and then carries it out tick by tick:

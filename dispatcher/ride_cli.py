@@ -59,7 +59,7 @@ from schemas import (
 )
 from schemas.transport import TransportConfigError, session_settings
 
-from .words import mode_text, ride_head, where_text
+from .words import controls_text, mode_text, ride_head, where_text
 
 ENCODING = "application/msgpack"
 HISTORY = 64  # events asked of a ride's history (the dispatcher keeps 64 per ride)
@@ -296,12 +296,15 @@ def print_fleet(fs: FleetStatus) -> None:
         ride = f"{c.ride_id}{_who(riders.get(c.ride_id))}" if c.ride_id else "-"
         xy = (c.x, c.y) if c.x is not None else None
         print(f"{c.cart_id:<14} {'yes' if c.online else 'NO':<6} {mode_text(c.mode, c.online):<9} {bat:>7}  "
-              f"{ride:<24} {where_text(c.place, c.place_m, xy)}")
+              f"{ride:<24} {where_text(c.place, c.place_m, xy)}" + ("" if c.in_service else "  (out of service)"))
     print(f"\n{len(fs.rides)} open rides; counters (docs/protocol.md, FleetStatus): "
           + ", ".join(f"{k}={v}" for k, v in fs.counters))
     for inc in fs.incidents:
         if not inc.resolved:
             print(f"INCIDENT {inc.incident_id}: {inc.text}")
+    c = fs.controls
+    if c.paused or c.recalled or c.cart_path_only or c.areas:
+        print("standing orders (fleet-ops status):\n  " + controls_text(c).replace("\n", "\n  "))
 
 
 def print_summary(fs: FleetSummary, at: str | None = None) -> None:
@@ -312,6 +315,8 @@ def print_summary(fs: FleetSummary, at: str | None = None) -> None:
               else f"no free cart for {at} right now: a ride would wait in the queue")
     if fs.settling_s > 0:
         print(f"the dispatcher assigns rides again in {fs.settling_s:.0f} s (it has just started or lost many carts)")
+    if fs.notice:
+        print(fs.notice)
 
 
 def follow(client: Client, ride_id: str, quiet_s: float = 30.0, grace_s: float = 0.5, rider: str | None = None) -> int:

@@ -62,3 +62,24 @@ def ride_head(ride_id: str, rider: str | None, pickup, dropoff, passengers: int 
     who = f" {rider}" if rider else ""
     party = f" ({passengers})" if passengers and passengers > 1 else ""
     return f"{ride_id}{who}{party} {pickup} → {dropoff}"
+
+
+def controls_text(c) -> str:
+    """The operators' standing orders (a schemas.Controls) as lines an operator reads."""
+    lines = []
+    if c.paused:
+        lines.append("dispatch PAUSED" + (f": {c.pause_reason}" if c.pause_reason else "") + " (new rides refused)")
+    if c.recalled:
+        lines.append("the fleet is RECALLED to the barn (fleet-ops resume ends it)")
+    if c.cart_path_only:
+        lines.append("CART-PATH-ONLY: carts keep off fairways and rough")
+    for a in c.areas:
+        what = "closed" if a.kind == "closed" else f"slow zone, at most {a.max_mps:g} m/s ({a.max_mps * 3.6:.0f} km/h)"
+        xs = [p[0] for p in a.polygon]
+        ys = [p[1] for p in a.polygon]
+        lines.append(f"{a.area_id}: {what}{' ' + repr(a.name) if a.name else ''}, {len(a.polygon)} corners within "
+                     f"x {min(xs):.0f}..{max(xs):.0f}, y {min(ys):.0f}..{max(ys):.0f} m"
+                     + (f" ({a.reason})" if a.reason else ""))
+    if c.out_of_service:
+        lines.append("out of service: " + ", ".join(c.out_of_service))
+    return "\n".join(lines) or "no standing orders: every cart in service, rides taken, no areas"

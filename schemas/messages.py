@@ -50,7 +50,7 @@ ERROR_LEVELS = ("warning", "urgent", "critical", "fatal")
 SESSIONS = ("fleet", "rider")  # the dispatcher's two Zenoh sessions (docs/protocol.md §1)
 REJECT_CODES = ("bad_request", "invalid_location", "unreachable", "no_capacity", "unknown_ride",
                 "not_cancellable", "duplicate_request", "unavailable", "internal", "unknown_cart", "refused")
-# 1.3: the operators' commands on api/ops/command (docs/protocol.md §6.5)
+# 1.3: the operators' commands on api/ops/command (docs/protocol.md §6.1)
 OPS_COMMANDS = ("out_of_service", "in_service", "recall", "charge", "pause", "resume", "cart_path_only",
                 "close_area", "slow_zone", "lift_area", "controls")
 AREA_KINDS = ("closed", "slow")
@@ -606,7 +606,7 @@ class SessionClash(Message):
 
 @message("ops_command")
 class OpsCommand(Message):
-    """(1.3) An operator's command on ``api/ops/command`` (docs/protocol.md §6.5). ``command`` names it;
+    """(1.3) An operator's command on ``api/ops/command`` (docs/protocol.md §6.1). ``command`` names it;
     ``cart_id`` for out_of_service, in_service, charge; ``on`` for cart_path_only (True: on, False: lifted);
     ``polygon`` (course metres) or ``polygon_geo`` ([lat, lon] WGS84 degrees) for close_area and slow_zone, with
     ``max_mps`` (m/s) for slow_zone and an optional ``name``; ``area_id`` for lift_area; ``reason`` is shown to

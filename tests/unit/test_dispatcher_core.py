@@ -376,7 +376,7 @@ def test_the_fleet_summary_gives_counts_and_an_eta_but_no_cart():
     wire = schemas.encode(s0)
     assert b"cart-01" not in wire and b"cart-02" not in wire  # no cart ids, no positions
     assert set(s0.to_wire()) == {"v", "type", "ts", "seq", "sender", "carts_online", "carts_available", "rides_open",
-                                 "rides_waiting", "pickup_eta_s", "settling_s"}
+                                 "rides_waiting", "pickup_eta_s", "settling_s", "paused", "notice"}
     f.request("clubhouse", "a", "r1")
     f.request("b", "c", "r2")
     f.request("c", "d", "r3")  # two carts: one ride waits

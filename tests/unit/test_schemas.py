@@ -13,8 +13,10 @@ import schemas
 from schemas import (
     MAX_PAYLOAD,
     REGISTRY,
+    Area,
     CartState,
     CartSummary,
+    Controls,
     ErrorItem,
     FleetStatus,
     FleetStatusQuery,
@@ -26,6 +28,8 @@ from schemas import (
     Keys,
     Location,
     NotMsgpackError,
+    OpsCommand,
+    OpsResult,
     Order,
     PayloadTooLargeError,
     Pose,
@@ -95,7 +99,38 @@ EXAMPLES = [
     FleetSummary(carts_online=4, carts_available=2, rides_open=3, rides_waiting=1, pickup_eta_s=84.5, **ENV),
     FleetSummary(carts_online=0, carts_available=0, rides_open=0, rides_waiting=0, settling_s=2.5, **ENV),
     SessionClash(session="rider", old_id="c500e860442d5c3d9b2c900c122775ff", new_id="9f3", locked_out_s=3.2, **ENV),
+    FleetSummary(carts_online=2, carts_available=0, rides_open=1, rides_waiting=1, paused=True,
+                 notice="the course has paused rides: lightning", **ENV),
+    OpsCommand(command="out_of_service", cart_id="cart-03", reason="flat tyre", operator="sam", **ENV),
+    OpsCommand(command="close_area", polygon=((10.0, 20.0), (40.0, 20.0), (40.0, 50.0)), name="green 4", **ENV),
+    OpsCommand(command="slow_zone", polygon_geo=((46.5, 6.6), (46.501, 6.6), (46.501, 6.601)), max_mps=2.5, **ENV),
+    OpsResult(command="close_area", text="area-1 is closed", area_id="area-1",
+              controls=Controls(paused=True, pause_reason="frost", cart_path_only=True, out_of_service=("cart-02",),
+                                areas=(Area(area_id="area-1", kind="closed", polygon=((10.0, 20.0), (40.0, 20.0),
+                                                                                      (40.0, 50.0)), since_ts=5.0),
+                                       Area(area_id="area-2", kind="slow", polygon=((1.0, 2.0), (4.0, 2.0), (4.0, 5.0)),
+                                            max_mps=2.5, name="clubhouse"))), **ENV),
 ]
+
+
+@pytest.mark.parametrize(("fields", "field"), [
+    ({"command": "out_of_service"}, "cart_id"),
+    ({"command": "close_area"}, "polygon"),
+    ({"command": "close_area", "polygon": ((1.0, 2.0), (3.0, 4.0))}, "polygon"),
+    ({"command": "close_area", "polygon": ((1.0, 2.0), (3.0, 4.0), (5.0, 1.0)),
+      "polygon_geo": ((46.5, 6.6), (46.501, 6.6), (46.501, 6.601))}, "polygon"),
+    ({"command": "slow_zone", "polygon": ((1.0, 2.0), (3.0, 4.0), (5.0, 1.0))}, "max_mps"),
+    ({"command": "slow_zone", "polygon": ((1.0, 2.0), (3.0, 4.0), (5.0, 1.0)), "max_mps": 40.0}, "max_mps"),
+    ({"command": "lift_area"}, "area_id"),
+    ({"command": "close_area", "polygon_geo": ((95.0, 6.6), (46.501, 6.6), (46.501, 6.601))}, "polygon_geo[0]"),
+    ({"command": "explode"}, "command"),
+])
+def test_a_bad_ops_command_is_refused_naming_the_field(fields, field):
+    raw = {"v": "1.3", "type": "ops_command", "ts": 1.0, "seq": 1, "sender": "ops",
+           **{k: [list(p) for p in v] if isinstance(v, tuple) else v for k, v in fields.items()}}
+    with pytest.raises(SchemaError) as exc:
+        decode(msgpack.packb(raw))
+    assert field in str(exc.value), exc.value
 
 
 def test_every_message_type_has_an_example():
