@@ -17,7 +17,9 @@ until an update of the order, a new order or a cancel arrives (an update is the 
 the order is still the cart's job: a cart never boards a rider, or drives on, on an order the dispatcher may have
 given to another cart while it could not hear it).
 An order is driven as legs: from the start to the first stop, from stop to stop, and on to the last waypoint.
-At a stop the cart dwells ``dwell_s`` seconds (a ``charge`` stop charges until the battery reaches
+Each leg is handed to the vehicle with the order's ``speed_caps`` that touch it, re-indexed to the leg's points
+(an update's legs start at the waypoint nearest the cart, so its caps shift with them); the vehicle combines them
+with the schedule's speed limit (the lower holds). At a stop the cart dwells ``dwell_s`` seconds (a ``charge`` stop charges until the battery reaches
 ``charge_target``, at least ``dwell_s``). With no order the cart stands still: it never drives without one.
 
 Time here is simulated seconds (``now`` arguments); the agent converts wall time with its speed-up.
@@ -50,6 +52,13 @@ class Leg:
     start: int
     end: int
     stop: int | None  # index into the order's stops
+
+
+def leg_caps(caps, start: int, end: int) -> tuple[tuple[int, int, float], ...]:
+    """An order's speed caps ``(first, last, max_mps)`` (order waypoint indices) that touch the leg over
+    waypoints ``start..end``, cut to it and counted from ``start`` (indices into the points the vehicle follows)."""
+    return tuple((max(first, start) - start, min(last, end) - start, mps)
+                 for first, last, mps in caps if last >= start and first <= end)
 
 
 class OrderExecutor:
@@ -208,7 +217,7 @@ class OrderExecutor:
     def _start_leg(self) -> None:
         leg = self.legs[self.leg_index]
         pts = np.asarray(self.order.waypoints[leg.start : leg.end + 1], dtype=float)
-        self.vehicle.follow(pts, self.order.max_speed_mps)
+        self.vehicle.follow(pts, self.order.max_speed_mps, leg_caps(self.order.speed_caps, leg.start, leg.end))
 
     # --- time -----------------------------------------------------------------------------------------------
     def step(self, now: float) -> None:

@@ -4,8 +4,9 @@ Frame: course metres (x east, y north); heading in radians counter-clockwise fro
 time in seconds of *simulated* time (the agent scales wall time by ``--speedup``).
 
 A real drive-by-wire cart replaces :class:`SimulatedVehicle` by implementing :class:`Vehicle`: it is given a
-path to follow to its end (where it stops), can be told to hold (brake to a stop), and reports its pose, speed,
-progress along the path and battery. Everything else (orders, stops, dwell times, reporting) lives in the agent.
+path to follow to its end (where it stops), with speed caps over runs of its points (slow zones), can be told to
+hold (brake to a stop), and reports its pose, speed, progress along the path and battery. Everything else
+(orders, stops, dwell times, reporting) lives in the agent.
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.kinematics import Limits, speed_limits
+from planner.errors import PlannerError
+from planner.kinematics import Limits, segment_ceilings, speed_limits
+from planner.zones import cap_profile
 
 from .errors import VehicleError
 
@@ -39,8 +42,14 @@ class Vehicle(abc.ABC):
         """The current pose."""
 
     @abc.abstractmethod
-    def follow(self, points: np.ndarray, max_speed_mps: float) -> None:
-        """Drive along ``points`` ((K, 2) course metres) to the last one and stop there; replaces any path."""
+    def follow(self, points: np.ndarray, max_speed_mps: float, caps=()) -> None:
+        """Drive along ``points`` ((K, 2) course metres) to the last one and stop there; replaces any path.
+
+        ``caps``: speed caps ``(first, last, max_mps)`` over runs of ``points`` (indices into this path,
+        inclusive; a slow zone). A vehicle MUST reach ``points[first]`` at or under ``max_mps`` (braking before
+        it within its deceleration limit) and MUST NOT exceed it anywhere between ``points[first]`` and
+        ``points[last]``; after ``last`` it may speed up again. Caps combine with ``max_speed_mps`` and with
+        :meth:`set_speed_limit` as a minimum: the lowest of them applies."""
 
     @abc.abstractmethod
     def hold(self) -> None:
@@ -48,7 +57,8 @@ class Vehicle(abc.ABC):
 
     @abc.abstractmethod
     def set_speed_limit(self, mps: float | None) -> None:
-        """Drive no faster than ``mps`` until changed (None: the path's own limits). Used to keep to a schedule."""
+        """Drive no faster than ``mps`` until changed (None: the path's own limits, its caps included). Used to
+        keep to a schedule; it never raises a cap of the path."""
 
     @property
     @abc.abstractmethod
@@ -104,9 +114,10 @@ class VehicleConfig:
 
 
 class TrackPath:
-    """A polyline to follow, with arc lengths and a speed-limit profile (curvature and stopping at the end)."""
+    """A polyline to follow, with arc lengths and a speed-limit profile (curvature, speed caps over runs of
+    points, stopping at the end). ``caps``: ``(first, last, max_mps)`` over indices of ``points``."""
 
-    def __init__(self, points: np.ndarray, max_speed: float, cfg: VehicleConfig):
+    def __init__(self, points: np.ndarray, max_speed: float, cfg: VehicleConfig, caps=()):
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
         if len(pts) == 0 or not np.all(np.isfinite(pts)):
             raise VehicleError("a path needs at least one finite point")
@@ -120,8 +131,16 @@ class TrackPath:
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
         self.length = float(self.s[-1])
         vmax = min(max_speed, cfg.max_speed_mps)
-        limit = speed_limits(p, vmax, cfg.limits()) if len(p) > 1 else np.zeros(1)
+        try:
+            ceiling = cap_profile(len(pts), caps, vmax)
+        except (TypeError, ValueError, PlannerError) as exc:
+            raise VehicleError(f"bad speed caps for a path of {len(pts)} points: {exc}") from None
+        # A dropped duplicate point shares its place with the kept point before it: the lower ceiling holds.
+        ceiling = np.minimum.reduceat(ceiling, self.index_map)
+        limit = speed_limits(p, ceiling, cfg.limits()) if len(p) > 1 else np.zeros(1)
         self.limit = limit
+        self.ceiling = ceiling  # per kept point, m/s
+        self.seg_ceiling = segment_ceilings(ceiling)  # per segment: never faster between its two points
         self.vmax = vmax
         self.decel = cfg.max_decel_mps2
 
@@ -161,7 +180,8 @@ class TrackPath:
         i = int(np.searchsorted(self.s, s, side="right"))
         if i >= len(self.p):
             return 0.0
-        return float(min(self.vmax, math.sqrt(self.limit[i] ** 2 + 2.0 * self.decel * max(self.s[i] - s, 0.0))))
+        top = self.seg_ceiling[i - 1] if i > 0 else self.ceiling[0]
+        return float(min(top, math.sqrt(self.limit[i] ** 2 + 2.0 * self.decel * max(self.s[i] - s, 0.0))))
 
 
 class SimulatedVehicle(Vehicle):
@@ -193,8 +213,8 @@ class SimulatedVehicle(Vehicle):
     def pose(self) -> VehiclePose:
         return VehiclePose(self.x, self.y, self.heading, self.speed)
 
-    def follow(self, points: np.ndarray, max_speed_mps: float) -> None:
-        self._path = TrackPath(points, max_speed_mps, self.cfg)
+    def follow(self, points: np.ndarray, max_speed_mps: float, caps=()) -> None:
+        self._path = TrackPath(points, max_speed_mps, self.cfg, caps)
         self._seg, self._s = self._path.project(self.x, self.y, None)
         self._holding = False
         self._charging = False
@@ -268,7 +288,9 @@ class SimulatedVehicle(Vehicle):
             target = 0.0
         else:
             self._seg, self._s = path.project(self.x, self.y, self._seg)
-            target = 0.0 if self._holding else path.speed_limit(self._s)
+            # The limit where the cart will be after this step: it then never lags behind a braking curve (for a
+            # corner, a speed cap or the end), which would grow as it slows (the curve steepens).
+            target = 0.0 if self._holding else path.speed_limit(self._s + self.speed * dt)
             if self._cap is not None:
                 target = min(target, self._cap)
             remaining = path.length - self._s

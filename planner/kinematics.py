@@ -3,6 +3,12 @@
 One model serves both sides: the simulated cart tracks its speed limit (``cart_agent.vehicle``) and the
 dispatcher predicts arrival times with it (``planner.traffic``), so schedules and driving agree.
 Units: metres, seconds (simulated), m/s, m/s^2; points in course metres.
+
+``vmax`` is a speed ceiling in m/s: one number for the whole polyline, or an (n,) array of per-point ceilings
+(a slow zone's cap on some points, :func:`planner.zones.cap_profile`). A point's ceiling holds *at* that point:
+the cart brakes in time to reach it at or under it (as for a corner), and between two points it keeps under the
+higher of their two ceilings (so under the cap all along a run of capped points, while it may speed up again
+after the last one).
 """
 
 from __future__ import annotations
@@ -28,10 +34,27 @@ def segment_lengths(points: np.ndarray) -> np.ndarray:
     return np.hypot(*np.diff(pts, axis=0).T) if len(pts) > 1 else np.zeros(0)
 
 
-def corner_limits(points: np.ndarray, vmax: float, limits: Limits) -> np.ndarray:
-    """Speed allowed at each point by the turn there (curvature over at most a few metres) and ``vmax``."""
+def ceilings(n: int, vmax) -> np.ndarray:
+    """``vmax`` (m/s, a number or (n,) per-point ceilings) as a fresh (n,) float array."""
+    v = np.asarray(vmax, dtype=float)
+    if v.ndim == 0:
+        return np.full(n, float(v))
+    if v.shape != (n,):
+        raise ValueError(f"vmax has {v.shape} ceilings for {n} points")
+    return v.copy()
+
+
+def segment_ceilings(vmax_points: np.ndarray) -> np.ndarray:
+    """Per segment (n - 1,) the highest speed allowed between its two points: the higher of their ceilings."""
+    return np.maximum(vmax_points[:-1], vmax_points[1:])
+
+
+def corner_limits(points: np.ndarray, vmax, limits: Limits) -> np.ndarray:
+    """Speed allowed at each point by the turn there (curvature over at most a few metres) and ``vmax`` (m/s,
+    a number or per-point ceilings)."""
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
-    limit = np.full(len(pts), float(vmax))
+    limit = ceilings(len(pts), vmax)
+    ceil = limit.copy()
     if len(pts) > 2:
         seg = segment_lengths(pts)
         d = np.diff(pts, axis=0)
@@ -40,14 +63,15 @@ def corner_limits(points: np.ndarray, vmax: float, limits: Limits) -> np.ndarray
         # A corner is driven as a turn over at most a few metres, however long the segments around it are.
         span = np.clip(0.5 * (seg[:-1] + seg[1:]), 0.5, 4.0)
         kappa = turn / span
-        inner = np.minimum(vmax, np.sqrt(limits.max_lateral_accel_mps2 / np.maximum(kappa, 1e-9)))
-        limit[1:-1] = np.maximum(inner, min(limits.corner_floor_mps, vmax))
+        inner = np.minimum(ceil[1:-1], np.sqrt(limits.max_lateral_accel_mps2 / np.maximum(kappa, 1e-9)))
+        limit[1:-1] = np.maximum(inner, np.minimum(limits.corner_floor_mps, ceil[1:-1]))
     return limit
 
 
-def speed_limits(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
-    """Highest speed at each point: corners, coming to rest at ``rest`` points (a boolean mask; the last point
-    always), and able to brake in time for every limit ahead."""
+def speed_limits(points: np.ndarray, vmax, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
+    """Highest speed at each point: ``vmax`` (m/s, a number or per-point ceilings), corners, coming to rest at
+    ``rest`` points (a boolean mask; the last point always), and able to brake in time for every limit ahead (a
+    lower ceiling ahead included)."""
     from ._kernels import brake_limits
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     limit = corner_limits(pts, vmax, limits)
@@ -59,9 +83,10 @@ def speed_limits(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarr
     return limit
 
 
-def pass_times(points: np.ndarray, vmax: float, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
-    """Seconds from leaving the first point (at rest) to reaching each point, under the speed limits and the
-    acceleration limit, stopping at every ``rest`` point (dwell not included)."""
+def pass_times(points: np.ndarray, vmax, limits: Limits, rest: np.ndarray | None = None) -> np.ndarray:
+    """Seconds from leaving the first point (at rest) to reaching each point, under the speed limits (``vmax``:
+    m/s, a number or per-point ceilings) and the acceleration limit, stopping at every ``rest`` point (dwell not
+    included)."""
     from ._kernels import drive_times
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     n = len(pts)

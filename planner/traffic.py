@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .kinematics import Limits, pass_times
+from .zones import cap_profile
 
 if TYPE_CHECKING:
     from scipy.spatial import cKDTree
@@ -370,10 +371,13 @@ class Schedule:
 
 
 def time_route(xy: np.ndarray, t0: float, vmax: float, limits: Limits, dwell: dict[int, float],
-               holds: dict[int, float]) -> tuple[np.ndarray, np.ndarray]:
+               holds: dict[int, float], caps=()) -> tuple[np.ndarray, np.ndarray]:
     """Arrival and departure times at each waypoint: driving rest-to-rest between stops and holds, dwelling
-    ``dwell[i]`` seconds at stop i, holding at i until ``holds[i]``."""
+    ``dwell[i]`` seconds at stop i, holding at i until ``holds[i]``. ``caps``: speed-cap runs ``(first, last,
+    max_mps)`` over waypoint indices (an order's ``speed_caps``, :func:`planner.zones.speed_caps`): the cart
+    brakes to reach ``first`` at or under the cap and stays under it to ``last``."""
     n = len(xy)
+    ceiling = cap_profile(n, caps, vmax) if caps else vmax
     rest = np.zeros(n, dtype=bool)
     for i in list(dwell) + list(holds):
         if 0 <= i < n:
@@ -389,7 +393,7 @@ def time_route(xy: np.ndarray, t0: float, vmax: float, limits: Limits, dwell: di
     t = t_out[0]
     for end in marks:
         piece = xy[start : end + 1]
-        rel = pass_times(piece, vmax, limits)
+        rel = pass_times(piece, ceiling if not caps else ceiling[start : end + 1], limits)
         t_in[start + 1 : end + 1] = t + rel[1:]
         t_out[start + 1 : end + 1] = t + rel[1:]
         arrive = t + rel[-1]
@@ -405,7 +409,8 @@ def time_route(xy: np.ndarray, t0: float, vmax: float, limits: Limits, dwell: di
 def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: float, dwell: dict[int, float],
                    vmax: float = 5.5, limits: Limits | None = None, park_s: float = 30.0,
                    min_hold_index: int = 0, attempts: int = 3, ignore: tuple[str, ...] = (),
-                   sweeps: dict[int, list[tuple[tuple[float, float], float]]] | None = None) -> Schedule:
+                   sweeps: dict[int, list[tuple[tuple[float, float], float]]] | None = None,
+                   caps=()) -> Schedule:
     """Fit a route into the table: the earliest timing, with holds at waypoints, such that no waypoint is passed
     (or stood at) while another cart is within the separation. ``dwell`` maps stop waypoints to dwell seconds;
     the cart then stands at the last waypoint for ``park_s`` more seconds (after that the dispatcher moves an idle
@@ -413,6 +418,8 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
     ``min_hold_index``. Carts in ``ignore`` are not kept clear of (a rescue cart must drive up to the cart it
     rescues). ``sweeps`` maps a waypoint to circles (centre in course metres, radius in metres) the cart sweeps
     while it stands there (turning round, off its line): they are kept clear as well, for as long as it stays.
+    ``caps``: the order's speed-cap runs ``(first, last, max_mps)`` (slow zones, :func:`planner.zones.speed_caps`),
+    timed as the cart drives them (:func:`time_route`).
 
     Safe-interval planning along the route: for each waypoint the table's unsafe windows leave safe intervals;
     a forward pass keeps, per safe interval of each waypoint, the earliest arrival, waiting only at waypoints
@@ -432,7 +439,7 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
                                     still_slack=1.0)
         windows = windows.with_extra(np.array([i for i, _c, _r in circles]), extra)
     iv_off, iv_lo, iv_hi = safe_intervals_kernel(len(xy), windows.offsets(), windows.lo, windows.hi, float(t0))
-    nominal_in, nominal_out = time_route(xy, t0, vmax, limits, dwell, {})
+    nominal_in, nominal_out = time_route(xy, t0, vmax, limits, dwell, {}, caps)
     nominal = float(nominal_in[-1])
     travel = nominal_in[1:] - nominal_out[:-1]  # driving time of each segment without holds
     dwell_arr = np.zeros(len(xy))
@@ -451,7 +458,7 @@ def schedule_route(table: ReservationTable, owner: str, xy: np.ndarray, t0: floa
             conflict, free_at = windows.blocking(min(reach + 1, len(xy) - 1))
             return Schedule(nominal_in, _parked(nominal_out, park_s), {}, False, conflict, attempt, nominal, free_at)
         holds = {int(i): float(leave[i]) for i in np.flatnonzero(~np.isnan(leave))}
-        t_in, t_out = time_route(xy, t0, vmax, limits, dwell, holds)
+        t_in, t_out = time_route(xy, t0, vmax, limits, dwell, holds, caps)
         conflict = windows.first_conflict(t_in, _parked(t_out, park_s))
         free_at = windows.blocking(conflict[0])[1] if conflict is not None else INF
         last = Schedule(t_in, _parked(t_out, park_s), holds, conflict is None, conflict, attempt, nominal, free_at)

@@ -6,17 +6,21 @@ closed implicitly (the last corner joins the first). Cells are (row, col) of the
 when its centre is inside the polygon or within ``dilate_m`` metres of its edge.
 
 Used for the operator's closed areas (cells a cart may not enter) and slow zones (a speed limit over the
-waypoints inside).
+waypoints inside): :func:`speed_caps` turns slow zones into the runs of waypoints an order caps (protocol
+``Order.speed_caps``), :func:`cap_profile` those runs into a per-waypoint speed ceiling (m/s) for
+:mod:`planner.kinematics`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .errors import CourseError
+from .errors import CourseError, PlannerError
 
 MAX_CORNERS = 200  # corners per polygon
 MIN_AREA_M2 = 1.0  # a polygon smaller than this is refused (a typo, not an area)
+MAX_CAPS = 100  # speed-cap runs per order (the protocol's limit on Order.speed_caps)
+MIN_CAP_MPS, MAX_CAP_MPS = 0.1, 15.0  # a slow zone's speed limit, m/s (the protocol's range)
 
 
 def check_polygon(points, course=None) -> np.ndarray:
@@ -108,3 +112,90 @@ def polygon_cells(course, poly: np.ndarray, dilate_m: float = 0.0) -> np.ndarray
     hit = covers(np.column_stack([xs, ys]), poly, dilate_m)
     mask[rr.ravel()[hit], cc.ravel()[hit]] = True
     return mask
+
+
+def speed_caps(waypoints, zones, margin_m: float = 3.0) -> tuple[tuple[int, int, float], ...]:
+    """The runs of ``waypoints`` ((K, 2) course metres) that slow zones cap: ``(first, last, max_mps)`` with
+    waypoint indices ``first <= last`` (inclusive), in increasing order, never overlapping, at most MAX_CAPS.
+
+    ``zones`` is a sequence of ``(polygon, max_mps)``: a polygon ((M, 2) course metres, see :func:`check_polygon`)
+    and its speed limit in m/s (MIN_CAP_MPS .. MAX_CAP_MPS). A waypoint is capped when it lies inside a zone's
+    polygon or within ``margin_m`` metres of its edge, so that the cart is already slow when its body crosses
+    the edge (waypoints are about 2 m apart; the cart's half length is 1.2 m). Where zones overlap the lower
+    limit wins; neighbouring runs with equal limits are one run. When there would be more than MAX_CAPS runs,
+    neighbouring runs are merged, cheapest first (the fewest waypoints slowed down that were not, or were
+    less, ties to the earlier pair), into one run at the lower of their limits: a limit is never raised, only
+    waypoints between or beside the runs get slower. Raises CourseError for a bad polygon or limit.
+    """
+    pts = np.asarray(waypoints, dtype=float).reshape(-1, 2)
+    if not np.all(np.isfinite(pts)):
+        raise CourseError("waypoints must be finite course metres")
+    if not (np.isfinite(margin_m) and margin_m >= 0):
+        raise CourseError(f"the margin round a slow zone is metres >= 0, got {margin_m!r}")
+    ceiling = np.full(len(pts), np.inf)
+    for k, zone in enumerate(zones):
+        try:
+            points, max_mps = zone
+        except (TypeError, ValueError):
+            raise CourseError(f"slow zone {k} must be (polygon, max_mps)") from None
+        poly = check_polygon(points)
+        try:
+            limit = float(max_mps)
+        except (TypeError, ValueError):
+            raise CourseError(f"slow zone {k}: the speed limit must be a number of m/s, got {max_mps!r}") from None
+        if not (MIN_CAP_MPS <= limit <= MAX_CAP_MPS):
+            raise CourseError(f"slow zone {k}: a speed limit of {max_mps!r} m/s is outside "
+                              f"{MIN_CAP_MPS}..{MAX_CAP_MPS} m/s")
+        lo = poly.min(axis=0) - margin_m
+        hi = poly.max(axis=0) + margin_m
+        near = np.flatnonzero((pts[:, 0] >= lo[0]) & (pts[:, 0] <= hi[0]) & (pts[:, 1] >= lo[1]) & (pts[:, 1] <= hi[1]))
+        if len(near):
+            hit = near[covers(pts[near], poly, margin_m)]
+            ceiling[hit] = np.minimum(ceiling[hit], limit)
+    return _merge_runs(_runs(ceiling), MAX_CAPS)
+
+
+def _runs(ceiling: np.ndarray) -> list[tuple[int, int, float]]:
+    """Maximal runs of consecutive waypoints with the same finite ceiling."""
+    capped = np.isfinite(ceiling)
+    if not capped.any():
+        return []
+    change = np.flatnonzero(ceiling[1:] != ceiling[:-1]) + 1  # inf == inf: an uncapped stretch is one piece
+    starts = np.r_[0, change]
+    ends = np.r_[change - 1, len(ceiling) - 1]
+    return [(int(a), int(b), float(ceiling[a])) for a, b in zip(starts, ends, strict=True) if capped[a]]
+
+
+def _merge_runs(runs: list[tuple[int, int, float]], limit: int) -> tuple[tuple[int, int, float], ...]:
+    """At most ``limit`` runs: merge neighbours, the pair that slows the fewest waypoints first, at the lower
+    limit (equal limits that end up touching are one run anyway)."""
+    a = np.array([r[0] for r in runs], dtype=np.int64)
+    b = np.array([r[1] for r in runs], dtype=np.int64)
+    v = np.array([r[2] for r in runs], dtype=float)
+    while len(a) > limit:
+        # Cost of merging run j with run j + 1: the uncapped waypoints between them, plus the faster run's.
+        cost = a[1:] - b[:-1] - 1
+        cost = cost + np.where(v[:-1] > v[1:], b[:-1] - a[:-1] + 1, np.where(v[:-1] < v[1:], b[1:] - a[1:] + 1, 0))
+        j = int(np.argmin(cost))  # the first of the cheapest
+        b[j], v[j] = b[j + 1], min(v[j], v[j + 1])
+        a, b, v = np.delete(a, j + 1), np.delete(b, j + 1), np.delete(v, j + 1)
+    # A merged run may now touch a neighbour with the same limit: one run.
+    join = np.flatnonzero((a[1:] == b[:-1] + 1) & (v[1:] == v[:-1])) + 1
+    if len(join):
+        keep = np.ones(len(a), dtype=bool)
+        keep[join] = False
+        ends = b[np.r_[np.flatnonzero(keep)[1:] - 1, len(a) - 1]]
+        a, b, v = a[keep], ends, v[keep]
+    return tuple((int(x), int(y), float(z)) for x, y, z in zip(a, b, v, strict=True))
+
+
+def cap_profile(n: int, caps, vmax: float) -> np.ndarray:
+    """Per-waypoint speed ceiling (n,) in m/s: ``vmax`` where no run of ``caps`` (``(first, last, max_mps)``,
+    waypoint indices inclusive, as made by :func:`speed_caps`) covers a waypoint, else the lowest covering cap
+    (never above ``vmax``). Raises PlannerError for a run outside 0 .. n - 1."""
+    out = np.full(int(n), float(vmax))
+    for first, last, mps in caps:
+        if not (0 <= first <= last < n):
+            raise PlannerError(f"a speed cap over waypoints {first}..{last} does not fit a route of {n} waypoints")
+        np.minimum(out[first : last + 1], float(mps), out=out[first : last + 1])
+    return out

@@ -18,6 +18,7 @@ from .messages import (
     AREA_KINDS,
     CART_MODES,
     ERROR_LEVELS,
+    MAX_SPEED_CAPS,
     MAX_STOPS,
     MAX_WAYPOINTS,
     OPS_COMMANDS,
@@ -60,9 +61,9 @@ from .stamp import Stamper
 from .typed import LOCATION_FORMS, location_argv, parse_location
 
 __all__ = [
-    "AREA_KINDS", "CART_MODES", "ERROR_LEVELS", "LOCATION_FORMS", "MAX_PAYLOAD", "MAX_STOPS", "MAX_WAYPOINTS",
-    "OPS_COMMANDS", "ORDER_STATUSES", "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES", "STOP_ACTIONS",
-    "TERMINAL_RIDE_STATES", "Area", "CartState", "CartSummary", "Controls", "ErrorItem", "FleetStatus",
+    "AREA_KINDS", "CART_MODES", "ERROR_LEVELS", "LOCATION_FORMS", "MAX_PAYLOAD", "MAX_SPEED_CAPS", "MAX_STOPS",
+    "MAX_WAYPOINTS", "OPS_COMMANDS", "ORDER_STATUSES", "PROTOCOL_VERSION", "REGISTRY", "REJECT_CODES", "RIDE_STATES",
+    "STOP_ACTIONS", "TERMINAL_RIDE_STATES", "Area", "CartState", "CartSummary", "Controls", "ErrorItem", "FleetStatus",
     "FleetStatusQuery", "FleetSummary", "FleetSummaryQuery", "HistoryItem", "Incident",
     "InvalidIdError", "Keys", "Location", "Message", "NotMsgpackError", "OpsCommand", "OpsResult", "Order",
     "PayloadTooLargeError", "Pose",

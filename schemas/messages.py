@@ -39,6 +39,8 @@ PROTOCOL_VERSION = "1.3"
 PROTOCOL_MAJOR = 1
 MAX_WAYPOINTS = 10_000
 MAX_STOPS = 100
+MAX_SPEED_CAPS = 100
+CAP_MPS = (0.1, 15.0)  # the range of a speed cap (and of max_speed_mps), m/s
 
 RIDE_STATES = ("requested", "queued", "assigned", "to_pickup", "boarding", "to_dropoff", "completed",
                "cancelled", "failed", "stranded")
@@ -442,6 +444,17 @@ class RideEvent(Message):
     reason: str | None = spec(opt(text(500)), None)
 
 
+_CAP_INDEX = integer(0, MAX_WAYPOINTS - 1)
+_CAP_MPS = real(*CAP_MPS, "a speed in m/s")
+
+
+def check_speed_cap(value: Any, path: str) -> tuple[int, int, float]:
+    """One speed-cap run ``[first, last, max_mps]``: waypoint indices (integers, inclusive) and a speed in m/s."""
+    if (type(value) is not list and type(value) is not tuple) or len(value) != 3:
+        raise SchemaError(f"must be [first, last, max_mps] (two waypoint indices and m/s), got {value!r}"[:200], path)
+    return (_CAP_INDEX(value[0], f"{path}[0]"), _CAP_INDEX(value[1], f"{path}[1]"), _CAP_MPS(value[2], f"{path}[2]"))
+
+
 @message("order")
 class Order(Message):
     """The route and stops for one cart (VDA 5050 in spirit).
@@ -453,6 +466,9 @@ class Order(Message):
     metres (at least one unless cancelling); ``stops`` refer to waypoint indices in increasing order.
     ``schedule``, when not empty, gives for each waypoint the earliest time (seconds after ``schedule_t0``,
     unix seconds) the cart may pass it: a timed hold used to keep carts apart.
+    ``speed_caps`` (1.3): runs ``(first, last, max_mps)`` of waypoints (indices, inclusive; increasing, never
+    overlapping) the cart must drive at no more than ``max_mps`` m/s: it reaches ``first`` at or under the cap
+    (braking before it) and keeps under it until it passes ``last`` (a slow zone).
     """
 
     order_id: str = spec(check_id)
@@ -465,6 +481,7 @@ class Order(Message):
     cancel: bool = spec(boolean, False)
     schedule_t0: float | None = spec(opt(TS), None)
     schedule: tuple[float, ...] = spec(floats(MAX_WAYPOINTS, 0.0, 1.0e7), ())
+    speed_caps: tuple[tuple[int, int, float], ...] = spec(array(check_speed_cap, MAX_SPEED_CAPS), ())
 
     def validate(self) -> None:
         n = len(self.waypoints)
@@ -481,6 +498,17 @@ class Order(Message):
             raise SchemaError(f"has {len(self.schedule)} entries for {n} waypoints", "schedule")
         if self.schedule and self.schedule_t0 is None:
             raise SchemaError("is required when schedule is given", "schedule_t0")
+        after = -1
+        for i, (first, last, _mps) in enumerate(self.speed_caps):
+            if first > last:
+                raise SchemaError(f"first waypoint {first} is after last waypoint {last}", f"speed_caps[{i}]")
+            if last >= n:
+                raise SchemaError(f"last waypoint {last} is past the last waypoint of the order ({n - 1})" if n else
+                                  "an order without waypoints has no speed caps", f"speed_caps[{i}]")
+            if first <= after:
+                raise SchemaError(f"starts at waypoint {first}, not after the previous run's last waypoint {after}: "
+                                  "runs must be in increasing waypoint order and must not overlap", f"speed_caps[{i}]")
+            after = last
 
 
 @message("cart_state")

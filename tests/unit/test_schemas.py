@@ -74,6 +74,8 @@ EXAMPLES = [
     Order(order_id="o-2", order_update_id=3, cart_id="cart-01", cancel=True, **ENV),
     Order(order_id="o-3", order_update_id=1, cart_id="cart-01", waypoints=WAYPOINTS[:3], schedule_t0=1.0e9,
           schedule=(0.0, 2.5, 7.25), **ENV),
+    Order(order_id="o-4", order_update_id=0, cart_id="cart-01", waypoints=WAYPOINTS,
+          speed_caps=((3, 12, 2.5), (13, 13, 2.0), (40, 49, 0.1)), **ENV),
     CartState(cart_id="cart-01", boot_id="b-1f2e", mode="driving", battery=0.75, x=1.0, y=2.0, heading=-3.1,
               speed=5.5, order_id="o-1", order_update_id=2, order_status="active", ride_id="ride-000001",
               waypoint_index=12, stops_done=1, last_action="pickup",
@@ -350,3 +352,48 @@ def test_stamper_fills_the_envelope():
 
 def test_public_names():
     assert schemas.encode is encode and schemas.decode is decode and issubclass(schemas.SchemaError, ValueError)
+
+
+def test_speed_caps_go_on_the_wire_as_arrays_of_first_last_and_mps():
+    capped = next(m for m in EXAMPLES if isinstance(m, Order) and m.speed_caps)
+    raw = msgpack.unpackb(encode(capped))
+    assert raw["speed_caps"] == [[3, 12, 2.5], [13, 13, 2.0], [40, 49, 0.1]]
+    assert msgpack.unpackb(encode(ORDER))["speed_caps"] == []  # default: none
+    back = decode(_pack(_raw(capped, speed_caps=[[0, 49, 15]])))
+    assert back.speed_caps == ((0, 49, 15.0),) and type(back.speed_caps[0][2]) is float
+    old = _raw(ORDER)
+    del old["speed_caps"]  # a 1.2 order has no speed caps
+    assert decode(_pack(old)).speed_caps == ()
+
+
+@pytest.mark.parametrize(("caps", "field", "message"), [
+    ("slow", "speed_caps", "must be an array"),
+    ([[0, 1, 2.0]] * 101, "speed_caps", "101 items; the limit is 100"),
+    ([[0, 1]], "speed_caps[0]", "must be \\[first, last, max_mps\\]"),
+    ([[0, 1, 2.0, 3.0]], "speed_caps[0]", "must be \\[first, last, max_mps\\]"),
+    ([{"first": 0, "last": 1, "max_mps": 2.0}], "speed_caps[0]", "must be \\[first, last, max_mps\\]"),
+    ([[0.0, 1, 2.0]], "speed_caps[0][0]", "must be an integer, got float"),
+    ([[True, 1, 2.0]], "speed_caps[0][0]", "must be an integer, got bool"),
+    ([[-1, 1, 2.0]], "speed_caps[0][0]", "outside"),
+    ([[0, "9", 2.0]], "speed_caps[0][1]", "must be an integer"),
+    ([[0, 1, 0.05]], "speed_caps[0][2]", "0.05 is outside \\[0.1, 15.0\\]"),
+    ([[0, 1, 16]], "speed_caps[0][2]", "outside"),
+    ([[0, 1, float("nan")]], "speed_caps[0][2]", "finite"),
+    ([[0, 1, "2.5"]], "speed_caps[0][2]", "must be a speed in m/s"),
+    ([[5, 4, 2.0]], "speed_caps[0]", "first waypoint 5 is after last waypoint 4"),
+    ([[10, 50, 2.0]], "speed_caps[0]", "last waypoint 50 is past the last waypoint of the order \\(49\\)"),
+    ([[0, 10, 2.0], [10, 20, 3.0]], "speed_caps[1]", "not after the previous run's last waypoint 10"),
+    ([[20, 30, 2.0], [0, 10, 3.0]], "speed_caps[1]", "increasing waypoint order"),
+])
+def test_bad_speed_caps_are_rejected_saying_what_is_wrong(caps, field, message):
+    with pytest.raises(SchemaError, match=message) as info:
+        decode(_pack(_raw(ORDER, speed_caps=caps)))
+    assert info.value.field == field, str(info.value)
+
+
+def test_a_cancel_carries_no_speed_caps():
+    cancel = next(m for m in EXAMPLES if isinstance(m, Order) and m.cancel)
+    assert decode(_pack(_raw(cancel, speed_caps=[]))) == cancel
+    with pytest.raises(SchemaError, match="an order without waypoints has no speed caps") as info:
+        decode(_pack(_raw(cancel, speed_caps=[[0, 0, 2.0]])))
+    assert info.value.field == "speed_caps[0]"
