@@ -77,7 +77,7 @@ def test_a_cap_never_raises_a_corner_and_a_corner_never_raises_a_cap():
 def test_time_route_with_caps_takes_longer_by_the_capped_stretch():
     t_free, _ = time_route(LINE, 100.0, 5.5, LIMITS, {}, {})
     assert np.array_equal(t_free, time_route(LINE, 100.0, 5.5, LIMITS, {}, {}, ())[0])  # no caps: as before
-    t_cap, out = time_route(LINE, 100.0, 5.5, LIMITS, {}, {}, (RUN,))
+    t_cap = time_route(LINE, 100.0, 5.5, LIMITS, {}, {}, (RUN,))[0]
     assert np.array_equal(t_cap[:30], t_free[:30])  # nothing changes well before the run
     assert t_cap[-1] - t_free[-1] == pytest.approx(extra_time(40.0, CAP), abs=0.3)  # 14.2 s
     two = time_route(LINE, 100.0, 5.5, LIMITS, {}, {}, ((40, 60, CAP), (120, 140, 3.0)))[0]

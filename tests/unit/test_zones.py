@@ -3,6 +3,8 @@ slow zones turned into speed-cap runs over a route's waypoints (speed_caps, cap_
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -105,7 +107,7 @@ def test_check_polygon_says_what_is_wrong(points, message):
 
 def test_check_polygon_with_a_course_refuses_a_polygon_off_it_and_returns_metres():
     course = small_course()
-    with pytest.raises(CourseError, match="lies off course tiny.*x east, y north"):
+    with pytest.raises(CourseError, match=r"lies off course tiny.*x east, y north"):
         check_polygon([[-50, -50], [-10, -50], [-10, -10]], course)
     with pytest.raises(CourseError, match="off course"):
         check_polygon([[1000, 1000], [1100, 1000], [1100, 1100]], course)
@@ -199,7 +201,7 @@ def test_more_than_100_runs_are_merged_to_100_never_raising_a_limit():
     merged = cap_profile(len(LONG), caps, np.inf)
     assert np.all(merged <= unmerged)  # never raised: every capped waypoint still capped, at most as fast
     assert all(v in (2.0, 3.0) for _a, _b, v in caps)
-    touching = [(a, b) for (_a0, b, v0), (a, _b1, v1) in zip(caps, caps[1:], strict=False) if a == b + 1 and v0 == v1]
+    touching = [(a, b) for (_a0, b, v0), (a, _b1, v1) in itertools.pairwise(caps) if a == b + 1 and v0 == v1]
     assert not touching  # runs that touch at equal limits would have been one
 
 
@@ -229,7 +231,7 @@ def test_cap_profile_gives_each_waypoint_its_ceiling():
     prof = cap_profile(10, ((2, 4, 2.0), (6, 6, 1.0), (8, 9, 9.0)), 5.5)
     assert prof.tolist() == [5.5, 5.5, 2.0, 2.0, 2.0, 5.5, 1.0, 5.5, 5.5, 5.5]  # a cap above vmax is vmax
     assert cap_profile(4, (), 5.5).tolist() == [5.5] * 4
-    with pytest.raises(PlannerError, match="waypoints 3..4 does not fit a route of 4"):
+    with pytest.raises(PlannerError, match=r"waypoints 3\.\.4 does not fit a route of 4"):
         cap_profile(4, ((3, 4, 2.0),), 5.5)
     with pytest.raises(PlannerError):
         cap_profile(4, ((2, 1, 2.0),), 5.5)
