@@ -72,7 +72,7 @@ class Sender:
     def pack(self, type_name: str, **fields) -> bytes:
         with self._lock:
             seq, self._seq = self._seq, self._seq + 1
-        msg = {"v": "1.2", "type": type_name, "ts": time.time(), "seq": seq, "sender": self.sender, **fields}
+        msg = {"v": "1.3", "type": type_name, "ts": time.time(), "seq": seq, "sender": self.sender, **fields}
         data = msgpack.packb(msg, use_bin_type=True)
         assert len(data) <= MAX_PAYLOAD
         return data
@@ -298,6 +298,19 @@ def parse_order(data: bytes) -> dict:
         last = s["index"]
     if order["schedule"] and (len(order["schedule"]) != n or order["schedule_t0"] is None):
         raise ValueError("schedule needs one entry per waypoint and schedule_t0")
+    caps = msg.get("speed_caps", [])  # 1.3
+    if type(caps) is not list or len(caps) > 100:
+        raise ValueError("speed_caps must be an array of at most 100 runs")
+    order["speed_caps"] = []
+    after = -1
+    for run in caps:
+        if type(run) is not list or len(run) != 3:
+            raise ValueError(f"speed cap {run!r} is not [first, last, max_mps]")
+        first, last = _integer(run[0], 0, 9_999, "speed cap first"), _integer(run[1], 0, 9_999, "speed cap last")
+        if not after < first <= last < n:
+            raise ValueError(f"speed cap {run!r} is out of order, overlaps, or is past the last waypoint")
+        order["speed_caps"].append((first, last, _number(run[2], 0.1, 15.0, "speed cap max_mps")))
+        after = last
     return order
 
 
@@ -552,6 +565,9 @@ class RawCart:
             if d > 1e-9:
                 self.heading = math.atan2(ty - self.y, tx - self.x)
             stop_here = bool(self.stops) and self.stops[0]["index"] == self.wi
+            cap = next((mps for first, last, mps in self.order["speed_caps"] if first <= self.wi <= last), None)
+            if cap is not None:  # heading for a capped waypoint: at most the cap over this tick (§8.3)
+                budget = min(budget, max(cap * self.speedup * TICK_S - moved, 0.0))
             due = self._deadline(self.wi)
             early = not stop_here and now < due
             # Between stops the cart must not reach a waypoint before its time (§9): it covers only part of the
