@@ -33,7 +33,7 @@ import numpy as np
 
 from planner import CourseError
 from planner.restrictions import restrictions
-from planner.zones import check_polygon, covers
+from planner.zones import check_polygon, covers, speed_caps
 from schemas import Area, OpsCommand, OpsResult
 from schemas import Controls as ControlsMsg
 
@@ -49,6 +49,7 @@ ABOARD = ("boarding", "to_dropoff", "stranded")
 RECALL = "recalled to the barn"
 PARK_RETRY_S = 5.0  # (wall) a cart that could not be sent to park is tried again after this long
 MAX_AREAS = 100
+SLOW_MARGIN_M = 3.0  # a slow zone's limit applies this far round its polygon too
 
 
 class Controls:
@@ -66,6 +67,8 @@ class Controls:
         self._next_area = 1
         self._park_tried: dict[str, float] = {}  # cart -> when it was last sent (or tried) to park
         self._replan: set[str] = set()  # carts whose way ahead crosses newly closed ground
+        if core.traffic is not None:
+            core.traffic.manager.caps_of = self.caps_of  # routes are timed with the slow zones' limits
 
     # --- state ------------------------------------------------------------------------------------------------
     def to_json(self) -> dict:
@@ -127,6 +130,14 @@ class Controls:
         """(polygon in course metres, max m/s) of every slow zone."""
         return [(np.asarray(a.polygon, dtype=float), float(a.max_mps)) for a in self.areas.values()
                 if a.kind == "slow"]
+
+    def caps_of(self, waypoints) -> tuple[tuple[int, int, float], ...]:
+        """The slow zones' speed caps over a route ((K, 2) course metres): Order.speed_caps runs (first, last,
+        max m/s), the zone dilated by 3 m so that a cart is slow before its body crosses the edge."""
+        zones = self.slow_zones()
+        if not zones or len(waypoints) == 0:
+            return ()
+        return speed_caps(np.asarray(waypoints, dtype=float).reshape(-1, 2), zones, margin_m=SLOW_MARGIN_M)
 
     def speed_limit_at(self, xy) -> float | None:
         """The lowest slow-zone limit (m/s) at course metres ``xy``, or None."""
@@ -333,7 +344,7 @@ class Controls:
         area = self._new_area("slow", msg, poly, now)
         self._next_area += 1
         self.areas[area.area_id] = area
-        n = self._mark_orders(lambda wp: covers(wp, poly, 3.0))
+        n = self._mark_orders(lambda wp: covers(wp, poly, SLOW_MARGIN_M))
         return (f"{area.area_id}: at most {area.max_mps:g} m/s inside; {n} orders passing it are planned again"), \
             area.area_id
 

@@ -1274,7 +1274,7 @@ class Dispatcher:
                                 ride_id=rec.ride_id, waypoints=tuple(rec.waypoints),
                                 stops=tuple(Stop(**s) for s in rec.stops), max_speed_mps=5.5,
                                 schedule_t0=rec.schedule_t0 if rec.schedule else None,
-                                schedule=tuple(rec.schedule)))
+                                schedule=tuple(rec.schedule), speed_caps=self.controls.caps_of(rec.waypoints)))
 
     def _send_to_charge(self, now: float) -> None:
         """Send free carts below their battery reserve to the nearest free charger. A cart that cannot be routed

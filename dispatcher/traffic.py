@@ -77,6 +77,8 @@ class TrafficManager:
         self.limits = limits or Limits()
         self.plans = 0
         self.failures = 0
+        # A route's slow-zone speed caps (planner.zones.speed_caps runs): the dispatcher's operator controls set it.
+        self.caps_of = lambda wp: ()
         self.delays: list[float] = []
 
     @property
@@ -136,7 +138,7 @@ class TrafficManager:
         turns = set(sweeps)
         ignore = (*ignore, *self.close_behind(cart_id, wp, sweeps))
         sched = schedule_route(self.table, cart_id, wp, t0, dwell, vmax=vmax, limits=self.limits, park_s=self.park_s,
-                               ignore=ignore, sweeps=sweeps)
+                               ignore=ignore, sweeps=sweeps, caps=self.caps_of(wp))
         self.plans += 1
         if not sched.ok:
             self.failures += 1

@@ -330,6 +330,7 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
         held += [disp.declare_queryable(k.fleet_summary, answer("fleet-from-dispatcher")),
                  disp.declare_queryable(k.fleet_status, answer("status-from-dispatcher")),
                  disp.declare_queryable(k.ops_ride_cancel, answer("ops-from-dispatcher")),
+                 disp.declare_queryable(k.ops_command, answer("command-from-dispatcher")),
                  disp.declare_queryable(k.ride_request, answer("ride-from-dispatcher")),
                  c1.declare_queryable(k.ride_request, answer("ride-from-cart"))]  # a cart posing as the dispatcher
         deliver(c1, k.pose("cart-01"), poses, "c1-after-queryable")  # its declaration was handled before this
@@ -343,8 +344,10 @@ def test_access_control_lets_only_the_protocol_through(procs, certs, tmp_path):
         wait_until(lambda: ask(kiosk, k.fleet_summary, 2.0) == ["fleet-from-dispatcher"], 10, "the kiosk's query")
         wait_until(lambda: ask(ops, k.fleet_status, 2.0) == ["status-from-dispatcher"], 10, "the operator's query")
         assert ask(ops, k.ops_ride_cancel) == ["ops-from-dispatcher"] and ask(ops, k.fleet_summary)
+        assert ask(ops, k.ops_command) == ["command-from-dispatcher"]  # fleet-ops: out of service, recall, areas
         # a kiosk may not see every cart nor use the operators' keys (the dispatcher answers the operator above)
         assert ask(kiosk, k.fleet_status, 1.0) == [] and ask(kiosk, k.ops_ride_cancel, 1.0) == []
+        assert ask(kiosk, k.ops_command, 1.0) == [], "a kiosk could give the operators' commands"
         assert ask(kiosk, k.ride_request, target=zenoh.QueryTarget.ALL) == ["ride-from-dispatcher"], \
             "a cart could answer api queries"
         # the kiosk may not publish anything: its puts come before its query on its link, the query's reply

@@ -152,9 +152,26 @@ def test_out_of_service_pause_closed_area_recall_and_a_restart(procs, port, tmp_
     out = ops(site, "resume")
     assert out.returncode == 0 and "3 recalled carts are back in service" in out.stdout, out.stdout
     assert ops(site, "lift", "area-1").returncode == 0
-    ride = site.request("tee-3", "green-3", "ops-3").ride_id
-    wait_until(lambda: site.ended(ride), 240, "a ride after the recall ended")
+
+    # a slow zone round the clubhouse, typed in km/h: the cart's speed inside stays under it (from its poses)
+    cx, cy = course.cell_to_xy(*course.places["clubhouse"].cell)
+    zone = [(cx - 60, cy - 60), (cx + 60, cy - 60), (cx + 60, cy + 60), (cx - 60, cy + 60)]
+    out = ops(site, "slow-zone", *[f"{x:.1f},{y:.1f}" for x, y in zone], "--max-speed", "9km/h", "--name", "clubhouse")
+    assert out.returncode == 0 and "area-2: at most 2.5 m/s" in out.stdout, out.stdout + out.stderr
+    t_slow = __import__("time").time()
+    ride = site.request("clubhouse", "tee-3", "ops-3").ride_id
+    wait_until(lambda: site.ended(ride), 240, "a ride out of the slow zone to end")
     assert site.states(ride)[-1] == "completed"
+    poly = np.array(zone)
+    speeds_in, speeds_out = [], []
+    for cid in ("cart-01", "cart-02", "cart-03"):
+        p = poses_since(site, cid, t_slow)
+        if len(p):
+            inside = covers(p[:, :2], poly)
+            speeds_in += list(p[inside, 2])
+            speeds_out += list(p[~inside, 2])
+    assert len(speeds_in) > 50 and max(speeds_in) <= 2.5 + 0.01, max(speeds_in, default=None)
+    assert max(speeds_out) > 4.0, "no cart drove fast outside the zone: the check shows nothing"
 
 
 def test_cart_path_only_on_the_real_course_keeps_every_route_and_cart_on_the_paths(procs, port, tmp_path,

@@ -731,7 +731,7 @@ def test_rider_requests_are_validated_and_refused_with_codes(procs, port, tmp_pa
         # §5.2: the riders' summary: counts, no carts; an unknown pickup is refused like a request's.
         ok, summary = rider.summary("clubhouse")
         assert ok and set(summary) == {"v", "type", "ts", "seq", "sender", "carts_online", "carts_available",
-                                       "rides_open", "rides_waiting", "pickup_eta_s", "settling_s"}, summary
+                                       "rides_open", "rides_waiting", "pickup_eta_s", "settling_s", "paused", "notice"}, summary
         assert summary["pickup_eta_s"] is None and summary["rides_waiting"] == 0  # no cart at all
         assert 0.0 <= summary["settling_s"] <= 1.0, summary  # §10: --settle-s 1, counted down to 0
         wait_until(lambda: rider.summary()[1]["settling_s"] == 0.0, 5, "the settle time to be over")

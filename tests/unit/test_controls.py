@@ -221,3 +221,25 @@ def test_controls_survive_a_dispatcher_restart(tmp_path):
     assert g.ride(ride).cart_id is None or g.ride(ride).cart_id == "cart-01"
     # a new area after the restart does not reuse an id
     assert g.ops("close_area", polygon=((20.0, 15.0), (30.0, 15.0), (30.0, 25.0), (20.0, 25.0))).area_id == "area-2"
+
+
+def test_a_slow_zone_caps_the_speed_inside_and_the_route_is_timed_with_it():
+    f = Fleet({"cart-01": "a"})
+    zone = ((60.0, 10.0), (140.0, 10.0), (140.0, 30.0), (60.0, 30.0))  # the south path's middle
+    res = f.ops("slow_zone", polygon=zone, max_mps=2.0, name="clubhouse")
+    assert isinstance(res, schemas.OpsResult) and res.area_id == "area-1", res
+    ride = f.request("a", "b", "r1").ride_id  # 160 m along the south path, through the zone
+    inside, outside, late = [], [], []
+    poly = np.array(zone)
+    while not f.done(ride) and f.t < 1.0e9 + 600:
+        f.step(0.1)
+        v = f.carts["cart-01"].vehicle
+        (inside if covers([(v.x, v.y)], poly)[0] else outside).append(v.speed)
+        late.append(f.carts["cart-01"].state_message(f.t).late_s)
+    assert f.ride(ride).state == "completed"
+    assert len(inside) >= 35 and max(inside) <= 2.0 + 1e-6, max(inside)  # 80 m at 2 m/s: 40 samples 1 s apart
+    assert max(outside) > 4.0, "the cart never drove fast outside the zone: the test shows nothing"
+    order = next(o for _c, o in f.orders_sent if o.ride_id == ride)
+    assert order.speed_caps and all(cap == 2.0 for _a, _b, cap in order.speed_caps)
+    assert max(late) < 2.0, f"the cart ran {max(late):.1f} s behind its schedule: it was timed without the zone"
+    assert not f.ops("lift_area", area_id="area-1").controls.areas
