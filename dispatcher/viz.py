@@ -73,6 +73,8 @@ NEAR_MISS = (255, 40, 40)
 PLACE = (20, 20, 20)
 RIM = (15, 15, 15)
 NEAR_MISSES_SHOWN = 20
+CLOSED_AREA = (255, 60, 60)  # an operator's closed area (outline)
+SLOW_ZONE = (255, 170, 40)  # an operator's slow zone (outline)
 
 
 def _ui(radius: float):
@@ -116,7 +118,7 @@ def blueprint(course, legend_size: tuple[int, int] | None = None):
     w, h = course.cols, course.rows
     course_view = rrb.Spatial2DView(
         origin="/", name="Course",
-        contents=["/map", "/places", "/fleet/**", "/rides/**", "/traffic/**", "/incidents"],
+        contents=["/map", "/places", "/controls/**", "/fleet/**", "/rides/**", "/traffic/**", "/incidents"],
         background=(24, 24, 24), visual_bounds=rrb.VisualBounds2D(x_range=[0.0, float(w)], y_range=[0.0, float(h)]))
     lh, lw = legend_image(course).shape[:2] if legend_size is None else legend_size[::-1]
     legend = rrb.Spatial2DView(origin="/legend", name="Legend", titlebar=False, background=(24, 24, 24),
@@ -301,6 +303,7 @@ class FleetViz:
         if traffic is not None:
             self._log_traffic(core, traffic, now, force)
         self._log_incidents(core, force)
+        self._log_controls(core, force)
         self._log_notices(core)
         if now >= self._next_metrics or force:
             self._next_metrics = now + METRICS_S
@@ -324,7 +327,10 @@ class FleetViz:
         modes = [c.state.mode if c.state else None for c in carts]
         colors = np.array([MODE_COLORS.get(m, OFFLINE) if c.online else OFFLINE
                            for c, m in zip(carts, modes, strict=True)], dtype=np.uint8)
-        texts = [f"{c.cart_id} {mode_text(m, c.online)}" for c, m in zip(carts, modes, strict=True)]
+        controls = getattr(core, "controls", None)
+        texts = [f"{c.cart_id} {mode_text(m, c.online)}"
+                 + ("" if controls is None or controls.in_service(c.cart_id) else " (out of service)")
+                 for c, m in zip(carts, modes, strict=True)]
         key = tuple(texts)
         if self._labels is None or self._labels[0] != key or self._now >= self._labels[1]:
             self._labels = (key, self._now + LABELS_S, *self._cart_labels(xy, texts))
@@ -450,6 +456,20 @@ class FleetViz:
                                                colors=(255, 0, 0, 110), labels=labels, show_labels=True,
                                                draw_order=40.0))
 
+    def _log_controls(self, core, force: bool) -> None:
+        """The operators' closed areas (red outlines) and slow zones (orange), labelled with their limit."""
+        rr = self.rr
+        controls = getattr(core, "controls", None)
+        areas = list(controls.areas.values()) if controls is not None else []
+        if not self._changed("controls", tuple((a.area_id, a.kind, a.max_mps) for a in areas), force):
+            return
+        strips = [self._pts([*a.polygon, a.polygon[0]]) for a in areas]
+        colors = [CLOSED_AREA if a.kind == "closed" else SLOW_ZONE for a in areas]
+        labels = [f"{a.area_id} {'closed' if a.kind == 'closed' else f'≤ {a.max_mps:g} m/s'}"
+                  + (f": {a.name}" if a.name else "") for a in areas]
+        self.rec.log("/controls/areas", rr.LineStrips2D(strips, colors=colors, radii=_ui(2.0), labels=labels,
+                                                        show_labels=True, draw_order=12.0))
+
     def _log_notices(self, core) -> None:
         rr = self.rr
         fresh = min(core.notice_count - self._notice_seen, len(core.notices), 50)
@@ -486,6 +506,7 @@ class FleetViz:
         """The Carts table: every cart's mode, battery, where it is, its ride and rider; then the timed holds."""
         rr = self.rr
         lines = ["| cart | mode | battery | where | ride |", "|---|---|---|---|---|"]
+        controls = getattr(core, "controls", None)
         for c in sorted(core.carts.values(), key=lambda c: c.cart_id):
             st = c.state
             where = where_text(self.course, *c.xy) if c.xy is not None else "-"
@@ -497,8 +518,12 @@ class FleetViz:
             elif c.task:
                 what = c.task
             battery = f"{st.battery:.0%}" if st else "-"
-            lines.append(f"| {c.cart_id} | {mode_text(st.mode if st else None, c.online)} | {battery} | {where} | "
+            out = "" if controls is None or controls.in_service(c.cart_id) else " (out of service)"
+            lines.append(f"| {c.cart_id} | {mode_text(st.mode if st else None, c.online)}{out} | {battery} | {where} | "
                          f"{what} |")
+        if controls is not None and (controls.paused or controls.recalled or controls.cart_path_only or controls.out
+                                     or controls.areas):
+            lines = ["**Standing orders**: " + controls.summary(), "", *lines]
         holds = self._holds
         lines += ["", f"**Timed holds** ({len(holds)})" + ("" if holds else ": none")]
         lines += [f"- {h}" for h in holds[:30]]

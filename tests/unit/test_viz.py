@@ -261,3 +261,24 @@ def test_every_fleet_status_counter_is_explained_in_the_protocol():
     documented = set(re.findall(r"`([a-z_]+)`", table))
     assert names - documented == set(), f"counters without a definition in docs/protocol.md: {names - documented}"
     assert "rejected_<code>" in table
+
+
+def test_the_operators_areas_and_carts_out_of_service_are_in_the_view(tmp_path):
+    f = Fleet({"cart-01": "a", "cart-02": "clubhouse"}, speedup=20.0)
+    path = tmp_path / "controls.rrd"
+    v = viz.FleetViz(f.course, rrd_path=str(path), speedup=f.speedup)
+    f.ops("close_area", polygon=((60.0, 90.0), (140.0, 90.0), (140.0, 112.0), (60.0, 112.0)), name="path works")
+    f.ops("slow_zone", polygon=((60.0, 10.0), (140.0, 10.0), (140.0, 30.0), (60.0, 30.0)), max_mps=2.5)
+    f.ops("out_of_service", cart_id="cart-02", reason="flat tyre")
+    for _ in range(20):
+        f.step(0.1)
+        v.log_tick(f.core, f.t)
+    v.close()
+    assert any(matches(e, "/controls/areas") for e in course_view(path))
+    last = rows(path, "/controls/areas")[-1]
+    assert last["LineStrips2D:labels"] == ["area-1 closed: path works", "area-2 ≤ 2.5 m/s"]
+    assert len(last["LineStrips2D:strips"]) == 2 and len(last["LineStrips2D:strips"][0]) == 5  # closed outlines
+    labels = " ".join(label for label in rows(path, "/fleet/carts")[-1]["Points2D:labels"] if label)
+    assert "cart-02" in labels and "(out of service)" in labels
+    panel = rows(path, "/panel/carts")[-1]["TextDocument:text"][0]
+    assert "**Standing orders**" in panel and "out of service: cart-02" in panel and "slow area area-2" in panel
