@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             res = client.call(client.keys.ops_command, msg, OpsResult)
         except Refused as exc:
-            print(f"fleet-ops: refused ({exc.msg.code}): {exc.msg.message}", file=sys.stderr)
+            code = "" if exc.msg.code == "refused" else f" ({exc.msg.code})"
+            print(f"fleet-ops: refused{code}: {exc.msg.message}", file=sys.stderr)
             return 1
         except Unavailable as exc:
             print(f"fleet-ops: {exc}", file=sys.stderr)
