@@ -297,6 +297,31 @@ def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: l
     return chosen + [cell for _d, cell in others if cell not in chosen][::3][:far]
 
 
+def reversal_stops(wp: np.ndarray, stops: list[dict], min_turn_deg: float = 120.0) -> list[dict]:
+    """``wait`` stops (no dwell) at the waypoints where a route turns back on itself by more than
+    ``min_turn_deg`` between stops (course metres in, waypoint indices out), one per turn."""
+    pts = np.asarray(wp, dtype=float).reshape(-1, 2)
+    if len(pts) < 3:
+        return []
+    have = {int(st["index"]) for st in stops}
+    d = np.diff(pts, axis=0)
+    n = np.hypot(d[:, 0], d[:, 1])
+    out: list[dict] = []
+    last = -10
+    limit = math.cos(math.radians(min_turn_deg))
+    for i in range(1, len(pts) - 1):
+        # the heading over 3 m in, against the heading over 3 m out (robust to a rounded corner's small steps)
+        a, b = max(i - 2, 0), min(i + 2, len(pts) - 1)
+        vin, vout = pts[i] - pts[a], pts[b] - pts[i]
+        nin, nout = float(np.hypot(*vin)), float(np.hypot(*vout))
+        if nin < 1e-6 or nout < 1e-6 or n[i - 1] < 1e-6:
+            continue
+        if float(np.dot(vin, vout)) / (nin * nout) < limit and i - last > 4 and i not in have:
+            out.append({"index": i, "action": "wait", "dwell_s": 0.0})
+            last = i
+    return out
+
+
 def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float, keep: list[tuple[int, int]],
                  corridors: list[np.ndarray] = (), corridor_factor: float = 4.0,
                  window: tuple[int, int, int, int] | None = None):
@@ -491,6 +516,7 @@ class TrafficPolicy:
         """Build the order's route (the dispatcher's ``_build``) and fit it into the traffic: holds, or idle carts
         made to move, or a detour. Raises RouteError when no conflict-free route exists right now."""
         core = self.core
+        before = self.table.get(cart.cart_id)  # what the cart holds now (restored if the fit is passed over)
         built = core._build(kind, start, ride, target, cart_id=cart.cart_id)
         built["stops"] = self.with_turn(cart, built["wp"], built["stops"])
         plan = self.manager.plan(cart.cart_id, built["wp"], built["stops"], now)
@@ -524,7 +550,12 @@ class TrafficPolicy:
             built = detour
             core._count("traffic_detours" if plan.ok else "traffic_detours_failed")
         if plan.ok and self._too_slow(cart, kind, ride, plan, now):
-            self.manager.stand(cart.cart_id, cart.xy, now)  # the idle cart's spot again, as before the trial
+            # The cart keeps exactly the reservation it had (a dense run showed why: a cart still driving the
+            # pull-off of its last ride, reserved as standing where it was, was driven into).
+            if before is not None:
+                self.table.put(before)
+            else:
+                self.table.remove(cart.cart_id)
             core._count("traffic_slow_fits")
             raise FitError(f"{cart.cart_id} would wait {plan.delay_s:.0f} s for the others on its way: another cart "
                            "or a later start may serve the ride sooner", None, None,
@@ -549,8 +580,11 @@ class TrafficPolicy:
         more than SLOW_FIT_S for the others while another free cart could take the ride (that one, or this one a
         little later, is likely to be at the pickup sooner; the delay benchmark showed planned waits of up to
         540 s). A ride that has waited SLOW_FIT_PATIENCE_S takes whatever fits."""
+        st = cart.state
         if kind != "ride" or ride is None or ride.state != "queued" or cart.task is not None or cart.xy is None:
             return False
+        if st is None or st.order_status == "active" or st.mode != "idle":
+            return False  # still driving (the pull-off after its last ride): not a cart standing free
         if self.alternatives <= 0:  # (set by the matching round for the one assignment it tries)
             return False  # no other cart could take it now: the slow fit is the best there is
         if plan.delay_s <= SLOW_FIT_S:
@@ -636,10 +670,16 @@ class TrafficPolicy:
     def with_turn(self, cart, wp: np.ndarray, stops: list[dict]) -> list[dict]:
         """Allow in the timing for turning round: at the start when the cart faces away from its route, and at a
         stop where the route doubles back. At full lock and a crawl a U-turn takes about 10 simulated seconds.
-        Modelled as "turn" dwells, which shape the schedule but are not sent to the cart as stops."""
+        Modelled as "turn" dwells, which shape the schedule but are not sent to the cart as stops. A route that
+        doubles back between stops (a repair that backs out of a dead end) gets a ``wait`` stop there first, so
+        that the cart comes to rest and turns round as at any stop (driven through at speed, a simulated cart
+        circled such a point for 340 s in a dense run, its reservation long past: another cart was planned
+        through it)."""
         extra = []
         heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
         pts = np.asarray(wp, dtype=float)
+        stops = [*stops, *reversal_stops(pts, stops)]
+        stops.sort(key=lambda st: (int(st["index"]), st["action"] == "wait"))
         if heading is not None and len(pts) >= 2:
             turn = _signed_turn(heading, pts[0], pts[min(3, len(pts) - 1)])
             if turn is not None and abs(turn) > math.radians(45):
