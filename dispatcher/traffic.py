@@ -40,6 +40,8 @@ log = logging.getLogger(__name__)
 TURN_RADIUS_M = 2.4  # the simulated cart's turning radius at full lock (wheelbase 1.65 m, 0.6 rad)
 SWEEP_RADIUS_M = TURN_RADIUS_M + 0.3  # the circle kept clear while it turns (pure pursuit swings out a little)
 TURN_AHEAD_M = 2.0  # how far on along its heading a cart turning round at a stop may run before it comes round
+BOTH_SIDES_DEG = 120.0  # a turn sharper than this is kept clear on both sides (was 160: in a dense run a cart turning
+# round after a stop at the clubhouse, one side kept clear, came 2.82 m from a cart waiting beside it)
 
 
 @dataclass
@@ -432,8 +434,8 @@ def _signed_turn(heading: float, here, there) -> float | None:
 
 def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]]:
     """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
-    turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
-    sides = [1.0, -1.0] if abs(turn) > math.radians(160) else [math.copysign(1.0, turn)]
+    turns to, one turning radius off its heading; both sides when the turn is sharper than BOTH_SIDES_DEG."""
+    sides = [1.0, -1.0] if abs(turn) > math.radians(BOTH_SIDES_DEG) else [math.copysign(1.0, turn)]
     out = []
     for side in sides:
         for ahead in (0.0, TURN_AHEAD_M):  # pure pursuit runs on a little before it comes round: a second circle
