@@ -1019,8 +1019,6 @@ class Dispatcher:
                 self._match_due = True  # bounded work: the others are tried in the next round (a rescue always)
                 continue
             self._step_fits += 1
-            if self.traffic is not None:  # a slow fit is passed over only if another cart might serve the ride
-                self.traffic.alternatives = int(np.isfinite(times[ri]).sum()) - 1
             try:
                 self._assign(window[ri], free[ci], cells[ci], now)
             except RouteError as exc:
@@ -1028,9 +1026,6 @@ class Dispatcher:
                 self._back_off(key, exc, now)
                 log.info("could not route %s to %s yet: %s", free[ci].cart_id, window[ri].ride_id, exc)
                 self._stalled(window[ri], str(exc), now)
-            finally:
-                if self.traffic is not None:
-                    self.traffic.alternatives = 0
 
     def _back_off(self, key: tuple[str, str], exc: RouteError, now: float, at_least: float = 0.5) -> None:
         """Remember why a fit failed, so that it is tried again only when that may have changed."""

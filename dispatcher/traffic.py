@@ -414,9 +414,6 @@ MAKE_WAY_PER_TICK = 2  # idle carts sent out of the way unprompted per tick (eac
 MAKE_WAY_COOLDOWN_S = 5.0  # (wall) a cart that could not make way is not asked again for this long
 DETOUR_WAIT_S = 60.0  # (sim) a fit that fails on a place that clears within this is retried, not detoured
 MAX_REPAIRS = 3  # local repairs of one route (each around the next conflict) before the fit gives up
-SLOW_FIT_S = 60.0  # (simulated s) a new ride's fitted route that waits longer than this for others is passed over
-SLOW_FIT_PATIENCE_S = 400.0  # (simulated s) ... unless the ride has waited this long already
-SLOW_FIT_RETRY_S = 30.0  # (simulated s) at most this long before the passed-over pair is tried again
 DETOUR_BEFORE_M = 30.0  # a local repair leaves the route this far before it comes near the cart in the way
 DETOUR_AFTER_M = 20.0  # and joins it again this far past
 DETOUR_MARGIN_M = 40.0  # within this much room around that stretch
@@ -478,7 +475,6 @@ class TrafficPolicy:
         self.needed: set[str] = set()  # standing carts some reserved route passes (found as routes enter the table)
         self.table.listeners.append(self._entered)
         self._held_since: dict[str, float] = {}  # cart -> when it was first stopped short (for the stall notice)
-        self.alternatives = 0  # other free carts the matching round could give the ride being fitted (see _too_slow)
 
     # --- the table (also read by the viewer and the benchmarks) ------------------------------------------
     @property
@@ -518,7 +514,6 @@ class TrafficPolicy:
         """Build the order's route (the dispatcher's ``_build``) and fit it into the traffic: holds, or idle carts
         made to move, or a detour. Raises RouteError when no conflict-free route exists right now."""
         core = self.core
-        before = self.table.get(cart.cart_id)  # what the cart holds now (restored if the fit is passed over)
         built = core._build(kind, start, ride, target, cart_id=cart.cart_id)
         built["stops"] = self.with_turn(cart, built["wp"], built["stops"])
         plan = self.manager.plan(cart.cart_id, built["wp"], built["stops"], now)
@@ -551,17 +546,6 @@ class TrafficPolicy:
             plan = self.manager.plan(cart.cart_id, detour["wp"], detour["stops"], now)
             built = detour
             core._count("traffic_detours" if plan.ok else "traffic_detours_failed")
-        if plan.ok and self._too_slow(cart, kind, ride, plan, now):
-            # The cart keeps exactly the reservation it had (a dense run showed why: a cart still driving the
-            # pull-off of its last ride, reserved as standing where it was, was driven into).
-            if before is not None:
-                self.table.put(before)
-            else:
-                self.table.remove(cart.cart_id)
-            core._count("traffic_slow_fits")
-            raise FitError(f"{cart.cart_id} would wait {plan.delay_s:.0f} s for the others on its way: another cart "
-                           "or a later start may serve the ride sooner", None, None,
-                           now + min(plan.delay_s / 2.0, SLOW_FIT_RETRY_S) / core.cfg.speedup)
         if not plan.ok:
             core._count("traffic_unresolved")
             raise FitError(f"no route for {cart.cart_id} clear of the other carts right now"
@@ -576,22 +560,6 @@ class TrafficPolicy:
             built["pickup_at_ts"] = plan.t0_wall + plan.arrival[built["pickup_index"]] / core.cfg.speedup
         self.lost_carts.discard(cart.cart_id)
         return built
-
-    def _too_slow(self, cart, kind: str, ride, plan: Plan, now: float) -> bool:
-        """Whether a fitted assignment should be passed over: a ride's cart, idle where it stands, whose route waits
-        more than SLOW_FIT_S for the others while another free cart could take the ride (that one, or this one a
-        little later, is likely to be at the pickup sooner; the delay benchmark showed planned waits of up to
-        540 s). A ride that has waited SLOW_FIT_PATIENCE_S takes whatever fits."""
-        st = cart.state
-        if kind != "ride" or ride is None or ride.state != "queued" or cart.task is not None or cart.xy is None:
-            return False
-        if st is None or st.order_status == "active" or st.mode != "idle":
-            return False  # still driving (the pull-off after its last ride): not a cart standing free
-        if self.alternatives <= 0:  # (set by the matching round for the one assignment it tries)
-            return False  # no other cart could take it now: the slow fit is the best there is
-        if plan.delay_s <= SLOW_FIT_S:
-            return False
-        return (now - ride.queued_ts) * self.core.cfg.speedup < SLOW_FIT_PATIENCE_S
 
     def _for_good(self, owner: str | None) -> bool:
         """Whether ``owner``'s reservation has no end (a cart standing, held, or lost where it may stand)."""

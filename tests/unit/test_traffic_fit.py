@@ -119,23 +119,3 @@ def test_two_carts_standing_too_close_can_pull_away_from_each_other_but_not_into
     # turning round towards it on the way out is not leading away
     assert m.close_behind("me", sideways, {0: [((1.5, 0.0), 2.4)]}) == ()
 
-
-def test_a_fit_that_would_wait_long_is_passed_over_for_another_free_cart():
-    # cart-near stands 40 m west of the clubhouse on the south path; something stands on the path between them
-    # for 300 simulated s. Its fit would hold it that long: cart-far, 80 m east, clear, serves the ride instead.
-    f = Fleet({"cart-near": (60.5, 20.5), "cart-far": "b"})
-    f.step(0.2)
-    traffic = f.core.traffic
-    t = traffic.fleet_time(f.t)
-    traffic.table.put(stationary("works", 80.5, 20.5, t, t + 300.0))
-    acc = f.request("clubhouse", "b", "r1")
-    f.step(0.5)
-    ride = f.ride(acc.ride_id)
-    assert ride.cart_id == "cart-far", (ride.cart_id, f.core.counters)
-    assert f.core.counters.get("traffic_slow_fits", 0) >= 1
-    # alone, the slow fit is the best there is: taken at once
-    g = Fleet({"cart-near": (60.5, 20.5)})
-    g.step(0.2)
-    t = g.core.traffic.fleet_time(g.t)
-    g.core.traffic.table.put(stationary("works", 80.5, 20.5, t, t + 300.0))
-    assert g.request("clubhouse", "b", "r1").cart_id == "cart-near"
