@@ -57,8 +57,19 @@ OFFLINE = (95, 95, 95)  # a cart whose liveliness token is gone, or that has not
 CART_HALF = np.array([1.2, 0.6])  # metres: half length, half width (the cart's true outline)
 HEADING_M = 9.0  # length of the heading arrow, metres
 LABEL_GROUP_M = 60.0  # carts in a chain of gaps below this (e.g. at the clubhouse) share one label
+LABEL_MERGE_M = 200.0  # carts' labels that would overlap are merged into one if the carts are at most this far apart
 PLACE_GROUP_M = 25.0  # places closer than this (chargers side by side) share one label
 NEAR_PLACE_M = 60.0  # a labelled cart this close to a named place names it in its label (and hides its label)
+# Where the viewer draws a label, in UI points, for the labelling rule (see label_boxes): the text centred under
+# its point, about LABEL_CHAR_PT per character (plus LABEL_PAD_PT) wide and LABEL_H_PT high, LABEL_GAP_PT below the
+# point; the viewer's light box around it is about 4 points larger on each side, and two boxes may touch as long as
+# the texts do not (measured on the rerun 0.41 web viewer's screenshots). Boxes are turned into course metres at the
+# scale the course view opens with in the smallest window it is made for (LABEL_VIEW_PT: the course view of a
+# 1280 x 720 viewer): the rule does not depend on the screen a viewer has; a larger window only leaves more room.
+LABEL_VIEW_PT = (840.0, 510.0)
+LABEL_CHAR_PT, LABEL_PAD_PT, LABEL_H_PT, LABEL_GAP_PT = 6.2, 4.0, 16.0, 3.0
+MARKER_PT = 8.0  # half the size of a cart's marker with its rim, UI points
+PLACE_ORDER = ("clubhouse", "halfway_hut", "parking", "tee", "green")  # whose name is kept first; then the rest
 KEYFRAME_S = 10.0  # everything is logged again this often (wall seconds)
 CLOSE_S = 3.0  # at most this long to flush the sinks when the dispatcher stops (wall seconds)
 METRICS_S = 1.0  # time series and the Carts table at most this often (wall seconds)
@@ -234,7 +245,7 @@ class FleetViz:
         self._plans_seen = 0
         self._busy = None  # (wall, loop_busy_s, process_time) at the last metrics sample
         self._holds: list[str] = []  # the timed holds' texts, for the Carts table
-        self._labels = None  # (texts, regroup after, labels, hidden places): carts are regrouped every LABELS_S
+        self._labels = None  # (texts, regroup after, cart labels, place labels): regrouped every LABELS_S
         self._now = 0.0
         self._log_static()
         if self.grpc_uri:
@@ -267,15 +278,26 @@ class FleetViz:
         self._places = list(course.places.values())
         self._place_pts = self._pts([course.cell_to_xy(*p.cell) for p in self._places]) if self._places else None
         self._place_xy = np.array([course.cell_to_xy(*p.cell) for p in self._places]).reshape(-1, 2)
+        self._place_rank = [PLACE_ORDER.index(p.kind) if p.kind in PLACE_ORDER else len(PLACE_ORDER)
+                            for p in self._places]
 
-    def _log_places(self, hidden: frozenset, force: bool) -> None:
-        """The named places; those in ``hidden`` (named in a cart's label) without a label of their own."""
-        if self._place_pts is None or not self._changed("places", hidden, force):
+    def _log_places(self, labels: tuple[str, ...] | None, force: bool) -> None:
+        """The named places: the labels ``labels`` (None: every place's own, see :func:`place_labels`) and, drawn
+        over them, the same dots with every place's name for hover (a name left out where carts' labels are)."""
+        if self._place_pts is None:
             return
-        names = [p.name if p.name not in hidden else "" for p in self._places]
-        labels = _group_labels(self._place_xy, names, PLACE_GROUP_M, fold=True)
-        self.rec.log("/places", self.rr.Points2D(self._place_pts, radii=_ui(3.0), colors=PLACE, labels=labels,
+        if labels is None:
+            labels = tuple(place_labels(self._place_xy, [p.name for p in self._places], self._place_rank,
+                                        label_scale(self.course), np.zeros((0, 4))))
+        if not self._changed("places", labels, force):
+            return
+        self.rec.log("/places", self.rr.Points2D(self._place_pts, radii=_ui(3.0), colors=PLACE, labels=list(labels),
                                                  show_labels=True, draw_order=12.0))
+        if force or "place_names" not in self._seen:
+            self._seen["place_names"] = True
+            self.rec.log("/places/names", self.rr.Points2D(self._place_pts, radii=_ui(3.0), colors=PLACE,
+                                                           labels=[p.name for p in self._places], show_labels=False,
+                                                           draw_order=13.0))
 
     # --- events -----------------------------------------------------------------------------------------------
     def event(self, event, now: float, ride=None) -> None:
@@ -319,7 +341,7 @@ class FleetViz:
             return
         if not carts:
             self.rec.log("/fleet/carts", rr.Clear(recursive=False))
-            self._log_places(frozenset(), force)
+            self._log_places(None, force)
             return
         xy = np.array([c.xy for c in carts], dtype=float)
         centres = self._pts(xy)
@@ -334,7 +356,7 @@ class FleetViz:
         key = tuple(texts)
         if self._labels is None or self._labels[0] != key or self._now >= self._labels[1]:
             self._labels = (key, self._now + LABELS_S, *self._cart_labels(xy, texts))
-        labels, hidden = list(self._labels[2]), self._labels[3]
+        labels, place_labels_ = list(self._labels[2]), self._labels[3]
         corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=float)
         local = corners[None] * (CART_HALF / self.res)[None, None, :]
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
@@ -352,24 +374,16 @@ class FleetViz:
                                  draw_order=30.0),
                      rr.Arrows2D(origins=centres, vectors=vec, radii=_ui(1.4), colors=colors, draw_order=29.0),
                      rr.LineStrips2D(boxes, colors=colors, radii=_ui(1.0), draw_order=28.0))
-        self._log_places(hidden, force)
+        self._log_places(place_labels_, force)
 
-    def _cart_labels(self, xy: np.ndarray, texts: list[str]) -> tuple[list[str], frozenset]:
-        """Group labels for the carts; a group names the place it is at or near (whose own label is hidden)."""
-        labels = _group_labels(xy, texts, LABEL_GROUP_M)
-        hidden = set()
-        if len(self._place_xy):
-            anchors = [i for i, label in enumerate(labels) if label]
-            d_all = np.hypot(xy[anchors, None, 0] - self._place_xy[None, :, 0],
-                             xy[anchors, None, 1] - self._place_xy[None, :, 1])
-            for i, d in zip(anchors, d_all, strict=True):
-                label = labels[i]
-                j = int(np.argmin(d))
-                if d[j] <= NEAR_PLACE_M:
-                    name = self._places[j].name
-                    labels[i] = f"{label} · {'at' if d[j] <= AT_PLACE_M else 'near'} {name}"
-                    hidden.add(name)
-        return labels, frozenset(hidden)
+    def _cart_labels(self, xy: np.ndarray, texts: list[str]) -> tuple[list[str], tuple[str, ...]]:
+        """The carts' labels (course metres ``xy``, one text per cart) and the places' labels (see
+        :func:`cart_labels` and :func:`place_labels`)."""
+        scale = label_scale(self.course)
+        labels, named = cart_labels(xy, texts, scale, self._place_xy, [p.name for p in self._places])
+        blocked = np.vstack([label_boxes(xy, labels, scale), marker_boxes(xy, scale)])
+        names = [p.name if p.name not in named else "" for p in self._places]
+        return labels, tuple(place_labels(self._place_xy, names, self._place_rank, scale, blocked))
 
     def _log_routes(self, core, force: bool) -> None:
         rr = self.rr
@@ -571,13 +585,10 @@ def _same(a, b) -> bool:
         return np.array_equal(a, b)
 
 
-def _group_labels(xy: np.ndarray, texts: list[str], radius_m: float, fold: bool = False,
-                  most: int = 3) -> list[str]:
+def _group_labels(xy: np.ndarray, texts: list[str], radius_m: float) -> list[str]:
     """One label per group of items linked by gaps of at most ``radius_m`` (the group's label goes on its first
-    item, the others get ""), so that carts parked together, or places side by side, do not pile their labels on
-    top of each other. Empty texts take no part. ``fold``: join the names in short (``charger-1 … charger-4``),
-    else one after the other, at most ``most`` of them. A label is one line: the viewer shows only the first line
-    of a label on the map (the rest is cut to "…")."""
+    item, the others get ""), its names in short (``charger-1 … charger-4``), so that places side by side do not
+    pile their labels on top of each other. Empty texts take no part."""
     from scipy.sparse.csgraph import connected_components
 
     from planner.course import fold_names
@@ -591,12 +602,121 @@ def _group_labels(xy: np.ndarray, texts: list[str], radius_m: float, fold: bool 
     _, group = connected_components(near, directed=False)  # single link: close to any member joins
     for g in np.unique(group):
         members = keep[group == g]
-        names = [texts[j] for j in members]
-        if fold:
-            text = fold_names(names)
-        else:
+        labels[int(members[0])] = fold_names([texts[j] for j in members])
+    return labels
+
+
+def label_scale(course) -> float:
+    """Course metres per UI point when the course view opens: the whole course fitted into LABEL_VIEW_PT."""
+    return max(course.width_m / LABEL_VIEW_PT[0], course.height_m / LABEL_VIEW_PT[1])
+
+
+def label_boxes(xy: np.ndarray, labels: list[str], scale: float) -> np.ndarray:
+    """(x0, y0, x1, y1) in course metres (y up) of the text of each non-empty label as the viewer draws it, under
+    its point ``xy``, at ``scale`` metres per UI point; shape (k, 4) for the k non-empty labels."""
+    keep = [i for i, t in enumerate(labels) if t]
+    if not keep:
+        return np.zeros((0, 4))
+    pts = np.asarray(xy, dtype=float).reshape(-1, 2)[keep]
+    half_w = (LABEL_CHAR_PT * np.array([len(labels[i]) for i in keep]) + LABEL_PAD_PT) * scale / 2
+    top = pts[:, 1] - LABEL_GAP_PT * scale
+    return np.column_stack([pts[:, 0] - half_w, top - LABEL_H_PT * scale, pts[:, 0] + half_w, top])
+
+
+def marker_boxes(xy: np.ndarray, scale: float) -> np.ndarray:
+    """(x0, y0, x1, y1) in course metres of the carts' markers (a fixed size on screen) at ``scale``."""
+    pts = np.asarray(xy, dtype=float).reshape(-1, 2)
+    r = MARKER_PT * scale
+    return np.column_stack([pts - r, pts + r])
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Which boxes of ``a`` overlap which of ``b``: a (len(a), len(b)) bool matrix."""
+    return ((a[:, None, 0] < b[None, :, 2]) & (b[None, :, 0] < a[:, None, 2])
+            & (a[:, None, 1] < b[None, :, 3]) & (b[None, :, 1] < a[:, None, 3]))
+
+
+def cart_labels(xy: np.ndarray, texts: list[str], scale: float, place_xy: np.ndarray | None = None,
+                place_names: list[str] = (), most: int = 3) -> tuple[list[str], set[str]]:
+    """One label per group of carts (course metres ``xy``, one text each), ``""`` for the others, so that no two
+    labels overlap and no label hides a cart's marker in the course view as it opens (``scale``, metres per UI
+    point, see :func:`label_scale`): carts start in groups linked by gaps of at most LABEL_GROUP_M; two groups
+    whose label boxes overlap, or one of whose label covers a marker of the other, become one, until none do
+    (unless no cart of one is within LABEL_MERGE_M of one of the other: a label then overlaps, it does not name
+    carts far from where it is).
+    A group's label goes on its cart nearest the group's centre and names its carts one after the other (at most
+    ``most``, then "N more"), then the named place all of them are within NEAR_PLACE_M of, if any: ``cart-01
+    idle, cart-02 charging · at charger-2`` (one line: the viewer cuts a label after its first line). Returns the
+    labels and the names of the places they name."""
+    from scipy.sparse.csgraph import connected_components
+
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    n = len(texts)
+    labels = [""] * n
+    if not n:
+        return labels, set()
+    has_places = place_xy is not None and len(place_xy) > 0
+    d_place = (np.hypot(xy[:, None, 0] - place_xy[None, :, 0], xy[:, None, 1] - place_xy[None, :, 1])
+               if has_places else None)
+    gaps = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+    _, group = connected_components(gaps <= LABEL_GROUP_M, directed=False)
+    markers = marker_boxes(xy, scale)
+    while True:
+        groups = [np.nonzero(group == g)[0] for g in np.unique(group)]
+        anchors, texts_g, named = [], [], set()
+        for members in groups:
+            centre = xy[members].mean(axis=0)
+            anchor = int(members[np.argmin(np.hypot(*(xy[members] - centre).T))])
+            names = [texts[j] for j in members]
             text = ", ".join(names if len(names) <= most else [*names[:most - 1], f"{len(names) - most + 1} more"])
-        labels[int(members[0])] = text
+            if has_places:
+                j = int(np.argmin(d_place[anchor]))
+                if d_place[members, j].max() <= NEAR_PLACE_M:
+                    text += f" · {'at' if d_place[anchor, j] <= AT_PLACE_M else 'near'} {place_names[j]}"
+                    named.add(place_names[j])
+            anchors.append(anchor)
+            texts_g.append(text)
+        boxes = label_boxes(xy[anchors], texts_g, scale)
+        member_of = np.zeros((len(groups), n), dtype=np.int64)
+        for gi, members in enumerate(groups):
+            member_of[gi, members] = 1
+        # label over label, or a label over a marker of another group's cart; groups far apart stay apart
+        touch = _overlap(boxes, boxes) | ((_overlap(boxes, markers).astype(np.int64) @ member_of.T) > 0)
+        near_rows = np.stack([gaps[members].min(axis=0) for members in groups])  # group x cart
+        touch &= np.stack([near_rows[:, members].min(axis=1) for members in groups], axis=1) <= LABEL_MERGE_M
+        np.fill_diagonal(touch, False)
+        if not touch.any():
+            break
+        _, merged = connected_components(touch | touch.T, directed=False)
+        group = merged[group_of(groups, n)]
+    for anchor, text in zip(anchors, texts_g, strict=True):
+        labels[anchor] = text
+    return labels, named
+
+
+def group_of(groups: list[np.ndarray], n: int) -> np.ndarray:
+    """For each of ``n`` items, the index of the group in ``groups`` holding it."""
+    out = np.empty(n, dtype=np.int64)
+    for gi, members in enumerate(groups):
+        out[members] = gi
+    return out
+
+
+def place_labels(place_xy: np.ndarray, names: list[str], rank: list[int], scale: float,
+                 blocked: np.ndarray) -> list[str]:
+    """The places' labels: places within PLACE_GROUP_M of each other share one (``charger-1 … charger-4``);
+    a label is left out ("") where its box would overlap one of ``blocked`` (the carts' labels and markers,
+    course metres, see :func:`label_boxes`) or a place's label kept before it, places of a lower ``rank`` first
+    (see PLACE_ORDER). ``""`` names (a place a cart's label names) take no part."""
+    labels = _group_labels(place_xy, names, PLACE_GROUP_M)
+    order = sorted((i for i, t in enumerate(labels) if t), key=lambda i: (rank[i], i))
+    kept = [b for b in np.asarray(blocked, dtype=float).reshape(-1, 4)]
+    for i in order:
+        box = label_boxes(place_xy[i:i + 1], [labels[i]], scale)
+        if kept and _overlap(box, np.array(kept)).any():
+            labels[i] = ""
+        else:
+            kept.append(box[0])
     return labels
 
 

@@ -7,7 +7,9 @@ Routes (JSON unless said otherwise; a browser is its ``fairway_rider`` cookie, H
     GET  /course.png             the course map with place names (rendered once)
     GET  /api/course             course size (metres), places, how the map image maps onto course metres
     GET  /api/rides              this browser's rides and the site's state
-    POST /api/rides              ask for a ride: {pickup, dropoff, passengers?, request_id?}
+    POST /api/rides              ask for a ride: {pickup, dropoff, passengers?, request_id?, rider?}
+                                 (``rider``: a name, up to 64 characters, for the operator's view; the page's
+                                 own form sends none)
     POST /api/rides/{id}/cancel  cancel one of this browser's rides (the server shows the ride's secret)
     POST /api/rides/{id}/dismiss stop showing an ended ride
     POST /api/locate             {lat, lon, accuracy_m?}: a phone's position on the course
@@ -52,6 +54,7 @@ from .rides import Book, Ride, Session
 log = logging.getLogger(__name__)
 
 COOKIE = "fairway_rider"
+RIDER_MAX = 64  # characters of a rider's name (RideRequest.rider)
 COOKIE_MAX_AGE = 2 * 86400
 MAX_BODY = 8192
 KEEPALIVE_S = 15.0
@@ -364,6 +367,18 @@ class Web:
                 return name
         return text
 
+    @staticmethod
+    def parse_rider(value) -> str | None:
+        """The rider's name as given (``RideRequest.rider``: at most 64 characters), None for none."""
+        if value is None:
+            return None
+        if not isinstance(value, str):
+            raise BadInput("the rider's name must be text", "rider")
+        name = " ".join(value.split())
+        if len(name) > RIDER_MAX or not name.isprintable():
+            raise BadInput(f"the rider's name must be at most {RIDER_MAX} printable characters", "rider")
+        return name or None
+
     async def request_ride(self, session: Session, body: dict) -> Ride:
         if not isinstance(body, dict):
             raise BadInput("send a JSON object with pickup and dropoff")
@@ -372,6 +387,7 @@ class Web:
         passengers = body.get("passengers", 1)
         if type(passengers) is not int or not 1 <= passengers <= 8:
             raise BadInput("passengers must be a whole number from 1 to 8", "passengers")
+        rider = self.parse_rider(body.get("rider"))
         request_id = self.book.dispatcher_request_id(session, body.get("request_id"))
         again = next((r for r in session.rides.values() if r.request_id == request_id), None)
         if again is None:
@@ -379,7 +395,7 @@ class Web:
         secret = self.book.secret_for(session, request_id)
         client = self._client()
         self.counters["rides_requested"] += 1
-        acc = await asyncio.to_thread(client.request, pickup, dropoff, passengers, request_id, None, secret)
+        acc = await asyncio.to_thread(client.request, pickup, dropoff, passengers, request_id, rider, secret)
         ride = self.book.add_ride(session, acc, pickup, dropoff, passengers, secret)
         self.status_at[ride.ride_id] = time.monotonic()
         self.publish(ride)

@@ -49,8 +49,11 @@ class WebRider:
 
     def request(self, pickup: Location, dropoff: Location, passengers: int = 1, request_id: str | None = None,
                 rider: str | None = None) -> RideAccepted:
-        """Ask for a ride as the page does; ``rider`` is not sent (the page has no name field)."""
+        """Ask for a ride as the page does, with the rider's name (``rider``, shown in the operator's view; the
+        page's own form has no name field and sends none)."""
         body = {"pickup": pickup.to_wire(), "dropoff": dropoff.to_wire(), "passengers": passengers}
+        if rider:
+            body["rider"] = rider
         if request_id:
             body["request_id"] = request_id
         view = self.call("POST", "/api/rides", body)["ride"]

@@ -276,7 +276,10 @@ def test_kiosk_mode_large_targets_own_place_and_reset_after_the_ride(web, tmp_pa
 
 def test_the_demos_riders_show_up_through_a_join_link(web, dump_on_failure):
     rider = WebRider(web.base)
-    acc = rider.request(Location(place="tee-6"), Location(place="green-6"), request_id="demo-rider-1")
+    acc = rider.request(Location(place="tee-6"), Location(place="green-6"), request_id="demo-rider-1",
+                        rider="Ito")
+    # the demo's rider is named at the dispatcher (its Rides log and Carts table show the name)
+    assert web.site.client.status(acc.ride_id, operator=True).rider == "Ito"
     page = web.page(path=rider.join_link().removeprefix(web.base))
     card, ride_id = ride_card(page)
     assert ride_id == acc.ride_id and card.locator(".from").inner_text() == "Tee 6"

@@ -125,6 +125,8 @@ def test_the_legend_and_place_names_are_in_the_recording(tmp_path):
     labels = [label for label in rows(path, "/places")[-1]["Points2D:labels"] if label]
     assert "b" in labels and "c" in labels
     assert "charger-1, charger-2" in labels  # side by side: one label for both
+    # every place's own name on hover, over the dots (those left out of the labels too)
+    assert rows(path, "/places/names")[-1]["Points2D:labels"] == [p.name for p in f.course.places.values()]
     carts = [label for label in rows(path, "/fleet/carts")[-1]["Points2D:labels"] if label]
     # a place where carts stand is named in their label, not twice
     assert any(label.endswith(" · at a") and "\n" not in label for label in carts) and "a" not in labels
@@ -170,15 +172,70 @@ def test_a_tick_walks_the_open_rides_not_the_finished_ones(tmp_path):
 def test_carts_parked_together_share_one_label_naming_their_place(tmp_path):
     f = Fleet({"cart-01": "a"}, speedup=20.0)
     v = viz.FleetViz(f.course, rrd_path=str(tmp_path / "labels.rrd"))
-    xy = viz.np.array([[20.5, 20.5], [26.5, 20.5], [300.0, 20.0]])
-    labels, hidden = v._cart_labels(xy, ["cart-01 idle", "cart-02 idle", "cart-03 driving"])
+    xy = viz.np.array([[20.5, 20.5], [26.5, 20.5], [150.0, 100.0]])
+    labels, places = v._cart_labels(xy, ["cart-01 idle", "cart-02 idle", "cart-03 driving"])
     # one line each (the viewer cuts a label's later lines): the carts first, then the place
-    assert labels[1] == "" and labels[0] == "cart-01 idle, cart-02 idle · at a" and labels[2] == "cart-03 driving"
-    assert hidden == frozenset({"a"})
-    many = viz.np.array([[300.0 + 5 * i, 20.0] for i in range(5)])
+    assert labels[1] == "" and labels[0] == "cart-01 idle, cart-02 idle · at a"
+    assert labels[2].startswith("cart-03 driving")
+    names = [p.name for p in f.course.places.values()]
+    assert places[names.index("a")] == "" and places[names.index("b")] == "b"  # named once, in the carts' label
+    many = viz.np.array([[100.0 + 5 * i, 60.0] for i in range(5)])
     labels, _ = v._cart_labels(many, [f"cart-0{i} idle" for i in range(5)])
-    assert labels[0].startswith("cart-00 idle, cart-01 idle, 3 more") and "\n" not in labels[0], labels
+    assert labels[2].startswith("cart-00 idle, cart-01 idle, 3 more") and "\n" not in labels[2], labels
+    assert sum(1 for label in labels if label) == 1  # on the cart in the middle of the group
     v.close()
+
+
+def named_carts(labels: list[str]) -> int:
+    """How many carts the labels name, counting "N more"."""
+    return sum(len(re.findall(r"cart-\d+", t)) + sum(int(n) for n in re.findall(r"(\d+) more", t)) for t in labels)
+
+
+def test_labels_near_the_clubhouse_neither_overlap_nor_hide_a_cart_or_a_place_name():
+    """A busy clubhouse on the default course (the labelling rule of dispatcher.viz, at the scale the course view
+    opens with): carts charging side by side, parked, one driving past, one at the clubhouse, one far off."""
+    from planner.course import load_course
+
+    course = load_course("default")
+    places = list(course.places.values())
+    place_xy = viz.np.array([course.cell_to_xy(*p.cell) for p in places])
+    at = {p.name: course.cell_to_xy(*p.cell) for p in places}
+    xy = viz.np.array([at["charger-1"], at["charger-2"], at["charger-4"], at["parking"], (at["parking"][0] + 4, 62.0),
+                       at["clubhouse"], (650.0, 70.0), (610.0, 150.0), at["tee-3"]])
+    texts = [f"cart-{i + 1:02d} {m}" for i, m in enumerate(
+        ["charging", "charging", "charging", "idle", "idle", "dwelling", "driving", "driving", "dwelling"])]
+    scale = viz.label_scale(course)
+    assert 1.2 < scale < 1.6, scale  # metres per UI point: the 1000 m course in a 1280 px wide viewer
+    labels, named = viz.cart_labels(xy, texts, scale, place_xy, [p.name for p in places])
+    assert named_carts(labels) == len(texts)  # every cart is in one label
+    shown = [i for i, t in enumerate(labels) if t]
+    boxes = viz.label_boxes(xy, labels, scale)
+    # the model of the viewer's label: centred under its point, about 6 points a character, 20 points high
+    width = boxes[:, 2] - boxes[:, 0]
+    assert viz.np.allclose(width, [(viz.LABEL_CHAR_PT * len(labels[i]) + viz.LABEL_PAD_PT) * scale for i in shown])
+    assert viz.np.all(boxes[:, 3] < xy[shown, 1]) and viz.np.allclose((boxes[:, 0] + boxes[:, 2]) / 2, xy[shown, 0])
+    overlap = viz._overlap(boxes, boxes)
+    viz.np.fill_diagonal(overlap, False)
+    assert not overlap.any(), [labels[i] for i in shown]
+    # no label lies over the marker of a cart it does not name
+    markers = viz.marker_boxes(xy, scale)
+    for box, i in zip(boxes, shown, strict=True):
+        for j in viz.np.nonzero(viz._overlap(box[None], markers)[0])[0]:
+            assert f"cart-{j + 1:02d}" in labels[i] or "more" in labels[i], (labels[i], j)
+    assert labels[-1] == "cart-09 dwelling · at tee-3"  # far from the rest: a label of its own
+    # the places' names: never under a cart's label or marker, never on top of each other; one named by a label of
+    # the carts is not named twice; a place with no cart near it keeps its name
+    rank = [viz.PLACE_ORDER.index(p.kind) if p.kind in viz.PLACE_ORDER else len(viz.PLACE_ORDER) for p in places]
+    names = [p.name if p.name not in named else "" for p in places]
+    plabels = viz.place_labels(place_xy, names, rank, scale, viz.np.vstack([boxes, markers]))
+    pboxes = viz.label_boxes(place_xy, plabels, scale)
+    assert not viz._overlap(pboxes, viz.np.vstack([boxes, markers])).any()
+    p_overlap = viz._overlap(pboxes, pboxes)
+    viz.np.fill_diagonal(p_overlap, False)
+    assert not p_overlap.any(), [t for t in plabels if t]
+    assert all(plabels[i] == "" for i, p in enumerate(places) if p.name in named)
+    assert plabels[[p.name for p in places].index("green-5")] == "green-5"
+    assert "tee-3" in named and "tee-3" not in plabels
 
 
 def test_ride_lines_say_who_from_where_to_where_which_cart_and_the_wait():

@@ -238,7 +238,7 @@ class FakeDispatcher:
                 rid = f"ride-{len(self.rides) + 1:06d}"
                 self.by_request[key] = rid
                 self.rides[rid] = {"secret": secret, "state": "assigned", "request_id": request_id,
-                                   "pickup": pickup, "dropoff": dropoff}
+                                   "pickup": pickup, "dropoff": dropoff, "rider": rider}
             rid = self.by_request[key]
         return RideAccepted(request_id=request_id, ride_id=rid, state="assigned", cart_id="cart-01", eta_s=60.0)
 
@@ -325,6 +325,20 @@ def test_a_retried_request_is_the_same_ride(api):
     again = alice.post("/api/rides", json=body).json()["ride"]
     assert first["ride_id"] == again["ride_id"] and len(fake.rides) == 1
     assert len(alice.get("/api/rides").json()["rides"]) == 1
+
+
+def test_the_riders_name_reaches_the_dispatcher_and_a_bad_one_is_refused(api):
+    alice, _, fake, _ = api
+    ok = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": "tee-7", "rider": "  Ito   Hana "})
+    assert ok.status_code == 200, ok.text
+    assert fake.rides[ok.json()["ride"]["ride_id"]]["rider"] == "Ito Hana"
+    plain = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": "tee-7", "request_id": "nameless"})
+    assert fake.rides[plain.json()["ride"]["ride_id"]]["rider"] is None  # the page's own form sends no name
+    for bad in (42, "x" * 65, "Ito\nHana"):
+        r = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": "tee-7", "rider": bad})
+        assert r.status_code == 400 and r.json()["error"]["field"] == "rider", r.text
+        assert "name" in r.json()["error"]["message"]
+    assert len(fake.rides) == 2  # nothing asked of the dispatcher for the refused ones
 
 
 def test_refusals_as_the_dispatcher_explains_them(api):
