@@ -70,6 +70,8 @@ LABEL_VIEW_PT = (840.0, 510.0)
 LABEL_CHAR_PT, LABEL_PAD_PT, LABEL_H_PT, LABEL_GAP_PT = 6.2, 4.0, 16.0, 3.0
 MARKER_PT = 8.0  # half the size of a cart's marker with its rim, UI points
 PLACE_ORDER = ("clubhouse", "halfway_hut", "parking", "tee", "green")  # whose name is kept first; then the rest
+COLUMNS = (1.55, 1.0)  # the layout's shares: course and legend | log, carts table and time series (the course,
+LEFT_ROWS = (4.6, 1.0)  # 1000 x 720 m, then fills its view's height in a 16:9 window); course | legend
 KEYFRAME_S = 10.0  # everything is logged again this often (wall seconds)
 CLOSE_S = 3.0  # at most this long to flush the sinks when the dispatcher stops (wall seconds)
 METRICS_S = 1.0  # time series and the Carts table at most this often (wall seconds)
@@ -120,9 +122,10 @@ def ride_line(ride, event, speedup: float, now: float) -> str | None:
     return f"{ride_head(ride.ride_id, ride.rider, ride.pickup, ride.dropoff, ride.passengers)}: {text}"
 
 
-def blueprint(course, legend_size: tuple[int, int] | None = None):
+def blueprint(course, legend_size: tuple[int, int] | None = None, play_state: str = "following"):
     """The operator's layout: the course large on the left with the legend under it; log, carts table and time
-    series on the right. The viewer follows the newest data."""
+    series on the right. The viewer follows the newest data (``play_state``: or "paused" where the time cursor
+    is set, e.g. a recording opened at a moment: docs/screenshots.py)."""
     import rerun.blueprint as rrb
     from rerun.blueprint.encodings import TextLogColumn, TextLogColumnKind, TimelineColumn
 
@@ -146,20 +149,20 @@ def blueprint(course, legend_size: tuple[int, int] | None = None):
                           TextLogColumn(TextLogColumnKind.Body)]))
     right = rrb.Vertical(
         rrb.Tabs(log_view, rrb.TextDocumentView(origin="/panel/carts", name="Carts"), active_tab=0),
-        rrb.Horizontal(series("Rides waiting, near misses", "/metrics/rides_waiting", "/metrics/near_misses"),
+        rrb.Horizontal(series("Waiting, near misses", "/metrics/rides_waiting", "/metrics/near_misses"),
                        series("Mean wait (sim. s)", "/metrics/wait_s")),
         rrb.Horizontal(series("Route planning (ms)", "/metrics/planning_ms"),
                        series("Loop busy, CPU (%)", "/metrics/loop_busy_pct", "/metrics/process_cpu_pct")),
         row_shares=[1.6, 1.0, 1.0])
-    left = rrb.Vertical(course_view, legend, row_shares=[5.2, 1.0])
-    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[1.9, 1.0]),
+    left = rrb.Vertical(course_view, legend, row_shares=list(LEFT_ROWS))
+    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=list(COLUMNS)),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline="wall", play_state="following"),
+                         rrb.TimePanel(state="collapsed", timeline="wall", play_state=play_state),
                          auto_views=False, auto_layout=False)
 
 
 def legend_image(course) -> np.ndarray:
-    """The legend as a wide RGB image (about 1100 x 200 pixels): cart modes, the symbols of the course view, the
+    """The legend as a wide RGB image (about 1000 x 200 pixels): cart modes, the symbols of the course view, the
     course's terrain classes."""
     from PIL import Image, ImageDraw, ImageFont
 
@@ -174,10 +177,11 @@ def legend_image(course) -> np.ndarray:
             ("box_outline", MODE_COLORS["driving"], "cart's true size (zoom in)")]
     drivable = [("box", t.color, t.name.replace("_", " ")) for t in course.terrains if t.passable]
     blocked = [("box", t.color, t.name.replace("_", " ")) for t in course.terrains if not t.passable]
-    per_col = 7
-    columns = [("Carts: marker colour = mode", carts), ("Routes and rides", course_marks), ("", more)]
-    columns += [("Carts drive on" if i == 0 else "", drivable[i:i + per_col]) for i in range(0, len(drivable), per_col)]
-    columns += [("No carts on" if i == 0 else "", blocked[i:i + per_col]) for i in range(0, len(blocked), per_col)]
+    per_col = 7  # rows under a title
+    columns = [(title if i == 0 else "", rows[i:i + per_col])
+               for title, rows in (("Carts: marker colour = mode", carts), ("Routes and rides", course_marks + more),
+                                   ("Carts drive on", drivable), ("No carts on", blocked))
+               for i in range(0, len(rows), per_col)]
     line_h, pad, gap = 22, 10, 26
     probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
     widths = [max([probe.textlength(title, font=font)] + [30 + probe.textlength(t, font=font) for _, _, t in rows])

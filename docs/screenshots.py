@@ -7,8 +7,11 @@ the rerun web viewer in headless Chromium (Debian's ``/usr/bin/chromium``, drive
 extra, as the rider page's browser tests; playwright's own browser download is not used) and saves:
 
 - ``live-view.png``: the viewer connected to the running dispatcher, once the fleet is busy;
-- ``live-view-zoomed.png``: the same, zoomed in on the clubhouse (the carts' true outlines);
-- ``recording.png``: the recording, opened after that demo was stopped while busy (it ends at that moment).
+- ``recording.png``: a recording of a second demo, opened after it was stopped, at a moment its fleet was busy
+  (found in the recording: every cart online, as many as can be near the clubhouse; the viewer's URL sets the
+  time cursor, ``#when=wall@TIME``: at its very end the carts are grey, offline, as the demo stopped them);
+- ``recording-zoomed.png``: the same moment, the Carts tab open and the course zoomed in on the carts near the
+  clubhouse (their true outlines).
 
 Everything stays on this machine: the viewer's servers and the recording's file server bind 127.0.0.1, rerun runs
 with its analytics off (:mod:`dispatcher.viewer`), and the browser is refused every request to another host.
@@ -35,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from dispatcher.launch import Process, free_port, wait_until  # noqa: E402
 from dispatcher.viewer import config_home, disable_analytics, private_env, rerun_binary  # noqa: E402
+from dispatcher.viz import COLUMNS, LEFT_ROWS, OFFLINE  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -83,13 +87,18 @@ def settle(page, path: Path, clip: dict, max_s: float, every_s: float = 20.0, sa
 
 
 TOP_BAR, TIME_BAR, TITLE = 36, 32, 24  # pixels of the viewer's top panel, time panel and a view's title bar
+TIME_BAR_X0, TIME_BAR_X1_FROM_RIGHT = 262, 228  # the time bar's first and last data on the page, pixels
+CARTS_TAB_DX = 175  # the Carts tab's title, pixels right of the right column's left edge
+CLUBHOUSE_PX = (555.0, 680.0)  # the default course's parking and chargers, map pixels (course (555, 40) m)
+CLUBHOUSE_R_M = 70.0  # carts this close to it are "near the clubhouse" (map pixels are metres there)
+ZOOM_STEPS = 3.5  # mouse wheel notches: the 1600 px viewer shows about 60 x 40 m, a cart 2.4 x 1.2 m
 
 
 def course_rect(viewport: dict) -> tuple[float, float, float, float]:
     """(x, y, width, height) of the course view's drawing area on the page, from the layout's shares
-    (dispatcher.viz.blueprint: left column 1.9 of 2.9, course 5.2 of 6.2 of it)."""
-    width = viewport["width"] * 1.9 / 2.9
-    height = (viewport["height"] - TOP_BAR - TIME_BAR) * 5.2 / 6.2 - TITLE
+    (dispatcher.viz.COLUMNS and LEFT_ROWS)."""
+    width = viewport["width"] * COLUMNS[0] / sum(COLUMNS)
+    height = (viewport["height"] - TOP_BAR - TIME_BAR) * LEFT_ROWS[0] / sum(LEFT_ROWS) - TITLE
     return 0.0, TOP_BAR + TITLE, width, height
 
 
@@ -98,21 +107,78 @@ def course_clip(viewport: dict) -> dict:
     return {"x": x, "y": y, "width": w, "height": h}
 
 
-def zoom_on(page, viewport: dict, x_frac: float, y_frac: float, steps: int = 4) -> None:
-    """Zoom the course view in around a point given as fractions of the map (0, 0 = top left)."""
+def zoom_on(page, viewport: dict, spot: tuple[float, float], steps: float = 4) -> None:
+    """Zoom the course view in around ``spot``, map pixel coordinates of the default course (1000 x 720)."""
     x0, y0, w, h = course_rect(viewport)
-    scale = min(w / 1000.0, h / 720.0)  # the default course is 1000 x 720 m, drawn centred
-    x = x0 + (w - 1000.0 * scale) / 2 + 1000.0 * scale * x_frac
-    y = y0 + (h - 720.0 * scale) / 2 + 720.0 * scale * y_frac
-    page.mouse.move(x, y)
+    scale = min(w / 1000.0, h / 720.0)  # the course is drawn centred in its view, fitted
+    page.mouse.move(x0 + (w - 1000.0 * scale) / 2 + spot[0] * scale, y0 + (h - 720.0 * scale) / 2 + spot[1] * scale)
     page.keyboard.down("Control")  # the viewer zooms on Ctrl + wheel (a plain wheel pans)
     try:
-        for _ in range(steps):
-            page.mouse.wheel(0, -120)  # one notch of a mouse wheel
+        whole, part = int(steps), steps - int(steps)
+        for delta in [-120.0] * whole + ([-120.0 * part] if part else []):
+            page.mouse.wheel(0, delta)  # one notch of a mouse wheel
             time.sleep(2.0)
     finally:
         page.keyboard.up("Control")
     page.mouse.move(viewport["width"] * 0.75, TOP_BAR / 2)  # off the map: no hover tooltip in the picture
+
+
+def time_range(rrd: Path) -> tuple[float, float]:
+    """The first and last ``wall`` time in the recording (unix seconds)."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    lo, hi = float("inf"), float("-inf")
+    for chunk in RrdReader(str(rrd)).stream():
+        batch = chunk.to_record_batch()
+        if "wall" in batch.schema.names and batch.num_rows:
+            walls = batch.column("wall").cast(pa.int64()).to_numpy(zero_copy_only=False) / 1e9
+            lo, hi = min(lo, walls.min()), max(hi, walls.max())
+    return lo, hi
+
+
+def seek(page, viewport: dict, fraction: float) -> None:
+    """Pause the viewer and put its time cursor at ``fraction`` (0: the first data, 1: the last) of the time bar
+    at the bottom of the window (the collapsed time panel; its ends found on the rerun 0.41 web viewer)."""
+    y = viewport["height"] - TIME_BAR / 2
+    page.mouse.click(26, y)  # the play/pause button: following -> paused
+    time.sleep(5)
+    x0, x1 = TIME_BAR_X0, viewport["width"] - TIME_BAR_X1_FROM_RIGHT
+    page.mouse.click(x0 + (x1 - x0) * min(max(fraction, 0.0), 1.0), y)
+    time.sleep(5)
+    page.mouse.move(viewport["width"] * 0.75, TOP_BAR / 2)
+
+
+def busy_moment(rrd: Path, t0: float, t1: float) -> tuple[float, tuple[float, float]]:
+    """(unix time, map pixel) of the recording's moment between ``t0`` and ``t1`` with every cart online and the
+    most carts within CLUBHOUSE_R_M of the clubhouse's parking and chargers, and where those carts are (the
+    recording's /fleet/carts rows: rims, then markers, coloured by mode)."""
+    import numpy as np
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    offline = int.from_bytes(bytes([*OFFLINE, 255]), "big")  # colours are packed RGBA
+    best = None
+    for chunk in RrdReader(str(rrd)).stream().filter(content="/fleet/carts"):
+        batch = chunk.to_record_batch()
+        if chunk.entity_path != "/fleet/carts" or "Points2D:positions" not in batch.schema.names:
+            continue
+        walls = batch.column("wall").cast(pa.int64())
+        for i in range(batch.num_rows):
+            ts = walls[i].as_py() / 1e9
+            pts = np.array(batch.column("Points2D:positions")[i].as_py(), dtype=float).reshape(-1, 2)
+            colors = batch.column("Points2D:colors")[i].as_py() or []
+            n = len(pts) // 2
+            if not t0 <= ts <= t1 or not n or len(colors) != 2 * n:
+                continue
+            online = sum(c != offline for c in colors[n:])
+            near = pts[n:][np.hypot(*(pts[n:] - CLUBHOUSE_PX).T) <= CLUBHOUSE_R_M]
+            score = (online == n, len(near), online)
+            if best is None or score > best[0]:
+                best = (score, ts, tuple(map(float, near.mean(axis=0))) if len(near) else CLUBHOUSE_PX)
+    if best is None:
+        raise RuntimeError(f"{rrd} holds no carts between {iso(t0)} and {iso(t1)}")
+    return best[1], best[2]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -167,27 +233,38 @@ def main(argv: list[str] | None = None) -> int:
                     shoot(page)  # returns once the viewer draws frames again
                     time.sleep(20)
                     shoot(page, out / "live-view.png")
-                    zoom_on(page, LIVE_VIEWPORT, 0.5, 0.93, steps=3)  # the clubhouse, its parking and chargers
-                    time.sleep(20)
-                    shoot(page, out / "live-view-zoomed.png")
                     page.close()
                     stop(live)
                 if args.only in (None, "recording"):
                     # 2. A recording: a short run stopped while its fleet is busy (it ends at that moment), opened after.
                     recorded = demo(args, work / "recorded", ["--rrd", str(rrd)], procs)
                     busy(recorded)
-                    time.sleep(60)
+                    t_busy = time.time()
+                    time.sleep(90)
+                    t_stop = time.time()
                     stop(recorded)
                     log(f"recording {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+                    # the moment shown: all carts up, as many of them as can be near the clubhouse (its end has them
+                    # grey, offline, as the demo stopped them one by one)
+                    moment, spot = busy_moment(rrd, t_busy, t_stop)
+                    log(f"recording: shown at {iso(moment)}, zoomed on map pixel {spot[0]:.0f}, {spot[1]:.0f}")
                     httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietFiles, directory=str(work)))
                     threading.Thread(target=httpd.serve_forever, daemon=True).start()
-                    url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}"
+                    url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}#when=wall@{iso(moment)}"
                     page = browser.new_page(viewport=RECORDING_VIEWPORT)
                     page.route("**/*", only_local)
                     page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                     log("recording: loading, waiting for the picture to settle")
                     settle(page, out / "recording.png", course_clip(RECORDING_VIEWPORT), max_s=1800)
                     log(f"wrote {out / 'recording.png'}")
+                    # the same moment, the Carts tab beside the log
+                    x0 = RECORDING_VIEWPORT["width"] * COLUMNS[0] / sum(COLUMNS)
+                    page.mouse.click(x0 + CARTS_TAB_DX, TOP_BAR + TITLE / 2)
+                    time.sleep(20)
+                    # ... and zoomed in on the carts near the clubhouse: their true outlines
+                    zoom_on(page, RECORDING_VIEWPORT, spot, steps=ZOOM_STEPS)
+                    time.sleep(30)
+                    shoot(page, out / "recording-zoomed.png")
             finally:
                 browser.close()
     finally:
@@ -204,12 +281,17 @@ def demo(args, work: Path, extra: list[str], procs: list[Process], until: str = 
     """A fleet-demo with a steady stream of rides, returned once its log says ``until``."""
     work.mkdir(parents=True, exist_ok=True)
     proc = Process("fleet-demo", ["fleet-demo", "--carts", str(args.carts), "--rides", "5000", "--speedup", "10",
-                                  "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--web-port", "0", "--workdir",
+                                  "--mean-gap-s", "20", "--seed", "11", "--timeout-s", "7200", "--web-port", str(free_port()), "--workdir",
                                   str(work / "demo"), *extra], work / "demo.log", env=private_env())
     procs.append(proc)
     log(f"demo started (log {proc.log_path})")
     proc.wait_log(until, 600)
     return proc
+
+
+def iso(ts: float) -> str:
+    """Unix seconds as the viewer's URLs write a timestamp (``#when=wall@2026-12-15T13:58:17.250Z``)."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(ts)) + f".{int(ts % 1 * 1000):03d}Z"
 
 
 def busy(proc: Process) -> None:

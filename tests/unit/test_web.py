@@ -334,7 +334,7 @@ def test_the_riders_name_reaches_the_dispatcher_and_a_bad_one_is_refused(api):
     assert fake.rides[ok.json()["ride"]["ride_id"]]["rider"] == "Ito Hana"
     plain = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": "tee-7", "request_id": "nameless"})
     assert fake.rides[plain.json()["ride"]["ride_id"]]["rider"] is None  # the page's own form sends no name
-    for bad in (42, "x" * 65, "Ito\nHana"):
+    for bad in (42, "x" * 65, "Ito\x07Hana"):
         r = alice.post("/api/rides", json={"pickup": "clubhouse", "dropoff": "tee-7", "rider": bad})
         assert r.status_code == 400 and r.json()["error"]["field"] == "rider", r.text
         assert "name" in r.json()["error"]["message"]
