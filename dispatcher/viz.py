@@ -24,7 +24,8 @@ everything on it share one 2-D space; image y points down, so a heading is drawn
 - ``/rides/pickups``, ``/rides/dropoffs``: where open rides start and end (ride, rider and place on hover);
 - ``/traffic/reservations``: the future part of every planned trajectory; ``/traffic/holds``: timed holds
   (markers; their text on hover and in the Carts table); ``/traffic/near_misses``: the latest near misses;
-- ``/incidents``: open incidents (a cart lost with a rider aboard), labelled;
+- ``/incidents``: open incidents (a cart lost with a rider aboard): a red ring, its text on hover; the cart's label
+  says ``INCIDENT: stranded rider``;
 - ``/log/rides`` and ``/log/notices``: TextLog lines for the operator (see :func:`ride_line`);
 - ``/panel/carts``: the Carts table (markdown); ``/legend``: an image of the legend, under the course (static);
 - ``/metrics/*``: Scalars (units in the names: ``_s`` simulated seconds, ``_ms`` milliseconds, ``_pct`` percent).
@@ -339,8 +340,10 @@ class FleetViz:
     def _log_carts(self, core, force: bool) -> None:
         rr = self.rr
         carts = sorted((c for c in core.carts.values() if c.xy is not None), key=lambda c: c.cart_id)
+        incident = {i.cart_id: i.kind.replace("_", " ") for i in core.incidents.values()
+                    if not i.resolved and i.cart_id}  # named in the cart's label (a label of its own would overlap)
         snapshot = tuple((c.cart_id, round(c.xy[0], 2), round(c.xy[1], 2), round(_heading(c), 2),
-                          c.state.mode if c.state else None, c.online) for c in carts)
+                          c.state.mode if c.state else None, c.online, incident.get(c.cart_id)) for c in carts)
         if not self._changed("carts", snapshot, force):
             return
         if not carts:
@@ -356,6 +359,7 @@ class FleetViz:
         controls = getattr(core, "controls", None)
         texts = [f"{c.cart_id} {mode_text(m, c.online)}"
                  + ("" if controls is None or controls.in_service(c.cart_id) else " (out of service)")
+                 + (f" INCIDENT: {incident[c.cart_id]}" if c.cart_id in incident else "")
                  for c, m in zip(carts, modes, strict=True)]
         key = tuple(texts)
         if self._labels is None or self._labels[0] != key or self._now >= self._labels[1]:
@@ -470,8 +474,9 @@ class FleetViz:
                 labels.append(f"INCIDENT {inc.cart_id}: {inc.kind.replace('_', ' ')}")
         if not self._changed("incidents", (tuple(labels), tuple(spots)), force):
             return
+        # a ring around the cart, its text on hover: the cart's own label names the incident (see _log_carts)
         self.rec.log("/incidents", rr.Points2D(self._pts(spots) if spots else np.zeros((0, 2)), radii=_ui(12.0),
-                                               colors=(255, 0, 0, 110), labels=labels, show_labels=True,
+                                               colors=(255, 0, 0, 110), labels=labels, show_labels=False,
                                                draw_order=40.0))
 
     def _log_controls(self, core, force: bool) -> None:

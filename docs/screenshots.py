@@ -6,7 +6,8 @@ It runs ``fleet-demo`` with a live view (``--rerun-grpc``), then a short one wit
 the rerun web viewer in headless Chromium (Debian's ``/usr/bin/chromium``, driven by playwright from the ``test``
 extra, as the rider page's browser tests; playwright's own browser download is not used) and saves:
 
-- ``live-view.png``: the viewer connected to the running dispatcher, once the fleet is busy;
+- ``live-view.png``: the viewer connected to the running dispatcher, a while after the fleet got busy (the
+  software renderer draws the live data late: the viewer's top bar says how late);
 - ``recording.png``: a recording of a second demo, opened after it was stopped, at a moment its fleet was busy
   (found in the recording: every cart online, as many as can be near the clubhouse; the viewer's URL sets the
   time cursor, ``#when=wall@TIME``: at its very end the carts are grey, offline, as the demo stopped them);
@@ -38,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from dispatcher.launch import Process, free_port, wait_until  # noqa: E402
 from dispatcher.viewer import config_home, disable_analytics, private_env, rerun_binary  # noqa: E402
-from dispatcher.viz import COLUMNS, LEFT_ROWS, OFFLINE  # noqa: E402
+from dispatcher.viz import COLUMNS, LEFT_ROWS, MODE_COLORS, OFFLINE  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -47,6 +48,7 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 LIVE_VIEWPORT = {"width": 1280, "height": 720}  # a live view redraws all the time: fewer pixels for the software
 RECORDING_VIEWPORT = {"width": 1600, "height": 900}  # renderer
 BUSY_CARTS = 5  # take the live screenshot once this many carts have a job
+LIVE_LAG_S = 150  # ... and this long after: a software renderer shows the live data minutes late
 
 
 def log(text: str) -> None:
@@ -89,9 +91,9 @@ def settle(page, path: Path, clip: dict, max_s: float, every_s: float = 20.0, sa
 TOP_BAR, TIME_BAR, TITLE = 36, 32, 24  # pixels of the viewer's top panel, time panel and a view's title bar
 TIME_BAR_X0, TIME_BAR_X1_FROM_RIGHT = 262, 228  # the time bar's first and last data on the page, pixels
 CARTS_TAB_DX = 175  # the Carts tab's title, pixels right of the right column's left edge
-CLUBHOUSE_PX = (555.0, 680.0)  # the default course's parking and chargers, map pixels (course (555, 40) m)
-CLUBHOUSE_R_M = 70.0  # carts this close to it are "near the clubhouse" (map pixels are metres there)
-ZOOM_STEPS = 3.5  # mouse wheel notches: the 1600 px viewer shows about 60 x 40 m, a cart 2.4 x 1.2 m
+CLUBHOUSE_PX = (557.0, 675.0)  # the default course's parking and chargers, map pixels (course (557, 45) m)
+CLUBHOUSE_R_M = 35.0  # carts this close to it are "near the clubhouse" (map pixels are metres there)
+ZOOM_STEPS = 4.5  # mouse wheel notches: the 1600 px viewer then shows about 50 x 35 m, a cart 2.4 x 1.2 m
 
 
 def course_rect(viewport: dict) -> tuple[float, float, float, float]:
@@ -150,14 +152,16 @@ def seek(page, viewport: dict, fraction: float) -> None:
 
 
 def busy_moment(rrd: Path, t0: float, t1: float) -> tuple[float, tuple[float, float]]:
-    """(unix time, map pixel) of the recording's moment between ``t0`` and ``t1`` with every cart online and the
-    most carts within CLUBHOUSE_R_M of the clubhouse's parking and chargers, and where those carts are (the
-    recording's /fleet/carts rows: rims, then markers, coloured by mode)."""
+    """(unix time, map pixel) of the recording's moment between ``t0`` and ``t1`` with every cart online, two or
+    more of them within CLUBHOUSE_R_M of the clubhouse's parking and chargers, and the most carts at work (not
+    idle), and where the carts near the clubhouse are (the recording's /fleet/carts rows: rims, then markers,
+    coloured by mode)."""
     import numpy as np
     import pyarrow as pa
     from rerun.chunk import RrdReader
 
     offline = int.from_bytes(bytes([*OFFLINE, 255]), "big")  # colours are packed RGBA
+    idle = int.from_bytes(bytes([*MODE_COLORS["idle"], 255]), "big")
     best = None
     for chunk in RrdReader(str(rrd)).stream().filter(content="/fleet/carts"):
         batch = chunk.to_record_batch()
@@ -172,8 +176,9 @@ def busy_moment(rrd: Path, t0: float, t1: float) -> tuple[float, tuple[float, fl
             if not t0 <= ts <= t1 or not n or len(colors) != 2 * n:
                 continue
             online = sum(c != offline for c in colors[n:])
+            working = sum(c not in (offline, idle) for c in colors[n:])
             near = pts[n:][np.hypot(*(pts[n:] - CLUBHOUSE_PX).T) <= CLUBHOUSE_R_M]
-            score = (online == n, len(near), online)
+            score = (online == n, min(len(near), 2), working, len(near))
             if best is None or score > best[0]:
                 best = (score, ts, tuple(map(float, near.mean(axis=0))) if len(near) else CLUBHOUSE_PX)
     if best is None:
@@ -229,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
                     page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                     log("live view: connected; waiting for a busy fleet")
                     busy(live)
-                    time.sleep(30)
+                    time.sleep(LIVE_LAG_S)
                     shoot(page)  # returns once the viewer draws frames again
                     time.sleep(20)
                     shoot(page, out / "live-view.png")
@@ -255,8 +260,13 @@ def main(argv: list[str] | None = None) -> int:
                     page.route("**/*", only_local)
                     page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                     log("recording: loading, waiting for the picture to settle")
-                    settle(page, out / "recording.png", course_clip(RECORDING_VIEWPORT), max_s=1800)
-                    log(f"wrote {out / 'recording.png'}")
+                    settle(page, work / "recording-end.png", course_clip(RECORDING_VIEWPORT), max_s=1800)
+                    # the viewer follows the newest data (the layout's play state) over the URL's #when: pause it
+                    # and click the time bar at the moment
+                    t_first, t_last = time_range(rrd)
+                    seek(page, RECORDING_VIEWPORT, (moment - t_first) / (t_last - t_first))
+                    time.sleep(30)
+                    shoot(page, out / "recording.png")
                     # the same moment, the Carts tab beside the log
                     x0 = RECORDING_VIEWPORT["width"] * COLUMNS[0] / sum(COLUMNS)
                     page.mouse.click(x0 + CARTS_TAB_DX, TOP_BAR + TITLE / 2)

@@ -339,3 +339,23 @@ def test_the_operators_areas_and_carts_out_of_service_are_in_the_view(tmp_path):
     assert "cart-02" in labels and "(out of service)" in labels
     panel = rows(path, "/panel/carts")[-1]["TextDocument:text"][0]
     assert "**Standing orders**" in panel and "out of service: cart-02" in panel and "slow area area-2" in panel
+
+
+def test_an_incident_is_named_in_the_carts_own_label_not_in_a_second_one_on_top(tmp_path):
+    """The viewer draws a point's label under the point: an incident's ring at the cart would put its text right on
+    the cart's label. The cart's label says it; the ring's text is on hover."""
+    f = Fleet({"cart-01": "clubhouse", "cart-02": "c"}, speedup=20.0)
+    path = tmp_path / "incident.rrd"
+    v = viz.FleetViz(f.course, rrd_path=str(path), speedup=f.speedup)
+    ride = f.request("clubhouse", "d", "r1").ride_id
+    assert f.run_until(lambda: f.ride(ride).state == "to_dropoff")
+    f.take_offline("cart-01")  # lost with the rider aboard
+    for _ in range(30):
+        f.step(0.1)
+        v.log_tick(f.core, f.t)
+    v.close()
+    assert any(not i.resolved for i in f.core.incidents.values())
+    incidents = rows(path, "/incidents")[-1]
+    assert incidents["Points2D:labels"] and incidents["Points2D:show_labels"] == [False]
+    labels = [label for label in rows(path, "/fleet/carts")[-1]["Points2D:labels"] if "cart-01" in label]
+    assert labels and "INCIDENT: stranded rider" in labels[0], labels
