@@ -133,7 +133,7 @@ def blueprint(course, legend_size: tuple[int, int] | None = None, play_state: st
     w, h = course.cols, course.rows
     course_view = rrb.Spatial2DView(
         origin="/", name="Course",
-        contents=["/map", "/places", "/controls/**", "/fleet/**", "/rides/**", "/traffic/**", "/incidents"],
+        contents=["/map", "/places/**", "/controls/**", "/fleet/**", "/rides/**", "/traffic/**", "/incidents"],
         background=(24, 24, 24), visual_bounds=rrb.VisualBounds2D(x_range=[0.0, float(w)], y_range=[0.0, float(h)]))
     lh, lw = legend_image(course).shape[:2] if legend_size is None else legend_size[::-1]
     legend = rrb.Spatial2DView(origin="/legend", name="Legend", titlebar=False, background=(24, 24, 24),
@@ -175,7 +175,8 @@ def legend_image(course) -> np.ndarray:
                     ("small", HOLD, "timed hold (hover: who, how long)"), ("dot", PICKUP, "pickup of an open ride"),
                     ("dot", DROPOFF, "drop-off of an open ride")]
     more = [("small", NEAR_MISS, "near miss"), ("ring", (255, 0, 0), "incident"), ("place", PLACE, "named place"),
-            ("box_outline", MODE_COLORS["driving"], "cart's true size (zoom in)")]
+            ("box_outline", MODE_COLORS["driving"], "cart's true size (zoom in)"),
+            ("area", CLOSED_AREA, "closed area (operator)"), ("area", SLOW_ZONE, "slow zone (operator)")]
     drivable = [("box", t.color, t.name.replace("_", " ")) for t in course.terrains if t.passable]
     blocked = [("box", t.color, t.name.replace("_", " ")) for t in course.terrains if not t.passable]
     per_col = 7  # rows under a title
@@ -207,6 +208,8 @@ def legend_image(course) -> np.ndarray:
                 draw.ellipse((x0 + 8, cy - 3, x0 + 14, cy + 3), fill=rgb, outline=(210, 210, 210))
             elif kind in ("line", "thin"):
                 draw.line((x0, cy, x0 + 22, cy), fill=rgb, width=3 if kind == "line" else 1)
+            elif kind == "area":
+                draw.rectangle((x0 + 1, cy - 7, x0 + 21, cy + 7), outline=rgb, width=2)
             elif kind == "box_outline":
                 draw.rectangle((x0 + 1, cy - 5, x0 + 21, cy + 5), outline=rgb, width=1)
             elif kind == "box":

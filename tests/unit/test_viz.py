@@ -102,7 +102,7 @@ def test_a_recording_opens_with_the_course_view_holding_map_carts_routes_and_rid
     _f, v, path = run_fleet(tmp_path)
     v.close()
     exprs = course_view(path)
-    for entity in ("/map", "/places", "/fleet/carts", "/fleet/routes", "/rides/pickups", "/rides/dropoffs",
+    for entity in ("/map", "/places", "/places/names", "/fleet/carts", "/fleet/routes", "/rides/pickups", "/rides/dropoffs",
                    "/traffic/reservations", "/traffic/holds", "/incidents"):
         assert any(matches(e, entity) for e in exprs), (entity, exprs)
     carts = rows(path, "/fleet/carts")
