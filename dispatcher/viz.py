@@ -15,11 +15,13 @@ Entities, in map pixel coordinates (x = course x / resolution, y = rows - course
 everything on it share one 2-D space; image y points down, so a heading is drawn with its sign flipped):
 
 - ``/map``: SegmentationImage of terrain ids with an AnnotationContext naming each terrain (static);
-  ``/places``: the named places with their names (places within PLACE_GROUP_M share a label; a place a labelled
-  cart is at or near is named in the cart's label instead);
+  ``/places``: the named places with their names where they fit (see :func:`place_labels`: places within
+  PLACE_GROUP_M share a label; a place a cart's label names, or whose name would overlap a cart's label or marker,
+  has none); ``/places/names``: the same dots with every place's name, on hover;
 - ``/fleet/carts``: per cart, in one row so that the parts never drift apart in a live view: a marker coloured by
-  mode (see MODES) of a fixed size on screen, labelled with cart id and mode (carts within LABEL_GROUP_M of each
-  other share one label), an arrow along its heading, and its true outline (2.4 x 1.2 m, seen when zoomed in);
+  mode (see MODES) of a fixed size on screen, labelled with cart id and mode (carts whose labels would overlap
+  share one, see :func:`cart_labels`), an arrow along its heading, and its true outline (2.4 x 1.2 m, seen when
+  zoomed in);
 - ``/fleet/routes``: the rest of every active order's route;
 - ``/rides/pickups``, ``/rides/dropoffs``: where open rides start and end (ride, rider and place on hover);
 - ``/traffic/reservations``: the future part of every planned trajectory; ``/traffic/holds``: timed holds
@@ -123,10 +125,9 @@ def ride_line(ride, event, speedup: float, now: float) -> str | None:
     return f"{ride_head(ride.ride_id, ride.rider, ride.pickup, ride.dropoff, ride.passengers)}: {text}"
 
 
-def blueprint(course, legend_size: tuple[int, int] | None = None, play_state: str = "following"):
+def blueprint(course, legend_size: tuple[int, int] | None = None):
     """The operator's layout: the course large on the left with the legend under it; log, carts table and time
-    series on the right. The viewer follows the newest data (``play_state``: or "paused" where the time cursor
-    is set, e.g. a recording opened at a moment: docs/screenshots.py)."""
+    series on the right. The viewer follows the newest data."""
     import rerun.blueprint as rrb
     from rerun.blueprint.encodings import TextLogColumn, TextLogColumnKind, TimelineColumn
 
@@ -158,7 +159,7 @@ def blueprint(course, legend_size: tuple[int, int] | None = None, play_state: st
     left = rrb.Vertical(course_view, legend, row_shares=list(LEFT_ROWS))
     return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=list(COLUMNS)),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="collapsed", timeline="wall", play_state=play_state),
+                         rrb.TimePanel(state="collapsed", timeline="wall", play_state="following"),
                          auto_views=False, auto_layout=False)
 
 

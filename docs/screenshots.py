@@ -9,8 +9,8 @@ extra, as the rider page's browser tests; playwright's own browser download is n
 - ``live-view.png``: the viewer connected to the running dispatcher, a while after the fleet got busy (the
   software renderer draws the live data late: the viewer's top bar says how late);
 - ``recording.png``: a recording of a second demo, opened after it was stopped, at a moment its fleet was busy
-  (found in the recording: every cart online, as many as can be near the clubhouse; the viewer's URL sets the
-  time cursor, ``#when=wall@TIME``: at its very end the carts are grey, offline, as the demo stopped them);
+  (found in the recording: every cart online, two near the clubhouse, as many as can be at work; the viewer is
+  paused and its time bar clicked there: at its very end the carts are grey, offline, as the demo stopped them);
 - ``recording-zoomed.png``: the same moment, the Carts tab open and the course zoomed in on the carts near the
   clubhouse (their true outlines).
 
@@ -255,14 +255,14 @@ def main(argv: list[str] | None = None) -> int:
                     log(f"recording: shown at {iso(moment)}, zoomed on map pixel {spot[0]:.0f}, {spot[1]:.0f}")
                     httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(QuietFiles, directory=str(work)))
                     threading.Thread(target=httpd.serve_forever, daemon=True).start()
-                    url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}#when=wall@{iso(moment)}"
+                    url = f"http://127.0.0.1:{httpd.server_address[1]}/{rrd.name}"
                     page = browser.new_page(viewport=RECORDING_VIEWPORT)
                     page.route("**/*", only_local)
                     page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                     log("recording: loading, waiting for the picture to settle")
                     settle(page, work / "recording-end.png", course_clip(RECORDING_VIEWPORT), max_s=1800)
-                    # the viewer follows the newest data (the layout's play state) over the URL's #when: pause it
-                    # and click the time bar at the moment
+                    # the viewer follows the newest data (the layout's play state; a URL's #when=wall@TIME does not
+                    # hold against it): pause it and click the time bar at the moment
                     t_first, t_last = time_range(rrd)
                     seek(page, RECORDING_VIEWPORT, (moment - t_first) / (t_last - t_first))
                     time.sleep(30)
@@ -300,7 +300,7 @@ def demo(args, work: Path, extra: list[str], procs: list[Process], until: str = 
 
 
 def iso(ts: float) -> str:
-    """Unix seconds as the viewer's URLs write a timestamp (``#when=wall@2026-12-15T13:58:17.250Z``)."""
+    """Unix seconds in ISO 8601, UTC (``2026-12-15T13:58:17.250Z``)."""
     return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(ts)) + f".{int(ts % 1 * 1000):03d}Z"
 
 
