@@ -110,10 +110,17 @@ def course_clip(viewport: dict) -> dict:
 
 
 def zoom_on(page, viewport: dict, spot: tuple[float, float], steps: float = 4) -> None:
-    """Zoom the course view in around ``spot``, map pixel coordinates of the default course (1000 x 720)."""
+    """Zoom the course view in around ``spot``, map pixel coordinates of the default course (1000 x 720): drag it
+    to the middle of the view first (the viewer zooms about the mouse, which keeps the spot where it was)."""
     x0, y0, w, h = course_rect(viewport)
     scale = min(w / 1000.0, h / 720.0)  # the course is drawn centred in its view, fitted
-    page.mouse.move(x0 + (w - 1000.0 * scale) / 2 + spot[0] * scale, y0 + (h - 720.0 * scale) / 2 + spot[1] * scale)
+    sx, sy = x0 + (w - 1000.0 * scale) / 2 + spot[0] * scale, y0 + (h - 720.0 * scale) / 2 + spot[1] * scale
+    cx, cy = x0 + w / 2, y0 + h / 2
+    page.mouse.move(sx, sy)
+    page.mouse.down()
+    page.mouse.move(cx, cy, steps=12)
+    page.mouse.up()
+    time.sleep(2.0)
     page.keyboard.down("Control")  # the viewer zooms on Ctrl + wheel (a plain wheel pans)
     try:
         whole, part = int(steps), steps - int(steps)
@@ -153,15 +160,15 @@ def seek(page, viewport: dict, fraction: float) -> None:
 
 def busy_moment(rrd: Path, t0: float, t1: float) -> tuple[float, tuple[float, float]]:
     """(unix time, map pixel) of the recording's moment between ``t0`` and ``t1`` with every cart online, two or
-    more of them within CLUBHOUSE_R_M of the clubhouse's parking and chargers, and the most carts at work (not
-    idle), and where the carts near the clubhouse are (the recording's /fleet/carts rows: rims, then markers,
-    coloured by mode)."""
+    more of them within CLUBHOUSE_R_M of the clubhouse's parking and chargers and not charging, and the most carts
+    at work (not idle), and where the one of those nearest the chargers is (the recording's /fleet/carts rows:
+    rims, then markers, coloured by mode)."""
     import numpy as np
     import pyarrow as pa
     from rerun.chunk import RrdReader
 
     offline = int.from_bytes(bytes([*OFFLINE, 255]), "big")  # colours are packed RGBA
-    idle = int.from_bytes(bytes([*MODE_COLORS["idle"], 255]), "big")
+    idle, charging = (int.from_bytes(bytes([*MODE_COLORS[m], 255]), "big") for m in ("idle", "charging"))
     best = None
     for chunk in RrdReader(str(rrd)).stream().filter(content="/fleet/carts"):
         batch = chunk.to_record_batch()
@@ -177,10 +184,12 @@ def busy_moment(rrd: Path, t0: float, t1: float) -> tuple[float, tuple[float, fl
                 continue
             online = sum(c != offline for c in colors[n:])
             working = sum(c not in (offline, idle) for c in colors[n:])
-            near = pts[n:][np.hypot(*(pts[n:] - CLUBHOUSE_PX).T) <= CLUBHOUSE_R_M]
+            d = np.hypot(*(pts[n:] - CLUBHOUSE_PX).T)
+            # near the clubhouse and not charging (a yellow cart on a yellow charger shows no outline)
+            near = [i for i in np.argsort(d) if d[i] <= CLUBHOUSE_R_M and colors[n + i] != charging]
             score = (online == n, min(len(near), 2), working, len(near))
             if best is None or score > best[0]:
-                best = (score, ts, tuple(map(float, near.mean(axis=0))) if len(near) else CLUBHOUSE_PX)
+                best = (score, ts, tuple(map(float, pts[n + near[0]])) if near else CLUBHOUSE_PX)
     if best is None:
         raise RuntimeError(f"{rrd} holds no carts between {iso(t0)} and {iso(t1)}")
     return best[1], best[2]
