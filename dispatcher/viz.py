@@ -495,7 +495,12 @@ class FleetViz:
         labels = [f"{a.area_id} {'closed' if a.kind == 'closed' else f'≤ {a.max_mps:g} m/s'}"
                   + (f": {a.name}" if a.name else "") for a in areas]
         self.rec.log("/controls/areas", rr.LineStrips2D(strips, colors=colors, radii=_ui(2.0), labels=labels,
-                                                        show_labels=True, draw_order=12.0))
+                                                        show_labels=False, draw_order=12.0))
+        # The name above the area, not in its middle (where the carts and places it is about are labelled).
+        tops = [self._pts([(float(np.mean([p[0] for p in a.polygon])), max(p[1] for p in a.polygon))])[0]
+                for a in areas]
+        self.rec.log("/controls/labels", rr.Points2D(np.array(tops).reshape(-1, 2), radii=_ui(1.0), colors=colors,
+                                                     labels=labels, show_labels=True, draw_order=12.5))
 
     def _log_notices(self, core) -> None:
         rr = self.rr

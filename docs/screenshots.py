@@ -243,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                     page.goto(f"http://127.0.0.1:{web}/?persist=0&url={urllib.parse.quote(url, safe='')}")
                     log("live view: connected; waiting for a busy fleet")
                     busy(live)
+                    operator_controls(live)
                     time.sleep(LIVE_LAG_S)
                     shoot(page)  # returns once the viewer draws frames again
                     time.sleep(20)
@@ -306,6 +307,26 @@ def demo(args, work: Path, extra: list[str], procs: list[Process], until: str = 
     log(f"demo started (log {proc.log_path})")
     proc.wait_log(until, 600)
     return proc
+
+
+def operator_controls(proc: Process) -> None:
+    """What a course manager does on a busy day, with ``fleet-ops`` against the demo's router: a stretch of cart path
+    closed for repair (150 m from any place, so no ride is left without its pickup or drop-off: a closure round
+    the halfway hut was refused while a rider was on the way there) and a slow zone round the clubhouse (default
+    course, course metres), so the view shows both."""
+    import subprocess
+
+    m = re.search(r"site router on (tcp/127\.0\.0\.1:\d+)", proc.log_text())
+    if m is None:
+        log("operator controls: no router endpoint in the demo's log; the view shows none")
+        return
+    exe = str(Path(sys.executable).parent / "fleet-ops")
+    for args in (["close-area", "300,435", "360,435", "360,490", "300,490", "--name", "path repair"],
+                 ["slow-zone", "440,20", "560,20", "560,140", "440,140", "--max-speed", "9km/h", "--name",
+                  "clubhouse"]):
+        out = subprocess.run([exe, "--connect", m.group(1), *args], capture_output=True, text=True, timeout=60,
+                             stdin=subprocess.DEVNULL, env=private_env())
+        log(f"fleet-ops {args[0]}: exit {out.returncode}: {(out.stdout + out.stderr).strip()[:200]}")
 
 
 def iso(ts: float) -> str:

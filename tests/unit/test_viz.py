@@ -334,6 +334,7 @@ def test_the_operators_areas_and_carts_out_of_service_are_in_the_view(tmp_path):
     assert any(matches(e, "/controls/areas") for e in course_view(path))
     last = rows(path, "/controls/areas")[-1]
     assert last["LineStrips2D:labels"] == ["area-1 closed: path works", "area-2 ≤ 2.5 m/s"]
+    assert rows(path, "/controls/labels")[-1]["Points2D:labels"] == last["LineStrips2D:labels"]  # shown above them
     assert len(last["LineStrips2D:strips"]) == 2 and len(last["LineStrips2D:strips"][0]) == 5  # closed outlines
     labels = " ".join(label for label in rows(path, "/fleet/carts")[-1]["Points2D:labels"] if label)
     assert "cart-02" in labels and "(out of service)" in labels
