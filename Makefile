@@ -10,6 +10,10 @@ STAMP  := $(VENV)/.installed
 BENCH_STAMP := $(VENV)/.installed-bench
 # The planner's numba kernels compiled into their on-disk cache:
 KERNELS_STAMP := $(VENV)/.kernels
+# fairway's own modules compiled to bytecode (pip does it for an installed package; an editable install under
+# PYTHONDONTWRITEBYTECODE=1, as deploy/systemd and many shells set it, would compile them at every start):
+BYTECODE_STAMP := $(VENV)/.bytecode
+SOURCES := $(wildcard planner/*.py schemas/*.py dispatcher/*.py dispatcher/web/*.py cart_agent/*.py)
 # rerun's viewer sends usage analytics unless its config says no (it does not read RERUN_ANALYTICS): keep its
 # config inside the venv, switched off there by `rerun analytics disable` (see dispatcher/viewer.py).
 # The planner's table cache of what make runs (tests, demo, benchmarks) lives in the venv too, not in ~/.cache.
@@ -32,9 +36,14 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 # Compile the numba kernels once (a process then loads them in milliseconds); again whenever the planner changes.
-$(KERNELS_STAMP): $(STAMP) $(wildcard planner/*.py)
+# (The bytecode is order-only: a changed dispatcher module recompiles its bytecode, not the kernels.)
+$(KERNELS_STAMP): $(STAMP) $(wildcard planner/*.py) | $(BYTECODE_STAMP)
 	$(PY) -m planner.warm
 	@touch $(KERNELS_STAMP)
+
+$(BYTECODE_STAMP): $(STAMP) $(SOURCES)
+	@$(PY) -m compileall -q planner schemas dispatcher cart_agent
+	@touch $(BYTECODE_STAMP)
 
 $(BENCH_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[viz,web,test,bench]'

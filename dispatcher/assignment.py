@@ -34,7 +34,12 @@ def match(times: np.ndarray, ages_s: np.ndarray, starve_after_s: float = 600.0,
     if priority is not None:
         starving = starving | np.asarray(priority, dtype=bool)
     cost = cost - PRIORITY_BONUS * starving[:, None] * np.isfinite(times)
-    from scipy.optimize import linear_sum_assignment  # (imported on first use: it costs a start-up 0.2 s)
+    if min(cost.shape) == 1:  # one ride (the usual round: a request just came) or one cart: the cheapest pair,
+        # the first of equals, as linear_sum_assignment picks it, without scipy's import (0.2 s at start-up)
+        best = int(np.argmin(cost))
+        rows, cols = np.array([best // cost.shape[1]]), np.array([best % cost.shape[1]])
+    else:
+        from scipy.optimize import linear_sum_assignment  # (imported on first use: it costs a start-up 0.2 s)
 
-    rows, cols = linear_sum_assignment(cost)
+        rows, cols = linear_sum_assignment(cost)
     return sorted((int(r), int(c)) for r, c in zip(rows, cols, strict=True) if np.isfinite(times[r, c]))

@@ -7,11 +7,11 @@
 With ``--listen`` (the default) the dispatcher is the site's router; with ``--connect`` it is a client of
 existing routers (``fleet-router``), over two sessions (one for the carts, one for riders), each with a fresh random
 id and opened again with a new one when it is locked out (:mod:`dispatcher.sessions`). Start-up: the Zenoh sessions
-are opened first (carts reconnect at once), the planning grid is read from the table cache (or built), the
-planner's kernels and scipy are loaded (seconds: numba's on-disk cache, which ``make`` fills), and the
-dispatcher answers queries while the planner's other tables (landmarks, block graph) are read or built on a thread;
-rides are accepted and journaled meanwhile and assigned once the planner is ready. Exit status: 0 after a clean stop,
-2 bad settings, 3 Zenoh endpoint unusable, 4 the ride journal cannot be used.
+are opened first (carts reconnect at once), the planning grid is read from the table cache (or built), and the
+dispatcher answers queries while a warm-up thread loads the planner's kernels and scipy (numba's on-disk cache,
+which ``make`` fills) and then reads or builds its tables (landmarks, block graph); rides are accepted and
+journaled meanwhile, assigned once the code is loaded (routes by exact A* until the tables are ready). Exit status:
+0 after a clean stop, 2 bad settings, 3 Zenoh endpoint unusable, 4 the ride journal cannot be used.
 """
 
 from __future__ import annotations
@@ -26,17 +26,13 @@ import time
 
 import schemas
 from cart_agent.zenoh_session import SessionError, open_session
-from planner import CourseError, load_course
-from planner.tables import TableCache
 from schemas.transport import DEFAULT_LEASE_MS, TransportConfigError, session_settings
 
-from .core import Config, Dispatcher
-from .edge import DispatcherNode
 from .errors import ConfigError, JournalError, RouteError
-from .journal import Journal
-from .routes import METHODS, RoutePlanner
 from .sessions import DEFAULT_LOCKOUT_S, Link, fresh_zid
 
+# The planner, the core and numpy's users are imported in main() once the Zenoh sessions are open (a third of a
+# second of imports: carts and riders reconnect meanwhile, a client retrying every 250 ms gets in a retry earlier).
 log = logging.getLogger("dispatcher")
 
 
@@ -51,8 +47,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rrd", help="record the fleet to this rerun file")
     p.add_argument("--rerun-grpc", help="serve a live rerun stream on HOST:PORT (use 127.0.0.1:PORT)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (as the carts)")
-    p.add_argument("--planner", choices=METHODS, default="guided", help="route planner (default guided "
-                   "segmented A*; exact = plain A*; line = the paper's straight-line split points)")
+    p.add_argument("--planner", default="guided", help="route planner: guided (the default: guided segmented A*), "
+                   "exact (plain A*) or line (the paper's straight-line split points)")
     p.add_argument("--segments", type=int, default=6, help="segments for segmented A* (default 6)")
     p.add_argument("--id", default="dispatcher", help="this dispatcher's id (sender of its messages)")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS, credentials, access control)")
@@ -79,7 +75,13 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def build_core(args, course, now: float, journal: Journal) -> Dispatcher:
+def build_core(args, course, now: float, journal):
+    """The dispatcher core over ``journal`` (a dispatcher.journal.Journal) with its planner on ``course``."""
+    from planner.tables import TableCache
+
+    from .core import Config, Dispatcher
+    from .routes import RoutePlanner
+
     cfg = Config(site=args.site, dispatcher_id=args.id, speedup=args.speedup, battery_reserve=args.battery_reserve,
                  boarding_s=args.boarding_s, alighting_s=args.alighting_s, grace_s=args.grace_s,
                  settle_s=args.settle_s, traffic=not args.no_traffic, rescue_after_s=args.rescue_after_s)
@@ -146,27 +148,42 @@ def main(argv: list[str] | None = None) -> int:
         else:
             listen = args.listen or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
             zsettings = session_settings("router", listen=listen, lease_ms=args.lease_ms)
-        course = load_course(args.course)
-        if not course.places_of_kind("charger"):
-            log.warning("course %s has no place of kind 'charger': carts low on battery cannot be sent to charge "
-                        "(see docs/courses.md, 'Chargers')", course.name)
-    except (ConfigError, TransportConfigError, CourseError, schemas.SchemaError) as exc:
+    except (ConfigError, TransportConfigError, schemas.SchemaError) as exc:
         print(f"fleet-dispatcher: {exc}", file=sys.stderr)
         return 2
-    try:
-        journal = Journal(args.db)
-    except JournalError as exc:
-        print(f"fleet-dispatcher: {exc}", file=sys.stderr)
-        return 4
     viz = None
     links: list[Link] = []
     core = None
+    journal = None
     try:
         try:  # first of all, so that carts and riders are connected again while the planner gets ready
             links = open_links(zsettings, args.zenoh_config, client=bool(args.connect), lockout_s=args.lockout_s)
         except SessionError as exc:
             print(f"fleet-dispatcher: {exc}", file=sys.stderr)
             return 3
+        from planner import CourseError, load_course
+
+        from .edge import DispatcherNode
+        from .journal import Journal
+        from .routes import METHODS
+
+        if args.planner not in METHODS:
+            print(f"fleet-dispatcher: --planner must be one of {', '.join(METHODS)}, got {args.planner!r}",
+                  file=sys.stderr)
+            return 2
+        try:
+            course = load_course(args.course)
+        except CourseError as exc:
+            print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+            return 2
+        if not course.places_of_kind("charger"):
+            log.warning("course %s has no place of kind 'charger': carts low on battery cannot be sent to charge "
+                        "(see docs/courses.md, 'Chargers')", course.name)
+        try:
+            journal = Journal(args.db)
+        except JournalError as exc:
+            print(f"fleet-dispatcher: {exc}", file=sys.stderr)
+            return 4
         t0 = time.perf_counter()
         try:
             core = build_core(args, course, time.time(), journal)
@@ -178,14 +195,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         log.info("planning grid and ride book ready in %.2f s (table cache: %s)", time.perf_counter() - t0,
                  core.planner.cache.directory if core.planner.cache else "off")
-        try:  # code, not tables: before serving, as a thread it would take the interpreter from the loop's answers
-            core.planner.load_code()
-        except Exception:  # (the warm-up thread tries again and falls back to exact A* if that fails too)
-            log.exception("loading the planner's kernels failed")
-        core.planner.ready = False  # until the warm-up below has the tables: rides are queued, not assigned
+        core.planner.ready = False  # until the warm-up below has loaded the code: rides are queued, not assigned
 
-        def warm_up() -> None:  # once the dispatcher serves, so that it does not slow the first answers
-            log.info("preparing the planner's tables in the background")
+        def warm_up() -> None:  # once the dispatcher serves, so that it does not hold up the first answers
+            log.info("preparing the planner (code, then tables) in the background")
             core.planner.prepare_in_background(landmarks=0 if args.no_warmup else 8, places=not args.no_warmup)
         if args.rrd or args.rerun_grpc:
             from .viz import FleetViz
@@ -204,13 +217,14 @@ def main(argv: list[str] | None = None) -> int:
             return 4
         return 0
     finally:
-        if core is not None:
-            core.planner.stop_preparing()
+        if core is not None:  # (a table build under way is left: run() ends by os._exit, no interpreter teardown)
+            core.planner.stop_preparing(timeout=1.0)
         for link in links:
             link.close()
         if viz is not None:
             viz.close()
-        journal.close()
+        if journal is not None:
+            journal.close()
         log.info("stopped")
 
 

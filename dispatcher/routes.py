@@ -17,9 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner import PlanningError, astar, distance_field, segmented_astar, shortcut, to_waypoints
+from planner import CostGrid, PlanningError, astar, distance_field, segmented_astar, shortcut, to_waypoints
 from planner.segmented import default_block_size
-from planner.smoothing import drop_jogs
+from planner.smoothing import drop_jogs, polyline_cost
 
 from .errors import RouteError
 
@@ -48,9 +48,10 @@ class RoutePlanner:
     """Plans cart routes on one course's planning grid (``method``: guided, exact or line).
 
     ``cache`` (a planner.tables.TableCache) keeps the planning grid, landmark heuristic and block graph on disk.
-    :meth:`prepare_in_background` builds (or reads) those on a thread while the dispatcher already serves:
-    until :attr:`ready`, routes are planned by exact A* (correct, only slower) and nothing builds a table on
-    the caller's thread.
+    :meth:`prepare_in_background` loads the planner's code and then builds (or reads) those tables on a thread
+    while the dispatcher already serves. Two steps: :attr:`ready` once the code is loaded (the dispatcher may
+    plan and assign from then on), :attr:`tables_ready` once the tables are in place; until then routes are
+    planned by exact A* (correct, only slower) and nothing builds a table on the caller's thread.
     """
 
     def __init__(self, course, method: str = "guided", segments: int = 6, spacing_m: float = 2.0,
@@ -71,17 +72,31 @@ class RoutePlanner:
         self._fields_lock = threading.Lock()  # the warm-up thread fills the field cache too
         self.planning_ms: list[float] = []  # recent planning times, for metrics
         self.planned = 0  # routes planned so far (planning_ms keeps the last 200 of them)
-        self.ready = True  # False while prepare_in_background() runs
-        self.ready_s: float | None = None  # seconds the preparation took
+        self.ready = True  # routes can be planned: the code is loaded (False while prepare_in_background() loads it)
+        self.tables_ready = True  # the method's tables are in place (until then: exact A*)
+        self.ready_s: float | None = None  # seconds the preparation took until tables_ready
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
 
     # --- start-up ------------------------------------------------------------------------------------------
-    def prepare(self, landmarks: int = 8, places: bool = True) -> None:
-        """Load or build the tables (the landmark heuristic when ``landmarks`` > 0, the block graph of the guided
-        split), load the search kernels with one trial route, then (``places``) the travel-time field of every
-        named place. Progress goes to the log; :attr:`ready` is set once routes can be planned at full speed."""
+    def prepare(self, landmarks: int = 8, places: bool = True, code: bool = True) -> None:
+        """Load the kernels (``code``: :meth:`load_kernels`), then set :attr:`ready`: from then on routes are
+        planned, by exact A* until the tables are in place. Then import the scipy modules the dispatcher uses on
+        first use, load or build the tables (the landmark heuristic when ``landmarks`` > 0, the block graph of the
+        guided split), try the method once and set :attr:`tables_ready`; then (``places``) the travel-time field
+        of every named place. Progress goes to the log."""
         t0 = time.perf_counter()
+        if code:
+            try:
+                self.load_kernels()
+            except Exception:  # (the kernels then compile or load on first use: slower, still correct)
+                log.exception("planner: loading its kernels failed")
+            self.ready = True
+            log.info("planner: planning from %.1f s on (exact A* until its tables are ready)", time.perf_counter() - t0)
+        # What matching several rides, detours and traffic import on first use (the loop waits for an import
+        # under way here if it needs the module first).
+        for module in SCIPY_MODULES:
+            importlib.import_module(module)
         grid = self.grid.grid
         try:
             if landmarks and not self._stopping.is_set():
@@ -91,17 +106,13 @@ class RoutePlanner:
                 grid.block_graph(default_block_size(grid), cache=self.cache)
                 log.info("planner: block graph ready (%.1f s)", time.perf_counter() - t0)
             names = sorted(self.course.places)
-            if names and not self._stopping.is_set():  # loads (or compiles) the search, smoothing, traffic kernels
+            if names and not self._stopping.is_set():  # loads the kernels of the method (the guided split's)
                 self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]))
         except Exception:  # never leave the dispatcher without planning: it falls back to exact A*
             log.exception("planner: preparing the tables failed; routes are planned by exact A*")
             self.method = "exact"
-        # What assignment, pull-offs and traffic import on first use: loaded here, before the loop matches rides
-        # (an import another thread has under way makes the loop wait for it).
-        for module in SCIPY_MODULES:  # (already imported by load_code() when it ran)
-            importlib.import_module(module)
         self.ready_s = time.perf_counter() - t0
-        self.ready = True
+        self.ready = self.tables_ready = True
         log.info("planner ready in %.1f s (cache: %s)", self.ready_s,
                  f"{self.cache.hits} tables read, {self.cache.misses} built" if self.cache else "off")
         if places:
@@ -113,25 +124,32 @@ class RoutePlanner:
                 if i % 8 == 0 or i == len(names):
                     log.info("planner: travel times to %d/%d places precomputed", i, len(names))
 
-    def load_code(self) -> None:
+    def load_kernels(self) -> None:
         """Import the search, smoothing and traffic kernels and load their machine code (from numba's on-disk cache,
-        which ``make`` fills; compiled when it is cold) with one exact trial route, and import the scipy modules the
-        dispatcher uses on first use. Meant for the caller's thread before the dispatcher serves: importing and
-        loading code holds the interpreter (the GIL, the import lock, numba's compile lock) for seconds on a loaded
-        machine; on the warm-up thread it held up the loop answering queries, which needs the same modules and
-        kernels (py-spy: numba's typing context and scipy's docstrings built with the GIL held, the loop waiting)."""
+        which ``make`` fills; compiled when it is cold) with one exact trial route: numba's import, its typing
+        context and the kernels' cache, about 0.5 s on a quiet machine. The first step of :meth:`prepare`: on the
+        warm-up thread, the dispatcher answers meanwhile (nothing it needs for an answer or to accept a ride is
+        imported here), and it plans only once this is done (:attr:`ready`), so it does not wait for the thread's
+        imports or kernel loads. What a first route needs besides: no scipy (one ride is matched without it,
+        pull-off spots are found with numpy)."""
         t0 = time.perf_counter()
-        for module in SCIPY_MODULES:
-            importlib.import_module(module)
         names = sorted(self.course.places)
         if names:
             self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]), "exact")
-        log.info("planner: code loaded in %.1f s", time.perf_counter() - t0)
+        # The kernels of the first assignment a trial route may not need (a travel-time field, a jog dropped), on a
+        # grid of a few cells: their machine code is the same for any grid.
+        tiny = CostGrid(np.ones((3, 3)))
+        distance_field(tiny, (0, 0), reverse=True)
+        polyline_cost(tiny, np.array([[0, 0], [2, 2]]))
+        log.info("planner: kernels loaded in %.1f s", time.perf_counter() - t0)
 
-    def prepare_in_background(self, landmarks: int = 8, places: bool = True) -> threading.Thread:
-        """Run :meth:`prepare` on a daemon thread; :attr:`ready` is False until its tables are in place."""
-        self.ready = False
-        self._thread = threading.Thread(target=self.prepare, args=(landmarks, places), name="planner-warm-up",
+    def prepare_in_background(self, landmarks: int = 8, places: bool = True, code: bool = True) -> threading.Thread:
+        """Run :meth:`prepare` on a daemon thread; :attr:`tables_ready` (and with ``code`` :attr:`ready`) is False
+        until it has them in place."""
+        self.tables_ready = False
+        if code:
+            self.ready = False
+        self._thread = threading.Thread(target=self.prepare, args=(landmarks, places, code), name="planner-warm-up",
                                         daemon=True)
         self._thread.start()
         return self._thread
@@ -143,6 +161,9 @@ class RoutePlanner:
         if self._thread is not None and self._thread.is_alive():
             log.info("waiting for the planner's warm-up to stop")
             self._thread.join(timeout)
+            if self._thread.is_alive():
+                log.info("the planner's warm-up is still in a step after %.0f s; leaving it (nothing of it is "
+                         "written half-done)", timeout)
 
     def _trial_route(self, a: tuple[int, int], b: tuple[int, int], method: str | None = None) -> None:
         from .traffic import TrafficManager  # (a trial manager of its own: the core's is not touched here)
@@ -215,7 +236,7 @@ class RoutePlanner:
         course cell (a detour's window); ``start`` and ``goal`` are course cells either way. Raises RouteError when
         there is none."""
         # A one-off grid has no block graph to guide with; before the tables are ready, plan exactly.
-        method = self.method if grid is None and self.ready and not self.restricted else "exact"
+        method = self.method if grid is None and self.tables_ready and not self.restricted else "exact"
         if grid is None and self.restricted:
             route = self._plan_restricted(start, goal)
         else:

@@ -1,6 +1,6 @@
 """Pull-off spots: places beside the cart-path network where a cart can wait without standing in anyone's way.
 
-Pure (numpy and scipy only). Frames: cells (row, col) of the course grid; taken points in course metres.
+Pure (numpy only). Frames: cells (row, col) of the course grid; taken points in course metres.
 """
 
 from __future__ import annotations
@@ -27,18 +27,40 @@ class PullOffs:
 
     @property
     def ok(self) -> np.ndarray:
-        """Cells far enough off the paths and reachable (computed on first use, not while the dispatcher starts)."""
+        """Cells far enough off the paths and reachable, on the whole course (computed on first use)."""
         if self._ok is None:
-            from scipy import ndimage  # (imported on first use: it costs a start-up 0.2 s)
-
-            course = self.course
-            cheap = np.zeros(course.terrain.shape, dtype=bool)
-            for t in course.terrains:
-                if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
-                    cheap |= course.terrain == t.id
-            dist = ndimage.distance_transform_edt(~cheap, sampling=course.resolution_m)
-            self._ok = (dist >= self.clearance_m) & (self.grid.grid.components == self.grid.main_component)
+            self._ok = self._ok_in(0, self.course.terrain.shape[0], 0, self.course.terrain.shape[1])
         return self._ok
+
+    def _ok_in(self, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+        """:attr:`ok` of the cells [r0:r1, c0:c1] (from the whole-course array once that exists). A cell is far
+        enough when no cell where carts drive lies within ``clearance_m`` of it (centre to centre): those cells
+        lie in the window padded by the clearance, so a window costs a small part of the whole course (which
+        took 0.1-0.2 s on the default course, on the first route after a start)."""
+        if self._ok is not None:
+            return self._ok[r0:r1, c0:c1]
+        course = self.course
+        res = course.resolution_m
+        rows, cols = course.terrain.shape
+        k = int(math.ceil(self.clearance_m / res))
+        w0, w1, v0, v1 = max(r0 - k, 0), min(r1 + k, rows), max(c0 - k, 0), min(c1 + k, cols)
+        terrain = course.terrain[w0:w1, v0:v1]
+        cheap = np.zeros(terrain.shape, dtype=bool)
+        for t in course.terrains:
+            if t.passable and t.cost_per_m <= 1.25:  # cart paths, bridges, parking, chargers: where carts drive
+                cheap |= terrain == t.id
+        near = np.zeros((r1 - r0, c1 - c0), dtype=bool)
+        for di in range(-k, k + 1):
+            for dj in range(-k, k + 1):
+                if np.sqrt((di * res) ** 2 + (dj * res) ** 2) >= self.clearance_m:
+                    continue
+                # near[i, j] |= cheap[i + di, j + dj], for the window's cells whose neighbour is inside the course
+                a0, a1 = max(r0, w0 - di), min(r1, w1 - di)
+                b0, b1 = max(c0, v0 - dj), min(c1, v1 - dj)
+                if a0 < a1 and b0 < b1:
+                    near[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0] |= cheap[a0 + di - w0 : a1 + di - w0,
+                                                                         b0 + dj - v0 : b1 + dj - v0]
+        return ~near & (self.grid.grid.components[r0:r1, c0:c1] == self.grid.main_component)
 
     def near(self, cell: tuple[int, int], taken: np.ndarray | None = None, spacing_m: float = 0.0
              ) -> tuple[int, int] | None:
@@ -49,7 +71,8 @@ class PullOffs:
             r, c = cell
             k = self.search_cells
             r0, c0 = max(r - k, 0), max(c - k, 0)
-            rr, cc = np.nonzero(self.ok[r0 : r + k + 1, c0 : c + k + 1])
+            r1, c1 = min(r + k + 1, self.course.terrain.shape[0]), min(c + k + 1, self.course.terrain.shape[1])
+            rr, cc = np.nonzero(self._ok_in(r0, r1, c0, c1))
             rr, cc = rr + r0, cc + c0
             order = np.argsort((rr - r) ** 2 + (cc - c) ** 2, kind="stable")
             if len(self._cache) > 1024:

@@ -107,6 +107,24 @@ def test_matching_equals_brute_force(n, m, seed):
     assert got <= _brute(times, ages, 600.0) + 1e-3  # the brute force is the minimum: equal, within rounding
 
 
+@given(st.integers(1, 6), st.booleans(), st.integers(0, 2**31))
+def test_one_ride_or_one_cart_is_matched_as_linear_sum_assignment_matches_it(n, one_ride, seed):
+    """A single row or column is matched without scipy (its import would delay the first route after a start):
+    the same pair as scipy's linear_sum_assignment, ties (rounded times) and unreachable carts included."""
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(seed)
+    shape = (1, n) if one_ride else (n, 1)
+    times = rng.uniform(1, 5, size=shape).round(0)
+    times[rng.random(shape) < 0.2] = np.inf
+    ages = rng.uniform(0, 900, size=shape[0]).round(-2)
+    rank = np.argsort(np.argsort(-ages, kind="stable"), kind="stable")
+    cost = np.where(np.isfinite(times), times, 1e9) + 1e-6 * rank[:, None] - 1e6 * (ages > 600)[:, None] * np.isfinite(times)
+    rows, cols = linear_sum_assignment(cost)
+    expected = sorted((int(r), int(c)) for r, c in zip(rows, cols, strict=True) if np.isfinite(times[r, c]))
+    assert match(times, ages, starve_after_s=600.0) == expected
+
+
 def test_rides_queue_when_no_cart_is_free_and_are_served_oldest_first():
     f = Fleet({"cart-01": "clubhouse"})
     first = f.request("a", "b", "r1")
