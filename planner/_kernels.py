@@ -359,6 +359,34 @@ def trace_path(parent, start, goal, cols):
 
 
 @njit(cache=True, nogil=True)
+def trace_keys(parent, start, goal):
+    """Walk ``parent`` back from ``goal`` to ``start``; return the flat cells (int64), start first."""
+    n = 1
+    cur = goal
+    while cur != start:
+        cur = parent[cur]
+        n += 1
+    out = np.empty(n, dtype=np.int64)
+    cur = goal
+    for i in range(n - 1, -1, -1):
+        out[i] = cur
+        if i > 0:
+            cur = parent[cur]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def keys_to_cells(keys, cols):
+    """Flat cells -> a (K, 2) int64 array of (row, col)."""
+    out = np.empty((keys.size, 2), dtype=np.int64)
+    for i in range(keys.size):
+        r = keys[i] // cols
+        out[i, 0] = r
+        out[i, 1] = keys[i] - r * cols
+    return out
+
+
+@njit(cache=True, nogil=True)
 def step_costs_kernel(cost, rows, cols, cells, out):
     """``out[i]`` = cost of the move from ``cells[i - 1]`` into ``cells[i]`` (a (K, 2) array of (row, col)):
     its length times the cost of the cell entered; inf for a move that is not to a passable 8-neighbour inside

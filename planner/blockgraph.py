@@ -290,9 +290,9 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
     astar = dst_nodes.size > 0
     tr = goal // cols
     tc = goal % cols
-    cap = indices.size + src_nodes.size + 1
+    cap = indices.size + src_nodes.size + 1  # (np.empty: only what is pushed is ever touched)
     hf = np.empty(cap)
-    hg = np.zeros(cap)
+    hg = np.empty(cap)
     hn = np.empty(cap, dtype=np.int64)
     size = 0
     for i in range(src_nodes.size):
@@ -338,8 +338,8 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
 
 
 @njit(cache=True, nogil=True)
-def _route_of(parent, last, indptr, indices, weights):
-    """The nodes from a source to ``last`` along ``parent`` and the cost of the edges up to each (0 first)."""
+def _route_of(parent, last):
+    """The nodes from a source to ``last`` along ``parent``."""
     n = 1
     u = last
     while parent[u] >= 0:
@@ -350,15 +350,7 @@ def _route_of(parent, last, indptr, indices, weights):
     for i in range(n - 1, -1, -1):
         nodes[i] = u
         u = parent[u]
-    cum = np.zeros(n)
-    for i in range(1, n):
-        a = nodes[i - 1]
-        best = np.inf
-        for e in range(indptr[a], indptr[a + 1]):
-            if indices[e] == nodes[i] and weights[e] < best:
-                best = weights[e]
-        cum[i] = cum[i - 1] + best
-    return nodes, cum
+    return nodes
 
 
 @njit(cache=True, nogil=True)
@@ -619,15 +611,13 @@ class BlockGraph:
         goal_to = np.min(self.lm_to[dst_nodes] + fwd_t[:, None], axis=0)
         goal_from = np.where(goal_from < SENTINEL, goal_from, SENTINEL)
         goal_to = np.where(goal_to < SENTINEL, goal_to, SENTINEL)
-        parent, _, exit_node, total, expanded = _graph_search(
+        parent, g, exit_node, total, expanded = _graph_search(
             self.indptr, self.indices, self.weights, self.cells, g.cols, g.min_cost, t, self.lm_from, self.lm_to,
             goal_from, goal_to, src_nodes[ok_s], src_cost[ok_s], dst_nodes[ok_t], dst_cost[ok_t])
         if exit_node < 0:
             return None
-        nodes, cum = _route_of(parent, exit_node, self.indptr, self.indices, self.weights)
-        first = int(np.flatnonzero(src_nodes[ok_s] == nodes[0])[0])
-        cum = cum + src_cost[ok_s][first]
-        return CoarseRoute(self.cells[nodes], cum, float(total), int(expanded))
+        nodes = _route_of(parent, exit_node)
+        return CoarseRoute(self.cells[nodes], g[nodes], float(total), int(expanded))  # g: from the start
 
     def fences(self, groups: list[np.ndarray]) -> list[np.ndarray]:
         """For each array of flat cells, the fence around the parts of blocks those cells lie in (see

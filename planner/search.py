@@ -101,12 +101,13 @@ def _search(grid: CostGrid, s: int, t: int, mode: int, lm=None, act=_NONE, rever
             return ws, status, n
 
 
-def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto", fence: np.ndarray | None = None
-               ) -> tuple[np.ndarray, int]:
+def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto", fence: np.ndarray | None = None,
+               flat: bool = False) -> tuple[np.ndarray, int]:
     """Run A* between flat cells; return (cells, expanded) or raise NoPathError.
 
     ``heuristic``: "octile" (octile distance x cheapest cost), "landmarks" (needs grid.prepare_landmarks()), or
     "auto" (landmarks when prepared, else octile). ``fence``: flat cells not to enter (see :func:`_search`).
+    ``flat``: the cells as flat indices (int64), not (row, col) pairs.
     """
     from . import _kernels
     if heuristic not in HEURISTICS:
@@ -122,6 +123,8 @@ def _run_astar(grid: CostGrid, s: int, t: int, heuristic: str = "auto", fence: n
         sr, sc = divmod(s, grid.cols)
         tr, tc = divmod(t, grid.cols)
         raise NoPathError(f"no path from cell ({sr}, {sc}) to cell ({tr}, {tc}) ({expanded} cells searched)")
+    if flat:
+        return _kernels.trace_keys(ws.parent, s, t), expanded
     return _kernels.trace_path(ws.parent, s, t, grid.cols), expanded
 
 

@@ -121,6 +121,7 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
     one, so the result exists whenever start and goal are connected. ``heuristic`` is passed to each segment's
     A* (see :func:`planner.astar`).
     """
+    from . import _kernels
     if not isinstance(segments, int) or isinstance(segments, bool) or segments < 1:
         raise PlanningError(f"segments must be a positive integer, got {segments!r}")
     if split not in SPLITS:
@@ -145,6 +146,9 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
         fences = []
     pieces: list[np.ndarray] = []
     used: list[Cell] = []
+    ws = workspace.get(grid.rows * grid.cols)
+    octile = heuristic == "octile" or (heuristic == "auto" and grid.landmarks is None)
+    cost = 0.0  # the pieces' costs: with the (consistent) octile heuristic, each search's exact cost to its goal
     i = 0
     while i < len(waypoints) - 1:
         a = waypoints[i]
@@ -153,8 +157,10 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
         while True:
             b = waypoints[j]
             try:
-                cells, n = _run_astar(grid, a[0] * grid.cols + a[1], b[0] * grid.cols + b[1], heuristic, fence)
+                cells, n = _run_astar(grid, a[0] * grid.cols + a[1], b[0] * grid.cols + b[1], heuristic, fence,
+                                      flat=True)
                 expanded += n
+                cost += float(ws.g[b[0] * grid.cols + b[1]])
                 break
             except NoPathError:
                 if fence is not None:
@@ -167,6 +173,10 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
         if j < len(waypoints) - 1:
             used.append(b)
         i = j
-    joined = join_cells(pieces, grid.cols, workspace.get(grid.rows * grid.cols).parent)
-    return Path(cells=joined, cost=float(step_costs(grid, joined).sum()), expanded=int(expanded),
-                split_points=tuple(used))
+    keys = np.concatenate([pieces[0]] + [p[1:] for p in pieces[1:]])
+    kept = _kernels.erase_loops(keys, ws.parent)
+    cut = kept.size < keys.size
+    joined = _kernels.keys_to_cells(keys[kept] if cut else keys, grid.cols)
+    if cut or not octile:  # (a landmark search may reopen a cell: its goal's g can exceed its path's cost)
+        cost = float(step_costs(grid, joined).sum())
+    return Path(cells=joined, cost=cost, expanded=int(expanded), split_points=tuple(used))

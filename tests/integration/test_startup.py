@@ -40,7 +40,8 @@ def test_a_dispatcher_restarted_on_its_journal_answers_within_the_riders_deadlin
     assert isinstance(ride, schemas.RideAccepted)
     wait_until(lambda: "planner ready" in second.log_text(), 120, "the planner to be ready")
     log = second.log_text()
-    assert log.index("serving site demo") < log.index("planner ready")  # the port opened before the tables
+    # The port opened before the planner's code was loaded (it plans from then on), and that before its tables.
+    assert log.index("serving site demo") < log.index("planning from") < log.index("planner ready")
     wait_until(lambda: site.ended(before, ride.ride_id), 300, "both rides to end")
     assert site.states(before)[-1] == "completed" and site.states(ride.ride_id)[-1] == "completed"
     assert [s for s in site.states(ride.ride_id) if s in ("queued", "assigned")] == ["queued", "assigned"]
