@@ -34,7 +34,7 @@ from dispatcher.launch import child_env, free_port
 from dispatcher.ride_cli import Client, Unavailable
 from schemas import Location
 
-from ._sys_fleet import Site
+from ._sys_fleet import Site, wait_until
 from .dispatcher import OrderClock
 from .report import Section, median
 
@@ -61,11 +61,12 @@ step("Zenoh session open: the router listens")
 from planner import load_course
 from dispatcher import edge, journal, routes
 step("imports after the session (numpy's users: planner, core, traffic, edge)")
-course = load_course("default")
-step("course read (TOML, PNG decoded)")
-book = journal.Journal(sys.argv[1] + "/rides.sqlite")
 args = cli.parser().parse_args(["--cache-dir", sys.argv[1]])
-core = cli.build_core(args, course, time.time(), book)
+cache = cli.table_cache(args)
+course = load_course("default", cache=cache)
+step("course read (TOML; the terrain from the cache; cold: the PNG decoded)")
+book = journal.Journal(sys.argv[1] + "/rides.sqlite")
+core = cli.build_core(args, course, time.time(), book, cache)
 step("planning grid (cache: read; cold: built, scipy.ndimage imported) and the core")
 node = edge.DispatcherNode(links[0], __import__("schemas").Keys("demo"), core, book)
 node._declare("fleet", links[0].session)
@@ -139,6 +140,8 @@ def one_start(cache_args: list[str], timeout: float = 240.0) -> dict[str, float]
             raise RuntimeError("the ride was never ordered")
         planned = got - t0
         planned_cpu = cpu()
+        with contextlib.suppress(TimeoutError):  # the tables may come after the first route
+            wait_until(lambda: "planner ready" in disp.log_text(), timeout, "the planner's tables")
         log = disp.log_text()
         m = re.search(r"planner ready in ([0-9.]+) s", log)
         ready_in = float(m.group(1)) if m else float("nan")

@@ -75,17 +75,22 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def build_core(args, course, now: float, journal):
-    """The dispatcher core over ``journal`` (a dispatcher.journal.Journal) with its planner on ``course``."""
+def table_cache(args):
+    """The planner's table cache of ``--cache-dir`` (None with ``--no-cache``)."""
     from planner.tables import TableCache
 
+    return None if args.no_cache else TableCache(args.cache_dir)
+
+
+def build_core(args, course, now: float, journal, cache=None):
+    """The dispatcher core over ``journal`` (a dispatcher.journal.Journal) with its planner on ``course``, its
+    tables in ``cache`` (a planner.tables.TableCache, or None)."""
     from .core import Config, Dispatcher
     from .routes import RoutePlanner
 
     cfg = Config(site=args.site, dispatcher_id=args.id, speedup=args.speedup, battery_reserve=args.battery_reserve,
                  boarding_s=args.boarding_s, alighting_s=args.alighting_s, grace_s=args.grace_s,
                  settle_s=args.settle_s, traffic=not args.no_traffic, rescue_after_s=args.rescue_after_s)
-    cache = None if args.no_cache else TableCache(args.cache_dir)
     planner = RoutePlanner(course, method=args.planner, segments=args.segments, cache=cache)
     return Dispatcher(cfg, planner, journal.load(), now=now)
 
@@ -171,8 +176,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"fleet-dispatcher: --planner must be one of {', '.join(METHODS)}, got {args.planner!r}",
                   file=sys.stderr)
             return 2
+        cache = table_cache(args)
         try:
-            course = load_course(args.course)
+            course = load_course(args.course, cache=cache)  # (the terrain read from the cache, not the PNG)
         except CourseError as exc:
             print(f"fleet-dispatcher: {exc}", file=sys.stderr)
             return 2
@@ -186,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             return 4
         t0 = time.perf_counter()
         try:
-            core = build_core(args, course, time.time(), journal)
+            core = build_core(args, course, time.time(), journal, cache)
         except JournalError as exc:
             print(f"fleet-dispatcher: {exc}", file=sys.stderr)
             return 4

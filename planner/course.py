@@ -13,6 +13,7 @@ Frames (see also ``docs/architecture.md``):
 from __future__ import annotations
 
 import difflib
+import hashlib
 import math
 import re
 import tomllib
@@ -22,7 +23,6 @@ from pathlib import Path as FsPath
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from .errors import CourseError, UnknownPlaceError
 from .geo import GeoReference
@@ -311,13 +311,40 @@ def resolve_course_path(name_or_path: str | FsPath) -> FsPath:
     return path
 
 
-def load_course(name_or_path: str | FsPath) -> Course:
+def _decode_terrain(image_path: FsPath, terrains: list[Terrain]) -> np.ndarray:
+    """The terrain class id (uint8) of every pixel of the map image; CourseError for a colour of no class."""
+    from PIL import Image  # (a dispatcher reading the terrain from its table cache needs none of it)
+
+    colors = [t.color for t in terrains]
+    try:
+        with Image.open(image_path) as im:
+            rgb = np.asarray(im.convert("RGB"))
+    except (OSError, ValueError) as exc:
+        raise CourseError(f"{image_path}: cannot read the map image: {exc}") from None
+    packed = (rgb[..., 0].astype(np.int64) << 16) | (rgb[..., 1].astype(np.int64) << 8) | rgb[..., 2]
+    keys = np.array([(r << 16) | (g << 8) | b for (r, g, b) in colors], dtype=np.int64)
+    order = np.argsort(keys)
+    idx = np.searchsorted(keys[order], packed)
+    idx = np.clip(idx, 0, len(keys) - 1)
+    ok = keys[order][idx] == packed
+    if not ok.all():
+        r, c = np.argwhere(~ok)[0]
+        px = tuple(int(v) for v in rgb[r, c])
+        raise CourseError(f"{image_path}: unknown colour #{px[0]:02x}{px[1]:02x}{px[2]:02x} at pixel ({r}, {c}); "
+                          f"known colours: {', '.join(f'{t.name}=#{t.color[0]:02x}{t.color[1]:02x}{t.color[2]:02x}' for t in terrains)}")
+    return np.array([t.id for t in terrains], dtype=np.uint8)[order][idx]
+
+
+def load_course(name_or_path: str | FsPath, cache=None) -> Course:
     """Load a built-in course by name (``"default"``, ``"paper-75x120"``, ``"crescent-hill"``) or a course TOML by
-    path."""
+    path. With ``cache`` (a planner.tables.TableCache) the terrain grid decoded from the map image is kept there,
+    keyed by the TOML's and the image's bytes (and this module's code): a later load reads it back instead of
+    decoding the image (a dispatcher's start-up)."""
     path = resolve_course_path(name_or_path)
     where = str(path)
     try:
-        meta = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        meta = tomllib.loads(text)
     except (OSError, UnicodeDecodeError) as exc:
         raise CourseError(f"{where}: cannot read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
@@ -354,23 +381,23 @@ def load_course(name_or_path: str | FsPath) -> Course:
     if len(set(colors)) != len(colors):
         raise CourseError(f"{where}: two terrain classes share a colour")
     image_path = path.parent / image_name
-    try:
-        with Image.open(image_path) as im:
-            rgb = np.asarray(im.convert("RGB"))
-    except (OSError, ValueError) as exc:
-        raise CourseError(f"{image_path}: cannot read the map image: {exc}") from None
-    packed = (rgb[..., 0].astype(np.int64) << 16) | (rgb[..., 1].astype(np.int64) << 8) | rgb[..., 2]
-    keys = np.array([(r << 16) | (g << 8) | b for (r, g, b) in colors], dtype=np.int64)
-    order = np.argsort(keys)
-    idx = np.searchsorted(keys[order], packed)
-    idx = np.clip(idx, 0, len(keys) - 1)
-    ok = keys[order][idx] == packed
-    if not ok.all():
-        r, c = np.argwhere(~ok)[0]
-        px = tuple(int(v) for v in rgb[r, c])
-        raise CourseError(f"{image_path}: unknown colour #{px[0]:02x}{px[1]:02x}{px[2]:02x} at pixel ({r}, {c}); "
-                          f"known colours: {', '.join(f'{t.name}=#{t.color[0]:02x}{t.color[1]:02x}{t.color[2]:02x}' for t in terrains)}")
-    ids = np.array([t.id for t in terrains], dtype=np.uint8)[order][idx]
+    key = None
+    ids = None
+    if cache is not None:
+        try:
+            digest = hashlib.sha256(text.encode())
+            digest.update(image_path.read_bytes())
+            digest.update(FsPath(__file__).read_bytes())
+            key = digest.hexdigest()[:32]
+        except OSError as exc:
+            raise CourseError(f"{image_path}: cannot read the map image: {exc}") from None
+        cached = cache.load("terrain", key)
+        if cached is not None:
+            ids = cached["ids"]
+    if ids is None:
+        ids = _decode_terrain(image_path, terrains)
+        if cache is not None:
+            cache.store("terrain", key, {"ids": ids})
     rows = ids.shape[0]
     places = {}
     for pname, p in meta.get("places", {}).items():
@@ -419,6 +446,8 @@ def save_course(course: Course, toml_path: str | FsPath) -> FsPath:
     lut = np.zeros((256, 3), dtype=np.uint8)
     for t in course.terrains:
         lut[t.id] = t.color
+    from PIL import Image
+
     Image.fromarray(lut[course.terrain]).save(image_path, optimize=True)
     lines = [
         "# fairway course map: the PNG holds one pixel per cell, coloured by terrain class.",

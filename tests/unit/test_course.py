@@ -48,6 +48,26 @@ def test_save_and_load_round_trip(tmp_path):
     assert np.array_equal(back.cost, course.cost)
 
 
+def test_the_terrain_is_read_back_from_a_table_cache_and_a_changed_map_is_decoded_again(tmp_path):
+    """A dispatcher reads a course's terrain from its table cache instead of decoding the PNG; the key is the
+    files' bytes, so an edited map image (or TOML) is decoded again, never served stale."""
+    from planner.tables import TableCache
+
+    course = small_course()
+    save_course(course, tmp_path / "small.toml")
+    cache = TableCache(tmp_path / "cache")
+    first = load_course(tmp_path / "small.toml", cache=cache)
+    again = load_course(tmp_path / "small.toml", cache=cache)
+    assert (cache.misses, cache.hits) == (1, 1)
+    assert np.array_equal(again.terrain, course.terrain) and again.terrain.dtype == first.terrain.dtype
+    image = np.asarray(Image.open(tmp_path / "small.png").convert("RGB")).copy()
+    image[0, 0] = TERRAINS[2].color  # a pixel of water where there was grass
+    Image.fromarray(image).save(tmp_path / "small.png")
+    edited = load_course(tmp_path / "small.toml", cache=cache)
+    assert (cache.misses, cache.hits) == (2, 1)
+    assert edited.terrain[0, 0] == 2 and np.array_equal(edited.terrain[1:], course.terrain[1:])
+
+
 def test_builtin_courses_load():
     default = load_course("default")
     assert default.cols >= 1000 and default.rows >= 700
