@@ -80,7 +80,7 @@ class OrderExecutor:
         self.pending: Order | None = None  # an update that arrived during a stop, applied when the stop ends
         self.pending_origin: float | None = None
         self.sched_origin: float | None = None  # executor time of the current order's schedule time 0
-        self.late_s = 0.0  # how far behind its schedule the cart passed its last waypoint, or is on the next (s)
+        self.late_s = 0.0  # how far behind its schedule the cart passed its last waypoint (s; < 0 = early)
         self._passed = -1
         self.suspended: str | None = None  # why the order is held until the dispatcher sends an update
         self.aboard: str | None = None  # the ride whose rider is in the cart (boarded at a pickup, until set down)
@@ -291,10 +291,6 @@ class OrderExecutor:
             self.vehicle.set_speed_limit(None)
             return
         due = self.sched_origin + order.schedule[j]
-        if now - due > self.late_s:
-            # Past the time planned for the next waypoint and not there yet: that late at least (a cart that cannot
-            # reach its waypoint, e.g. circling it, falls ever further behind and the dispatcher replans it).
-            self.late_s = now - due
         p = self.vehicle.pose()
         dist = float(np.hypot(order.waypoints[j][0] - p.x, order.waypoints[j][1] - p.y))
         spare = due - now

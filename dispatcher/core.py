@@ -1199,10 +1199,6 @@ class Dispatcher:
         # stop short, an order held at its start, no traffic) keeps the earlier promise, or is given one at an
         # unhindered 4.5 m/s, so that a ride held up before its pickup still has a deadline (_watch_rides).
         promise = built.get("pickup_at_ts")
-        if promise is not None and rec.pickup_at_ts is not None and rec.pickup_index is not None:
-            # A replan keeps the ride's first promise: a cart replanned again and again (blocked, late) must still
-            # reach its deadline, or the ride goes to another cart (_watch_rides).
-            promise = min(promise, rec.pickup_at_ts)
         if promise is None and rec.pickup_index is not None and self.traffic is not None:
             promise = rec.pickup_at_ts
             if promise is None:

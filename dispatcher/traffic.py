@@ -40,8 +40,6 @@ log = logging.getLogger(__name__)
 TURN_RADIUS_M = 2.4  # the simulated cart's turning radius at full lock (wheelbase 1.65 m, 0.6 rad)
 SWEEP_RADIUS_M = TURN_RADIUS_M + 0.3  # the circle kept clear while it turns (pure pursuit swings out a little)
 TURN_AHEAD_M = 2.0  # how far on along its heading a cart turning round at a stop may run before it comes round
-BOTH_SIDES_DEG = 120.0  # a turn sharper than this is kept clear on both sides (was 160: in a dense run a cart turning
-# round after a stop at the clubhouse, one side kept clear, came 2.82 m from a cart waiting beside it)
 
 
 @dataclass
@@ -299,31 +297,6 @@ def make_way_spots(planner, xy: tuple[float, float], route: np.ndarray, avoid: l
     return chosen + [cell for _d, cell in others if cell not in chosen][::3][:far]
 
 
-def reversal_stops(wp: np.ndarray, stops: list[dict], min_turn_deg: float = 120.0) -> list[dict]:
-    """``wait`` stops (no dwell) at the waypoints where a route turns back on itself by more than
-    ``min_turn_deg`` between stops (course metres in, waypoint indices out), one per turn."""
-    pts = np.asarray(wp, dtype=float).reshape(-1, 2)
-    if len(pts) < 3:
-        return []
-    have = {int(st["index"]) for st in stops}
-    d = np.diff(pts, axis=0)
-    n = np.hypot(d[:, 0], d[:, 1])
-    out: list[dict] = []
-    last = -10
-    limit = math.cos(math.radians(min_turn_deg))
-    for i in range(1, len(pts) - 1):
-        # the heading over 3 m in, against the heading over 3 m out (robust to a rounded corner's small steps)
-        a, b = max(i - 2, 0), min(i + 2, len(pts) - 1)
-        vin, vout = pts[i] - pts[a], pts[b] - pts[i]
-        nin, nout = float(np.hypot(*vin)), float(np.hypot(*vout))
-        if nin < 1e-6 or nout < 1e-6 or n[i - 1] < 1e-6:
-            continue
-        if float(np.dot(vin, vout)) / (nin * nout) < limit and i - last > 4 and i not in have:
-            out.append({"index": i, "action": "wait", "dwell_s": 0.0})
-            last = i
-    return out
-
-
 def blocked_grid(planner, obstacles: list[tuple[float, float]], radius_m: float, keep: list[tuple[int, int]],
                  corridors: list[np.ndarray] = (), corridor_factor: float = 4.0,
                  window: tuple[int, int, int, int] | None = None):
@@ -431,8 +404,8 @@ def _signed_turn(heading: float, here, there) -> float | None:
 
 def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]]:
     """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
-    turns to, one turning radius off its heading; both sides when the turn is sharper than BOTH_SIDES_DEG."""
-    sides = [1.0, -1.0] if abs(turn) > math.radians(BOTH_SIDES_DEG) else [math.copysign(1.0, turn)]
+    turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
+    sides = [1.0, -1.0] if abs(turn) > math.radians(160) else [math.copysign(1.0, turn)]
     out = []
     for side in sides:
         for ahead in (0.0, TURN_AHEAD_M):  # pure pursuit runs on a little before it comes round: a second circle
@@ -640,16 +613,10 @@ class TrafficPolicy:
     def with_turn(self, cart, wp: np.ndarray, stops: list[dict]) -> list[dict]:
         """Allow in the timing for turning round: at the start when the cart faces away from its route, and at a
         stop where the route doubles back. At full lock and a crawl a U-turn takes about 10 simulated seconds.
-        Modelled as "turn" dwells, which shape the schedule but are not sent to the cart as stops. A route that
-        doubles back between stops (a repair that backs out of a dead end) gets a ``wait`` stop there first, so
-        that the cart comes to rest and turns round as at any stop (driven through at speed, a simulated cart
-        circled such a point for 340 s in a dense run, its reservation long past: another cart was planned
-        through it)."""
+        Modelled as "turn" dwells, which shape the schedule but are not sent to the cart as stops."""
         extra = []
         heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
         pts = np.asarray(wp, dtype=float)
-        stops = [*stops, *reversal_stops(pts, stops)]
-        stops.sort(key=lambda st: (int(st["index"]), st["action"] == "wait"))
         if heading is not None and len(pts) >= 2:
             turn = _signed_turn(heading, pts[0], pts[min(3, len(pts) - 1)])
             if turn is not None and abs(turn) > math.radians(45):

@@ -233,37 +233,3 @@ def test_an_update_on_a_route_that_doubles_back_keeps_the_pickup():
     assert s.ex.last_action == "pickup" and s.vehicle.y == pytest.approx(40.0, abs=1.0)
     assert s.run(200, until=lambda s: s.ex.status == "completed")
     assert s.ex.stops_done == 2
-
-
-def test_a_cart_that_cannot_reach_its_next_waypoint_reports_ever_later():
-    s = Sim()
-    times = tuple(float(i) for i in range(len(LINE)))  # 5 m a second: roughly what it can drive
-    s.ex.receive(order("o1", 0, schedule=times), s.now, sched_origin=0.0)
-    s.run(3)
-    s.vehicle.step = lambda dt: None  # stuck (or circling a point it cannot reach)
-    s.run(20)
-    first = s.ex.late_s
-    s.run(20)
-    assert first > 10.0 and s.ex.late_s == pytest.approx(first + 20.0, abs=0.5), (first, s.ex.late_s)
-
-
-def test_a_route_that_turns_back_between_stops_is_driven_when_it_has_a_wait_there():
-    """A repaired route that backs out of a dead end: 40 m east, then back west. With the dispatcher's wait stop at
-    the tip (dispatcher.traffic.reversal_stops) the cart comes to rest there and turns round."""
-    from dispatcher.traffic import reversal_stops
-
-    out = [(float(x), 0.0) for x in range(0, 42, 2)]
-    back = [(float(x), 0.0) for x in range(38, -42, -2)]
-    route = tuple(out + back)
-    waits = reversal_stops(np.array(route), [])
-    assert [w["index"] for w in waits] == [len(out) - 1]
-    s = Sim()
-    stops = (Stop(index=len(out) - 1, action="wait"), Stop(index=len(route) - 1, action="dropoff"))
-    s.ex.receive(order("o1", 0, waypoints=route, stops=stops), s.now)
-    assert s.run(200, until=lambda s: s.ex.status == "completed"), (s.vehicle.x, s.vehicle.y, s.ex.waypoint_index)
-    assert s.vehicle.x == pytest.approx(-40.0, abs=1.0) and s.now < 60.0
-    # without it the simulated cart circles the tip and never goes on (what a dense run showed)
-    s = Sim()
-    s.ex.receive(order("o1", 0, waypoints=route, stops=stops[1:]), s.now)
-    assert not s.run(200, until=lambda s: s.ex.status == "completed")
-    assert s.ex.waypoint_index == len(out) and abs(s.vehicle.x - 40.0) < 5.0

@@ -118,4 +118,3 @@ def test_two_carts_standing_too_close_can_pull_away_from_each_other_but_not_into
     assert m.close_behind("me", sideways) == ("idle",)
     # turning round towards it on the way out is not leading away
     assert m.close_behind("me", sideways, {0: [((1.5, 0.0), 2.4)]}) == ()
-
