@@ -96,7 +96,7 @@ class Controls:
         if self.cart_path_only or self._closed():
             self.core.planner.use_grid(self._grid(self.cart_path_only, self._closed()))
             self._grid_changed()
-        if self.restricted or self.areas or self.out or self.paused:
+        if self.areas or self.cart_path_only or self.out or self.paused:
             self.core.notice(now, "info", "operator controls restored from the journal: " + self.summary())
 
     def message(self) -> ControlsMsg:
@@ -119,12 +119,10 @@ class Controls:
             parts.append("out of service: " + ", ".join(sorted(self.out)))
         return "; ".join(parts) or "none"
 
-    @property
-    def restricted(self) -> bool:
-        return self.cart_path_only or bool(self._closed())
-
-    def _closed(self) -> tuple:
-        return tuple(np.asarray(a.polygon, dtype=float) for a in self.areas.values() if a.kind == "closed")
+    def _closed(self, without: str | None = None) -> tuple:
+        """The closed areas' polygons (course metres), but the one called ``without``."""
+        return tuple(np.asarray(a.polygon, dtype=float) for a in self.areas.values()
+                     if a.kind == "closed" and a.area_id != without)
 
     def slow_zones(self) -> list[tuple[np.ndarray, float]]:
         """(polygon in course metres, max m/s) of every slow zone."""
@@ -138,11 +136,6 @@ class Controls:
         if not zones or len(waypoints) == 0:
             return ()
         return speed_caps(np.asarray(waypoints, dtype=float).reshape(-1, 2), zones, margin_m=SLOW_MARGIN_M)
-
-    def speed_limit_at(self, xy) -> float | None:
-        """The lowest slow-zone limit (m/s) at course metres ``xy``, or None."""
-        lims = [v for poly, v in self.slow_zones() if covers([xy], poly)[0]]
-        return min(lims) if lims else None
 
     def in_service(self, cart_id: str) -> bool:
         return cart_id not in self.out
@@ -224,31 +217,27 @@ class Controls:
         if cart.cart_id in self.out:
             return f"{cart.cart_id} was already out of service ({self.out[cart.cart_id]})", None
         self.out[cart.cart_id] = msg.reason or "out of service"
-        return f"{cart.cart_id} is out of service: " + self._take_out(cart, now, to_barn=False), None
+        return f"{cart.cart_id} is out of service: " + self._take_out(cart, now, to_barn=False)[0], None
 
-    def _take_out(self, cart, now: float, to_barn: bool) -> str:
-        """Start taking one cart out of service; what happens, in words."""
+    def _take_out(self, cart, now: float, to_barn: bool) -> tuple[str, bool]:
+        """Start taking one cart out of service: what happens, in words, and whether it finishes a ride first."""
         core = self.core
         ride = core.rides.get(cart.ride_id) if cart.task == "ride" and cart.ride_id else None
         where = "drives to the barn" if to_barn else "parks clear of the paths"
         if ride is not None and ride.open:
             if ride.state in ABOARD:
-                return f"it delivers {ride.ride_id} (rider aboard) first, then {where}"
+                return f"it delivers {ride.ride_id} (rider aboard) first, then {where}", True
             if to_barn:
-                return f"it picks up and delivers {ride.ride_id} first, then {where}"
+                return f"it picks up and delivers {ride.ride_id} first, then {where}", True
             core._stand_down(cart.cart_id, now)
-            ride.cart_id = None
-            ride.eta_s = None
-            core._count("rides_requeued")
-            core._transition(ride, "queued", now, reason=f"{cart.cart_id} was taken out of service before the "
-                             "pickup")
-            return f"{ride.ride_id} goes to another cart (it keeps its place in the queue); it {where}"
+            core._requeue(ride, now, f"{cart.cart_id} was taken out of service before the pickup")
+            return f"{ride.ride_id} goes to another cart (it keeps its place in the queue); it {where}", False
         if cart.task == "charge":
-            return "it finishes charging and stays at its charger"
+            return "it finishes charging and stays at its charger", False
         if not cart.online:
-            return f"it is offline; once back it {where}"
+            return f"it is offline; once back it {where}", False
         self._park_tried.pop(cart.cart_id, None)
-        return f"it {where} now"
+        return f"it {where} now", False
 
     def _in_service(self, msg, now):
         cart = self._cart(msg.cart_id)
@@ -265,8 +254,8 @@ class Controls:
             if cart.cart_id in self.out:
                 continue
             self.out[cart.cart_id] = RECALL
-            what = self._take_out(cart, now, to_barn=True)
-            (finishing if "first" in what else now_going).append(cart.cart_id)
+            _what, first = self._take_out(cart, now, to_barn=True)
+            (finishing if first else now_going).append(cart.cart_id)
         waiting = sum(1 for r in self.core.open_rides.values() if r.state == "queued")
         return (f"dispatch paused; {len(now_going)} carts drive to the barn now"
                 + (f", {len(finishing)} after the ride they are on ({', '.join(finishing)})" if finishing else "")
@@ -353,9 +342,7 @@ class Controls:
         if area is None:
             raise Refusal(f"no area {msg.area_id!r} (areas: {', '.join(self.areas) or 'none'})", "refused")
         if area.kind == "closed":
-            rest = tuple(np.asarray(a.polygon, dtype=float) for a in self.areas.values()
-                         if a.kind == "closed" and a.area_id != area.area_id)
-            self._restrict(self.cart_path_only, rest, now, "")
+            self._restrict(self.cart_path_only, self._closed(without=area.area_id), now, "")
         del self.areas[area.area_id]
         return f"{area.area_id} lifted" + (" (carts already under way keep their slower timing)"
                                            if area.kind == "slow" else ""), None
@@ -397,22 +384,13 @@ class Controls:
             core.notice(now, "info", f"{ride.ride_id}'s {'pickup' if attr == 'pickup_xy' else 'drop-off'} moved "
                         f"{dist:.0f} m onto ground carts may use ({what or 'restrictions lifted'})")
         if grid is not planner.base:
-            self._mark_orders(lambda wp: ~self._allowed_points(wp), standing=True)
+            self._mark_orders(lambda wp: ~planner.allowed_points(wp), standing=True)
 
     def _grid_changed(self) -> None:
         core = self.core
         core._route_cache.clear()
         if core.traffic is not None:
             core.traffic.grid_changed()
-
-    def _allowed_points(self, wp: np.ndarray) -> np.ndarray:
-        planner = self.core.planner
-        rows, cols = self.core.course.xy_to_cell(wp[:, 0], wp[:, 1])
-        grid = planner.grid.grid
-        inside = (rows >= 0) & (rows < grid.rows) & (cols >= 0) & (cols < grid.cols)
-        ok = np.zeros(len(wp), dtype=bool)
-        ok[inside] = grid.components[rows[inside], cols[inside]] == planner.grid.main_component
-        return ok
 
     def _mark_orders(self, hits, standing: bool = False) -> int:
         """Mark for replanning every cart whose active order's way ahead has a waypoint where ``hits`` (a

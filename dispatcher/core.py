@@ -1341,10 +1341,7 @@ class Dispatcher:
                        and math.dist(cart.xy, self._pickup_xy(ride)) <= NEAR_PICKUP_M)
         if ride.state in ("assigned", "to_pickup") and not near_pickup:
             self._release_cart(cart.cart_id, now, cancel=False)
-            ride.cart_id = None
-            ride.eta_s = None
-            self._count("rides_requeued")
-            self._transition(ride, "queued", now, reason=f"{cart.cart_id} {why} before the pickup")
+            self._requeue(ride, now, f"{cart.cart_id} {why} before the pickup")
             return
         if ride.state not in (*ABOARD, "assigned", "to_pickup"):
             self._release_cart(cart.cart_id, now, cancel=False)
@@ -1371,6 +1368,13 @@ class Dispatcher:
         ride.rescue_after_ts = now + wait
         self._match_at = min(self._match_at, ride.rescue_after_ts)
         self._transition(ride, "stranded", now, reason=f"{cart.cart_id} {why} {aboard}")
+
+    def _requeue(self, ride: Ride, now: float, reason: str) -> None:
+        """A ride not yet picked up goes back to the queue, keeping its place (its cart was taken off it)."""
+        ride.cart_id = None
+        ride.eta_s = None
+        self._count("rides_requeued")
+        self._transition(ride, "queued", now, reason=reason)
 
     def _resolve_incident(self, iid: str, now: float, text: str) -> None:
         inc = self.incidents.get(iid)
@@ -1420,10 +1424,7 @@ class Dispatcher:
                     self._notice(now, "warning", f"{ride.ride_id}: {late}; giving the ride to another cart")
                     self._release_cart(cart.cart_id, now, cancel=cart.online)
                     self._back_off((ride.ride_id, cart.cart_id), RouteError(late), now, 10 * self.cfg.retry_s)
-                    ride.cart_id = None
-                    ride.eta_s = None
-                    self._count("rides_requeued")
-                    self._transition(ride, "queued", now, reason=late)
+                    self._requeue(ride, now, late)
                 continue
             if ride.overdue == ride.state:
                 continue

@@ -26,9 +26,9 @@ import sys
 import schemas
 from cart_agent.zenoh_session import SessionError, open_session
 from schemas import OpsCommand, OpsResult
-from schemas.transport import TransportConfigError, session_settings
+from schemas.transport import TransportConfigError
 
-from .ride_cli import RETRY, Client, Refused, Unavailable, seconds
+from .ride_cli import RETRY, Client, Refused, Unavailable, add_site_options, site_settings
 from .words import controls_text
 
 SPEED_UNITS = {"m/s": 1.0, "mps": 1.0, "km/h": 1 / 3.6, "kmh": 1 / 3.6, "kph": 1 / 3.6, "mph": 0.44704}
@@ -83,12 +83,7 @@ def parser() -> argparse.ArgumentParser:
                                 epilog="Every command is journaled by the dispatcher and stays in force across its "
                                 "restarts until undone. Corners: X,Y in course metres (x east, y north from the "
                                 "map's bottom-left corner) or geo:LAT,LON in degrees.")
-    p.add_argument("--site", default="demo", help="site name used in every key (default demo)")
-    p.add_argument("--connect", action="append", help="router endpoint (default tcp/127.0.0.1:7447, or the "
-                   "endpoints of --zenoh-config)")
-    p.add_argument("--zenoh-config", help="a Zenoh JSON5 client config (TLS, operator credentials)")
-    p.add_argument("--timeout", type=seconds, default=5.0, help="seconds to wait for the dispatcher (default 5)")
-    p.add_argument("--json", action="store_true", help="print the reply as JSON")
+    add_site_options(p)
     p.add_argument("--as", dest="operator", help="your name, journaled with the command")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="{" + ",".join(COMMANDS) + "}")
     reason = argparse.ArgumentParser(add_help=False)
@@ -150,9 +145,7 @@ def main(argv: list[str] | None = None) -> int:
             break
     args = parser().parse_args(argv)
     try:
-        schemas.check_id(args.site, "site")
-        connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
-        settings = session_settings("client", connect=connect, lease_ms=None, from_file=bool(args.zenoh_config))
+        settings = site_settings(args)
         msg = build(args)
     except (Usage, TransportConfigError, schemas.SchemaError) as exc:
         print(f"fleet-ops: {exc}", file=sys.stderr)

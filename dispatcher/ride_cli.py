@@ -377,15 +377,28 @@ def follow(client: Client, ride_id: str, quiet_s: float = 30.0, grace_s: float =
         follower.undeclare()
 
 
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fleet-ride", description="Request, follow and cancel golf-cart rides.",
-                                epilog=f"Locations: {schemas.LOCATION_FORMS}.")
+def add_site_options(p: argparse.ArgumentParser) -> None:
+    """The options every site client takes (fleet-ride, fleet-ops): which site, how to reach it, how long to wait."""
     p.add_argument("--site", default="demo", help="site name used in every key (default demo)")
     p.add_argument("--connect", action="append", help="router endpoint (default tcp/127.0.0.1:7447, or the "
                    "endpoints of --zenoh-config)")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 client config (TLS, credentials)")
     p.add_argument("--timeout", type=seconds, default=5.0, help="seconds to wait for the dispatcher (default 5)")
     p.add_argument("--json", action="store_true", help="print replies as JSON")
+
+
+def site_settings(args) -> list:
+    """The Zenoh client settings for the options of :func:`add_site_options` (raises SchemaError for a bad site id,
+    TransportConfigError for bad endpoints)."""
+    schemas.check_id(args.site, "site")
+    connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+    return session_settings("client", connect=connect, lease_ms=None, from_file=bool(args.zenoh_config))
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleet-ride", description="Request, follow and cancel golf-cart rides.",
+                                epilog=f"Locations: {schemas.LOCATION_FORMS}.")
+    add_site_options(p)
     p.add_argument("--secrets", type=Path, default=None, help="where the secrets of your rides are kept (default "
                    "$XDG_STATE_HOME/fairway/ride-secrets.json)")
     ops = argparse.ArgumentParser(add_help=False)
@@ -420,9 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(schemas.location_argv(argv, ("--from", "--to", "--at")))
     pickup = dropoff = at = None
     try:
-        schemas.check_id(args.site, "site")
-        connect = args.connect or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
-        settings = session_settings("client", connect=connect, lease_ms=None, from_file=bool(args.zenoh_config))
+        settings = site_settings(args)
         if args.cmd == "request":
             pickup, dropoff = typed_location(args.pickup, "--from"), typed_location(args.dropoff, "--to")
         if args.cmd == "fleet" and args.at:

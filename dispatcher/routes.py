@@ -97,17 +97,23 @@ class RoutePlanner:
         # under way here if it needs the module first).
         for module in SCIPY_MODULES:
             importlib.import_module(module)
-        grid = self.grid.grid
+        # The tables are the course's own, also when the operator's restrictions are in force (restored from the
+        # journal before the warm-up starts): a restricted grid borrows the landmark bounds, which stay admissible.
+        base = self.base
+        grid = base.grid
         try:
             if landmarks and not self._stopping.is_set():
                 grid.prepare_landmarks(landmarks, cache=self.cache)
+                restricted = self.grid
+                if restricted is not base:
+                    restricted.grid.landmarks = grid.landmarks
                 log.info("planner: landmark heuristic ready (%.1f s)", time.perf_counter() - t0)
             if self.method == "guided" and not self._stopping.is_set():
                 grid.block_graph(default_block_size(grid), cache=self.cache)
                 log.info("planner: block graph ready (%.1f s)", time.perf_counter() - t0)
             names = sorted(self.course.places)
             if names and not self._stopping.is_set():  # loads the kernels of the method (the guided split's)
-                self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]))
+                self._trial_route(base.cell_of(names[0]), base.cell_of(names[-1]))
         except Exception:  # never leave the dispatcher without planning: it falls back to exact A*
             log.exception("planner: preparing the tables failed; routes are planned by exact A*")
             self.method = "exact"
@@ -135,7 +141,7 @@ class RoutePlanner:
         t0 = time.perf_counter()
         names = sorted(self.course.places)
         if names:
-            self._trial_route(self.grid.cell_of(names[0]), self.grid.cell_of(names[-1]), "exact")
+            self._trial_route(self.base.cell_of(names[0]), self.base.cell_of(names[-1]), "exact")
         # The kernels of the first assignment a trial route may not need (a travel-time field, a jog dropped), on a
         # grid of a few cells: their machine code is the same for any grid.
         tiny = CostGrid(np.ones((3, 3)))
@@ -169,7 +175,7 @@ class RoutePlanner:
         from .traffic import TrafficManager  # (a trial manager of its own: the core's is not touched here)
 
         try:
-            route = self._plan(a, b, None, method or self.method)  # (with the tables, though ready is not set yet)
+            route = self._plan(a, b, self.base, method or self.method)  # (the course's tables; ready or not yet)
         except RouteError as exc:
             log.warning("planner: the trial route from the first place to the last failed: %s", exc)
             return
@@ -209,6 +215,16 @@ class RoutePlanner:
     def allowed(self, cell: tuple[int, int]) -> bool:
         """Whether a cart may be at ``cell`` under the restrictions in force."""
         return self.allowed_on(self.grid, cell)
+
+    def allowed_points(self, xy: np.ndarray) -> np.ndarray:
+        """Mask of the (N, 2) points (course metres) a cart may be at under the restrictions in force."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        rows, cols = self.course.xy_to_cell(xy[:, 0], xy[:, 1])
+        grid = self.grid.grid
+        inside = (rows >= 0) & (rows < grid.rows) & (cols >= 0) & (cols < grid.cols)
+        ok = np.zeros(len(xy), dtype=bool)
+        ok[inside] = grid.components[rows[inside], cols[inside]] == self.grid.main_component
+        return ok
 
     def allowed_near(self, cell: tuple[int, int], grid=None) -> tuple[tuple[int, int], float]:
         """The cell a cart may use nearest to ``cell`` (on ``grid``, default the one in force), and how far it is in

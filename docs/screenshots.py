@@ -26,6 +26,7 @@ import functools
 import re
 import shutil
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -314,8 +315,6 @@ def operator_controls(proc: Process) -> None:
     closed for repair (150 m from any place, so no ride is left without its pickup or drop-off: a closure round
     the halfway hut was refused while a rider was on the way there) and a slow zone round the clubhouse (default
     course, course metres), so the view shows both."""
-    import subprocess
-
     m = re.search(r"site router on (tcp/127\.0\.0\.1:\d+)", proc.log_text())
     if m is None:
         log("operator controls: no router endpoint in the demo's log; the view shows none")

@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -56,8 +57,6 @@ class Orders:
         except schemas.SchemaError:
             return
         if isinstance(msg, schemas.Order) and not msg.cancel:
-            import time
-
             with self.lock:
                 self.seen.append((time.time(), msg))
 
@@ -107,12 +106,13 @@ def test_out_of_service_pause_closed_area_recall_and_a_restart(procs, port, tmp_
     course = load_course("default")
     hx, hy = course.cell_to_xy(*course.places["halfway-hut"].cell)
     square = [(hx - 40, hy - 40), (hx + 40, hy - 40), (hx + 40, hy + 40), (hx - 40, hy + 40)]  # 41 m to open ground
-    t_closed = __import__("time").time()
+    t_closed = time.time()
     out = ops(site, "close-area", *[f"{x:.1f},{y:.1f}" for x, y in square], "--name", "hut works")
     assert out.returncode == 0 and "area-1 is closed" in out.stdout, out.stdout + out.stderr
     poly = np.array(square)
     wait_until(lambda: (p := site.probe.last_pose("cart-03")) is not None and not covers([(p.x, p.y)], poly, 1.0)[0],
                120, "cart-03 to be led out of the closed area")
+    t_led_out = time.time()
     inside = ride_cli(site, "request", "--from", f"{hx:.1f},{hy:.1f}", "--to", "tee-1")
     assert inside.returncode == 1 and "area-1 (hut works) is closed" in inside.stderr, inside.stderr
     across = site.request("tee-4", "tee-5", "ops-2").ride_id  # their shortest route passes the hut
@@ -125,7 +125,7 @@ def test_out_of_service_pause_closed_area_recall_and_a_restart(procs, port, tmp_
         first_out = int(np.argmin(inside)) if not inside.all() else len(inside)
         assert not inside[first_out:].any(), f"order {o.order_id} enters the closed area"
     for cid in ("cart-01", "cart-02", "cart-03"):
-        xy = poses_since(site, cid, t_closed + 30.0 / SPEEDUP * 20)  # once led out, nobody goes back in
+        xy = poses_since(site, cid, t_led_out)  # once cart-03 is out, no cart is inside
         assert not covers(xy[:, :2], poly, 0.0).any(), f"{cid} drove into the closed area"
 
     # a restart of the dispatcher (kill -9) keeps the standing orders
@@ -158,7 +158,7 @@ def test_out_of_service_pause_closed_area_recall_and_a_restart(procs, port, tmp_
     zone = [(cx - 60, cy - 60), (cx + 60, cy - 60), (cx + 60, cy + 60), (cx - 60, cy + 60)]
     out = ops(site, "slow-zone", *[f"{x:.1f},{y:.1f}" for x, y in zone], "--max-speed", "9km/h", "--name", "clubhouse")
     assert out.returncode == 0 and "area-2: at most 2.5 m/s" in out.stdout, out.stdout + out.stderr
-    t_slow = __import__("time").time()
+    t_slow = time.time()
     ride = site.request("clubhouse", "tee-3", "ops-3").ride_id
     wait_until(lambda: site.ended(ride), 240, "a ride out of the slow zone to end")
     assert site.states(ride)[-1] == "completed"
@@ -198,8 +198,6 @@ def test_cart_path_only_on_the_real_course_keeps_every_route_and_cart_on_the_pat
 
     out = ops(site, "cart-path-only", "on", "--reason", "wet course")
     assert out.returncode == 0 and "CART-PATH-ONLY" in out.stdout, out.stdout + out.stderr
-    import time
-
     t_on = time.time()
     back = site.request("green-1", "tee-4", "cpo-1").ride_id
     wait_until(lambda: site.ended(back), 300, "the ride back to end")

@@ -243,3 +243,20 @@ def test_a_slow_zone_caps_the_speed_inside_and_the_route_is_timed_with_it():
     assert order.speed_caps and all(cap == 2.0 for _a, _b, cap in order.speed_caps)
     assert max(late) < 2.0, f"the cart ran {max(late):.1f} s behind its schedule: it was timed without the zone"
     assert not f.ops("lift_area", area_id="area-1").controls.areas
+
+
+def test_the_planners_tables_are_the_courses_own_when_a_restart_restores_restrictions():
+    # A restarted dispatcher applies the journal's closed area before its planner's warm-up: the tables (landmarks)
+    # must still be built on the course's own grid, and the restricted grid in force borrows them.
+    from dispatcher.routes import RoutePlanner
+    from planner.restrictions import restrictions
+
+    from .fleet_sim import course
+
+    rp = RoutePlanner(course(), method="exact")
+    rp.use_grid(rp.restricted_grid(*restrictions(rp.course, False, (np.array(NORTH_MIDDLE),))))
+    rp.prepare(landmarks=2, places=False, code=False)
+    assert rp.base.grid.landmarks is not None, "the landmarks were built on the restricted grid"
+    assert rp.grid.grid.landmarks is rp.base.grid.landmarks
+    rp.use_grid(rp.base)  # lifted: the course's grid has its tables
+    assert rp.grid.grid.landmarks is not None
