@@ -207,7 +207,8 @@ def breakdown(runs: int) -> Section:
                          f"**{sum(med(cold, j, 1) for j in range(i + 1)):.2f}**", "", ""])
     sec = Section("Start-up breakdown: what costs what")
     sec.add(f"Each step of the start-up alone, in the dispatcher's order, in a fresh interpreter ({runs} runs each "
-            "warm and cold, median wall and CPU seconds; `bench/startup.py`, STEPS_SCRIPT). In the dispatcher the "
+            "warm and cold, median wall seconds and CPU seconds of the process, zenoh's threads included; "
+            "`bench/startup.py`, STEPS_SCRIPT). In the dispatcher the "
             "steps from numba's import on run on the warm-up thread while the main thread serves, and the first "
             "ride's steps on the main thread once the kernels are loaded; the share is of the sum up to the first "
             "route. The client's wait is not in it: a client retrying its router every 250 ms (then 500 ms, 1 s) "
