@@ -179,7 +179,12 @@ class RoutePlanner:
         except RouteError as exc:
             log.warning("planner: the trial route from the first place to the last failed: %s", exc)
             return
-        TrafficManager(1.0, 0.0).plan("warm-up", route.waypoints, [], 0.0)
+        from planner.traffic import stationary
+
+        trial = TrafficManager(1.0, 0.0)
+        x, y = route.waypoints[len(route.waypoints) // 2][:2]
+        trial.table.put(stationary("warm-up-other", float(x) + 2.0, float(y), 0.0, 60.0))  # someone to keep clear of
+        trial.plan("warm-up", route.waypoints, [], 0.0)
 
     # --- the operator's restrictions ------------------------------------------------------------------------
     def restricted_grid(self, cost: np.ndarray | None, block: np.ndarray | None):

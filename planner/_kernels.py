@@ -673,3 +673,116 @@ def drive_times(vlim, seg, rest, accel):
             avg = 0.5 * np.sqrt(accel * seg[i - 1])
         times[i] = times[i - 1] + seg[i - 1] / max(avg, 0.05)
     return times
+
+
+# --- the reservation table's spatial join (see planner.traffic.ReservationTable.window_arrays) ---------------------
+@njit(cache=True, nogil=True)
+def near_windows(pts, r, r_still, all_xy, all_in, all_out, all_own, skip_own, still_own, t_from, buf, rmax):
+    """The unsafe windows of a route's points ``pts`` (course metres) in a reservation table held flat: every
+    table point g closer than ``r[i]`` metres to route point i (``r_still[i]`` if g's owner stands at one point,
+    ``still_own``) makes i unsafe from ``all_in[g] - buf`` to ``all_out[g] + buf`` (seconds). Consecutive table
+    points of one owner near the same route point with overlapping windows make one window (a pass). Owners in
+    ``skip_own`` and windows over before ``t_from`` are left out. Returns (point, lo, hi, owner), sorted by
+    point, then owner and pass.
+
+    A uniform grid of ``rmax``-metre squares over the route's box, filled with the table points inside it by a
+    counting sort, so each route point looks at the 3 x 3 squares around it only."""
+    n_pts = pts.shape[0]
+    if n_pts == 0 or rmax <= 0.0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64)
+    x0 = pts[0, 0]
+    y0 = pts[0, 1]
+    x1 = x0
+    y1 = y0
+    for i in range(n_pts):
+        x0 = min(x0, pts[i, 0])
+        x1 = max(x1, pts[i, 0])
+        y0 = min(y0, pts[i, 1])
+        y1 = max(y1, pts[i, 1])
+    x0 -= rmax
+    y0 -= rmax
+    x1 += rmax
+    y1 += rmax
+    nx = int((x1 - x0) / rmax) + 1
+    ny = int((y1 - y0) / rmax) + 1
+    head = np.zeros(nx * ny + 1, dtype=np.int64)
+    n_all = all_xy.shape[0]
+    where = np.full(n_all, -1, dtype=np.int64)
+    t_lim = t_from - buf
+    for g in range(n_all):
+        if skip_own[all_own[g]] or all_out[g] < t_lim:
+            continue
+        x = all_xy[g, 0]
+        y = all_xy[g, 1]
+        if x < x0 or x > x1 or y < y0 or y > y1:
+            continue
+        c = int((x - x0) / rmax) * ny + int((y - y0) / rmax)
+        where[g] = c
+        head[c + 1] += 1
+    for c in range(nx * ny):
+        head[c + 1] += head[c]
+    fill = head[:-1].copy()
+    members = np.empty(head[nx * ny], dtype=np.int64)
+    for g in range(n_all):  # in order of g, so each square's members are sorted
+        c = where[g]
+        if c >= 0:
+            members[fill[c]] = g
+            fill[c] += 1
+    near = np.empty(64, dtype=np.int64)  # one route point's table points
+    cap = max(16, 2 * n_pts)
+    w_i = np.empty(cap, dtype=np.int64)
+    w_lo = np.empty(cap)
+    w_hi = np.empty(cap)
+    w_own = np.empty(cap, dtype=np.int64)
+    n = 0
+    for i in range(n_pts):
+        px = pts[i, 0]
+        py = pts[i, 1]
+        cx = int((px - x0) / rmax)
+        cy = int((py - y0) / rmax)
+        m = 0
+        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+            for ay in range(max(cy - 1, 0), min(cy + 2, ny)):
+                c = ax * ny + ay
+                for k in range(head[c], head[c + 1]):
+                    g = members[k]
+                    d = np.hypot(all_xy[g, 0] - px, all_xy[g, 1] - py)
+                    if d <= (r_still[i] if still_own[all_own[g]] else r[i]):
+                        if m == len(near):
+                            near = _grown(near, 2 * m)
+                        near[m] = g
+                        m += 1
+        if m == 0:
+            continue
+        cand = np.sort(near[:m])  # by owner, then the owner's points in order
+        prev = -2
+        prev_hi = 0.0
+        for k in range(m):
+            g = cand[k]
+            lo = all_in[g] - buf
+            hi = all_out[g] + buf
+            if n > 0 and g == prev + 1 and all_own[g] == all_own[prev] and lo <= prev_hi:
+                w_lo[n - 1] = min(w_lo[n - 1], lo)  # the same pass goes on
+                w_hi[n - 1] = max(w_hi[n - 1], hi)
+            else:
+                if n == cap:
+                    cap *= 2
+                    w_i = _grown(w_i, cap)
+                    w_lo = _grown(w_lo, cap)
+                    w_hi = _grown(w_hi, cap)
+                    w_own = _grown(w_own, cap)
+                w_i[n] = i
+                w_lo[n] = lo
+                w_hi[n] = hi
+                w_own[n] = all_own[g]
+                n += 1
+            prev = g
+            prev_hi = hi
+    return w_i[:n], w_lo[:n], w_hi[:n], w_own[:n]
+
+
+@njit(cache=True, nogil=True)
+def _grown(a, cap):
+    b = np.empty(cap, dtype=a.dtype)
+    b[: len(a)] = a
+    return b

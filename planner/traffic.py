@@ -177,6 +177,7 @@ class ReservationTable:
         self.listeners: list = []
         self._index: dict[tuple[int, int], set[str]] = {}
         self._owner_keys: dict[str, set[tuple[int, int]]] = {}
+        self._flat: tuple | None = None  # every reserved point in flat arrays (see _points)
 
     def put(self, traj: Trajectory) -> None:
         xy, t_in, t_out = densify(np.asarray(traj.xy, float), np.asarray(traj.t_in, float),
@@ -198,6 +199,7 @@ class ReservationTable:
             self._changed(owner)
 
     def _changed(self, owner: str) -> None:
+        self._flat = None
         self.version += 1
         self.owner_version[owner] = self.owner_version.get(owner, 0) + 1
 
@@ -232,67 +234,43 @@ class ReservationTable:
         itself, a cart being rescued). Windows that end before ``t_from`` are of no interest and skipped.
         ``still_slack`` metres come off the radius for a cart standing at a single point (no spacing of its
         points to allow for), when the points themselves are exact (a swept circle, not a route's waypoints)."""
-        skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
-        pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        r = np.full(len(pts), self.separation + 1.0) if radius is None else np.broadcast_to(
-            np.asarray(radius, dtype=float), (len(pts),))
-        r_still = r - still_slack
-        owners: list[str] = []
-        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-        if len(pts):
-            buf = self.time_buffer_s
-            rmax = float(r.max())
-            lo_xy = pts.min(axis=0) - rmax
-            hi_xy = pts.max(axis=0) + rmax
-            near = self.owners_near(pts, rmax)
-            gathered: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # (xy, t_in, t_out, index)
-            still: list[bool] = []
-            for owner, traj in self.trajectories.items():
-                if owner in skip or owner not in near:
-                    continue
-                xy_o, t_in, t_out, (box_lo, box_hi) = traj._all()
-                if float(t_out.max()) + buf < t_from:
-                    continue  # over before this route starts
-                if (box_hi[0] < lo_xy[0] or box_lo[0] > hi_xy[0] or box_hi[1] < lo_xy[1] or box_lo[1] > hi_xy[1]):
-                    continue  # nowhere near
-                idx = np.flatnonzero((t_out + buf >= t_from) & (xy_o[:, 0] >= lo_xy[0]) & (xy_o[:, 0] <= hi_xy[0])
-                                     & (xy_o[:, 1] >= lo_xy[1]) & (xy_o[:, 1] <= hi_xy[1]))
-                if len(idx) == 0:
-                    continue
-                gathered.append((xy_o[idx], t_in[idx], t_out[idx], idx))
-                still.append(len(traj.xy) == 1 and traj.halo_xy is None)
-                owners.append(owner)
-            if gathered:
-                # Every nearby owner's points in one tree: one distance query for the whole route.
-                g_xy = np.concatenate([g[0] for g in gathered])
-                g_in = np.concatenate([g[1] for g in gathered])
-                g_out = np.concatenate([g[2] for g in gathered])
-                g_j = np.concatenate([g[3] for g in gathered])
-                g_own = np.repeat(np.arange(len(gathered), dtype=np.int64), [len(g[3]) for g in gathered])
-                from scipy.spatial import cKDTree  # (imported on first use: it costs a start-up 0.2 s)
+        from ._kernels import near_windows
 
-                pairs = cKDTree(pts).sparse_distance_matrix(cKDTree(g_xy), rmax, output_type="ndarray")
-                i, g, d = pairs["i"], pairs["j"], pairs["v"]
-                own = g_own[g]
-                keep = d <= (np.where(np.asarray(still)[own], r_still[i], r[i]) if any(still) else r[i])
-                i, g, own = i[keep], g[keep], own[keep]
-                if len(i):
-                    j = g_j[g]
-                    # Sort by (route point, owner, owner's point) through one unique integer key (faster than lexsort).
-                    key = (i.astype(np.int64) * len(gathered) + own) * (int(g_j.max()) + 1) + j
-                    order = np.argsort(key)
-                    i, g, own, j = i[order], g[order], own[order], j[order]
-                    lo = g_in[g] - buf
-                    hi = g_out[g] + buf
-                    starts = np.flatnonzero(np.r_[True, (i[1:] != i[:-1]) | (own[1:] != own[:-1])
-                                                  | (j[1:] != j[:-1] + 1) | (lo[1:] > hi[:-1])])
-                    parts.append((i[starts], np.minimum.reduceat(lo, starts), np.maximum.reduceat(hi, starts),
-                                  own[starts]))
-        if not parts:
-            e = np.zeros(0)
-            return Windows(len(pts), np.zeros(0, dtype=np.int64), e, e, np.zeros(0, dtype=np.int64), owners)
-        point, lo, hi, own = (np.concatenate(x) for x in zip(*parts, strict=True))
-        return Windows(len(pts), point, lo, hi, own, owners).sorted()
+        skip = {exclude} if isinstance(exclude, str) else set(exclude or ())
+        pts = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
+        r = np.full(len(pts), self.separation + 1.0) if radius is None else np.array(  # (a writable copy: one
+            np.broadcast_to(np.asarray(radius, dtype=float), (len(pts),)))              # kernel signature)
+        names, xy, t_in, t_out, own, still = self._points()
+        empty = np.zeros(0, dtype=np.int64)
+        if not len(pts) or not len(xy):
+            return Windows(len(pts), empty, np.zeros(0), np.zeros(0), empty, [])
+        buf = self.time_buffer_s
+        skip_own = np.array([name in skip for name in names], dtype=bool)
+        # One compiled join of the route's points with every reserved point, passes merged into windows.
+        point, lo, hi, o = near_windows(pts, r, r - still_slack, xy, t_in, t_out, own, skip_own, still,
+                                        float(t_from), buf, float(r.max()))
+        present = np.unique(o)
+        return Windows(len(pts), point, lo, hi, np.searchsorted(present, o),
+                       [names[k] for k in present.tolist()]).sorted()
+
+    def _points(self):
+        """Every reserved point, flat (built again after a change): (owner names, xy (N, 2) course metres, t_in,
+        t_out (N,) seconds, owner index (N,), per owner: stands at one point); owner by owner, each one's points in
+        order."""
+        if self._flat is None:
+            names = list(self.trajectories)
+            alls = [self.trajectories[name]._all() for name in names]
+            sizes = np.array([len(a[0]) for a in alls], dtype=np.int64)
+            if len(alls):
+                xy = np.ascontiguousarray(np.concatenate([a[0] for a in alls]), dtype=float)
+                t_in = np.concatenate([a[1] for a in alls]).astype(float)
+                t_out = np.concatenate([a[2] for a in alls]).astype(float)
+            else:
+                xy, t_in, t_out = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
+            own = np.repeat(np.arange(len(names), dtype=np.int64), sizes)
+            still = np.array([len(t.xy) == 1 and t.halo_xy is None for t in self.trajectories.values()], dtype=bool)
+            self._flat = (names, xy, t_in, t_out, own, still)
+        return self._flat
 
 
 @dataclass
