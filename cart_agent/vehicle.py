@@ -144,23 +144,30 @@ class TrackPath:
         self.vmax = vmax
         self.decel = cfg.max_decel_mps2
 
-    def project(self, x: float, y: float, seg_hint: int | None) -> tuple[int, float]:
-        """Segment index and arc position of the closest point, searching a window forward of ``seg_hint``
-        (the whole path when ``seg_hint`` is None: joining a path, the cart starts at its nearest point)."""
+    def project(self, x: float, y: float, seg_hint: int | None, s_min: float = 0.0) -> tuple[int, float]:
+        """Segment index and arc position (metres) of the closest point, searching a window forward of
+        ``seg_hint`` (the whole path when ``seg_hint`` is None: joining a path, the cart starts at its nearest
+        point). Progress never goes back: the arc position is at least ``s_min`` (the cart's last one), so a route
+        that turns back on itself (out to a point and back the same way) is followed round its tip instead of
+        being found again on the way out, which would keep the cart circling there."""
         if len(self.p) == 1:
             return 0, 0.0
-        lo = 0 if seg_hint is None else max(seg_hint - 1, 0)
+        lo = 0 if seg_hint is None else seg_hint
         hi = len(self.p) - 1 if seg_hint is None else min(seg_hint + 25, len(self.p) - 1)
         a = self.p[lo:hi]
         b = self.p[lo + 1 : hi + 1]
         ab = b - a
+        seg_s = self.s[lo:hi]
+        seg_len = self.s[lo + 1 : hi + 1] - seg_s
         denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
         t = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / denom, 0.0, 1.0)
+        if s_min > 0.0:  # no point behind the last arc position (a segment wholly behind it offers its end)
+            t = np.maximum(t, np.clip((s_min - seg_s) / np.maximum(seg_len, 1e-12), 0.0, 1.0))
         qx = a[:, 0] + t * ab[:, 0]
         qy = a[:, 1] + t * ab[:, 1]
         k = int(np.argmin((qx - x) ** 2 + (qy - y) ** 2))
         i = lo + k
-        return i, float(self.s[i] + t[k] * (self.s[i + 1] - self.s[i]))
+        return i, max(float(self.s[i] + t[k] * (self.s[i + 1] - self.s[i])), min(s_min, self.length))
 
     def point_at(self, s: float) -> tuple[float, float]:
         s = min(max(s, 0.0), self.length)
@@ -287,7 +294,7 @@ class SimulatedVehicle(Vehicle):
         if path is None or self._battery <= 0.0:
             target = 0.0
         else:
-            self._seg, self._s = path.project(self.x, self.y, self._seg)
+            self._seg, self._s = path.project(self.x, self.y, self._seg, self._s)
             # The limit where the cart will be after this step: it then never lags behind a braking curve (for a
             # corner, a speed cap or the end), which would grow as it slows (the curve steepens).
             target = 0.0 if self._holding else path.speed_limit(self._s + self.speed * dt)

@@ -402,6 +402,44 @@ def _signed_turn(heading: float, here, there) -> float | None:
     return (math.atan2(dy, dx) - heading + math.pi) % (2 * math.pi) - math.pi
 
 
+TURN_BACK_RAD = math.radians(120)  # a change of direction this sharp between stops is a turn-back (a U-turn)
+TURN_BACK_SPAN = 3  # waypoints (2 m apart) either side of a waypoint over which its change of direction is taken
+
+
+def _turn_backs(pts: np.ndarray) -> list[tuple[int, float, float]]:
+    """Interior waypoints where a route turns back on itself: (index, inbound heading, signed turn in radians),
+    one per turn-back (the sharpest waypoint of each run), from the directions over ``TURN_BACK_SPAN``
+    waypoints either side (a rounded tip is spread over several)."""
+    n = len(pts)
+    k = TURN_BACK_SPAN
+    if n < 2 * k + 1:
+        return []
+    mid = np.arange(k, n - k)
+    inbound = np.arctan2(pts[mid, 1] - pts[mid - k, 1], pts[mid, 0] - pts[mid - k, 0])
+    outbound = np.arctan2(pts[mid + k, 1] - pts[mid, 1], pts[mid + k, 0] - pts[mid, 0])
+    turn = (outbound - inbound + np.pi) % (2 * np.pi) - np.pi
+    out: list[tuple[int, float, float]] = []
+    for j in np.flatnonzero(np.abs(turn) > TURN_BACK_RAD):
+        if out and mid[j] - out[-1][0] <= k:  # the same turn-back: keep its sharpest waypoint
+            if abs(turn[j]) > abs(out[-1][2]):
+                out[-1] = (int(mid[j]), float(inbound[j]), float(turn[j]))
+            continue
+        out.append((int(mid[j]), float(inbound[j]), float(turn[j])))
+    return out
+
+
+def turn_back_centres(heading: float, here) -> list[tuple[float, float]]:
+    """Centres (course metres) of the circles kept clear round the tip ``here`` of a turn-back driven without a
+    stop, ``heading`` the way the cart comes in: one turning radius to either side, at the tip, 2 m on (it runs
+    on before it comes round) and one radius back (it cuts back to its line on the way out)."""
+    out = []
+    for side in (1.0, -1.0):
+        for ahead in (-TURN_RADIUS_M, 0.0, TURN_AHEAD_M):
+            out.append((float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2) + ahead * math.cos(heading),
+                        float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2) + ahead * math.sin(heading)))
+    return out
+
+
 def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]]:
     """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
     turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
@@ -631,6 +669,14 @@ class TrafficPolicy:
                 if turn is not None and abs(turn) > math.radians(45):
                     extra.append({"index": i, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
                                   "centres": _turn_centres(inbound, pts[i], turn)})
+        taken = [0, *(int(s["index"]) for s in stops)]
+        for i, inbound, turn in _turn_backs(pts):
+            # A route that doubles back between stops (a local repair backing out of a dead end): the cart comes
+            # round its tip at full lock, without stopping. Timed like a turn at a stop, and kept clear on both
+            # sides (which way pure pursuit swings round depends on a hair).
+            if all(abs(i - k) > TURN_BACK_SPAN for k in taken):
+                extra.append({"index": i, "action": "turn", "dwell_s": TURN_S_PER_RAD * abs(turn),
+                              "centres": turn_back_centres(inbound, pts[i])})
         return [*extra, *stops] if extra else stops
 
     # --- making way ----------------------------------------------------------------------------------------

@@ -297,3 +297,30 @@ def test_the_tables_unsafe_windows_equal_the_plain_per_trajectory_ones(seed):
     assert len(got) == len(want)
     for g, x in zip(got, want, strict=True):
         assert g[0] == x[0] and g[3] == x[3] and g[1:3] == pytest.approx(x[1:3]), (g, x)
+
+
+def test_a_turn_back_between_stops_is_timed_and_kept_clear_on_both_sides():
+    """A route that doubles back on itself between stops (a local repair backing out of a dead end): the cart
+    comes round its tip at full lock without stopping, off its line (tests/unit/test_vehicle.py shows how far).
+    The fit times the U-turn and keeps the circles it may sweep clear, on either side."""
+    from dispatcher.traffic import TrafficManager
+
+    fleet = Fleet({"c1": "clubhouse"})
+    policy, cart = fleet.core.traffic, fleet.core.carts["c1"]
+    out = lane(-20, 30)
+    wp = np.vstack([out, out[::-1][1:-5]])  # out 50 m east and back 40 m along the same line
+    stops = policy.with_turn(cart, wp, [])
+    tips = [s for s in stops if s["action"] == "turn" and s["index"] > 0]
+    assert len(tips) == 1 and abs(wp[tips[0]["index"], 0] - 30.0) <= 2.0 and tips[0]["dwell_s"] >= 10.0, tips
+    assert {math.copysign(1, y) for _x, y in tips[0]["centres"]} == {1.0, -1.0}
+    # A cart standing 6.5 m south of the tip: no waypoint comes within the separation (+1 m) of it, but the
+    # simulated cart swings 4.8 m south coming round.
+    table_of = TrafficManager(1.0, 0.0)
+    table_of.table.put(stationary("X", 30.0, -6.5, 0.0))
+    assert table_of.plan("A", wp, [], 0.0).ok  # the waypoints alone miss it
+    fitted = table_of.plan("A", wp, stops, 0.0)
+    assert not fitted.ok and fitted.blocker == "X"
+    # Timed: the schedule allows for the U-turn at the tip (the cart then keeps to it, never early).
+    table_of.table.remove("X")
+    plain, timed = table_of.plan("A", wp, [], 0.0), table_of.plan("A", wp, stops, 0.0)
+    assert timed.schedule[-1] - plain.schedule[-1] >= 10.0

@@ -121,3 +121,26 @@ def test_long_order_stays_on_drivable_ground_and_on_the_planned_line(a, b):
     assert np.all(np.isfinite(course.cost[rows, cols])), "the cart left drivable ground"
     dev = distance_to_polyline(pts, line)
     assert dev.max() <= v.cfg.half_width_m, f"cart strayed {dev.max():.2f} m from the planned line"
+
+
+def test_a_route_that_doubles_back_on_itself_is_followed_round_its_tip_not_circled():
+    # Out 50 m east and back 40 m west along the very same line (a local repair backing out of a dead end):
+    # the cart must come round the tip once and drive back, not find itself again on the way out and circle.
+    out = np.column_stack([np.arange(-20.0, 31.0, 2.0), np.zeros(26)])
+    wp = np.vstack([out, out[::-1][1:-5]])
+    v = SimulatedVehicle(-20.0, 0.0, 0.0)
+    v.follow(wp, 5.5)
+    log = drive(v, limit_s=120.0)
+    assert v.arrived and math.hypot(v.x + 10.0, v.y) <= v.cfg.arrive_tolerance_m + 0.05, (v.x, v.y, log[-1, 0])
+    near_tip = np.hypot(log[:, 1] - 30.0, log[:, 2]) < 6.0
+    assert near_tip.sum() * 0.05 < 20.0  # seconds near the tip: one U-turn at full lock
+    # Every point of the turn is kept clear for it by the dispatcher: within 1 m (what the table adds to the
+    # separation for the spacing of points) of the circles it reserves round a turn-back, or of its line.
+    from dispatcher.traffic import SWEEP_RADIUS_M, turn_back_centres
+
+    centres = np.array(turn_back_centres(0.0, (30.0, 0.0)))
+    turning = log[near_tip][:, 1:3]
+    from_centre = np.min(np.hypot(turning[:, None, 0] - centres[None, :, 0],
+                                  turning[:, None, 1] - centres[None, :, 1]), axis=1)
+    assert np.all((from_centre <= SWEEP_RADIUS_M + 0.9) | (np.abs(turning[:, 1]) <= 0.9)), turning[
+        (from_centre > SWEEP_RADIUS_M + 0.9) & (np.abs(turning[:, 1]) > 0.9)]
