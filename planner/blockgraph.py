@@ -39,16 +39,25 @@ log = logging.getLogger(__name__)
 
 SQRT2 = math.sqrt(2.0)
 INF = math.inf
+NO_MOVE = 255  # the parent move of a local search's source (see _local_dijkstra)
 SENTINEL = 1.0e15  # stands for "unreachable" in the landmark tables (differences of two sentinels are 0)
 _DR = np.array([-1, 0, 1, 0, -1, 1, 1, -1], dtype=np.int64)
 _DC = np.array([0, 1, 0, -1, 1, 1, -1, -1], dtype=np.int64)
+_MOVE_OF = np.full(9, 255, dtype=np.int64)  # (dr + 1) * 3 + (dc + 1) -> index of the move (dr, dc)
+_MOVE_OF[(_DR + 1) * 3 + (_DC + 1)] = np.arange(8)
 
 
 @njit(cache=True, nogil=True)
-def _run_points(lo, hi, spacing, out, m):
-    """Append to ``out`` (from index m) the transition positions of a run of facing pairs ``lo..hi``: its
-    middle when it is short, else both ends and points at most ``spacing`` apart between. Returns the count."""
+def _run_points(lo, hi, spacing, exact_run, out, m):
+    """Append to ``out`` (from index m) the transition positions of a run of facing pairs ``lo..hi``: every pair
+    of a run of at most ``exact_run`` pairs, the middle of a run of up to 3, else both ends and points at most
+    ``spacing`` apart between. Returns the new count."""
     n = hi - lo + 1
+    if n <= exact_run:
+        for i in range(n):
+            out[m] = lo + i
+            m += 1
+        return m
     if n <= 3:
         out[m] = lo + (n - 1) // 2
         return m + 1
@@ -60,53 +69,70 @@ def _run_points(lo, hi, spacing, out, m):
 
 
 @njit(cache=True, nogil=True)
-def _transitions(cost, rows, cols, f, spacing):
-    """Transitions across block borders: arrays (a, b, step) of flat cells on either side and the move's length
-    (1 across an edge, sqrt 2 across a corner). An entrance is a run of facing pairs of the same two costs, so
-    a cart path that crosses a border through rough gets a transition of its own."""
-    cap = 4 * rows * cols // max(f, 1) + 16
+def _border(cost, a0, b0, along, n, spacing, exact_run, pts, loose, a, b, step, sparse, m):
+    """The transitions across one block border: cells ``a0 + i * along`` (one side) facing ``b0 + i * along``
+    (the other), i < n. Appends to ``a``/``b``/``step``/``sparse`` from index m (see :func:`_transitions`);
+    ``pts``/``loose`` are scratch of at least n + 1 entries. Returns the new count."""
+    k = 0
+    i = 0
+    while i < n:
+        wa = cost[a0 + i * along]
+        wb = cost[b0 + i * along]
+        if wa < INF and wb < INF:
+            lo = i
+            while i + 1 < n and cost[a0 + (i + 1) * along] == wa and cost[b0 + (i + 1) * along] == wb:
+                i += 1
+            k0 = k
+            k = _run_points(lo, i, spacing, exact_run, pts, k)
+            for j in range(k0, k):
+                loose[j] = i - lo + 1 > exact_run
+        i += 1
+    for j in range(k):
+        p = pts[j]
+        a[m] = a0 + p * along
+        b[m] = b0 + p * along
+        step[m] = 1.0
+        sparse[m] = loose[j]
+        m += 1
+        if j + 1 < k and pts[j + 1] == p + 1:  # two neighbouring pairs: the diagonal moves between them too
+            q = p + 1
+            a[m] = a0 + p * along
+            b[m] = b0 + q * along
+            a[m + 1] = a0 + q * along
+            b[m + 1] = b0 + p * along
+            step[m] = SQRT2
+            step[m + 1] = SQRT2
+            sparse[m] = loose[j] or loose[j + 1]
+            sparse[m + 1] = sparse[m]
+            m += 2
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _transitions(cost, rows, cols, f, spacing, exact_run):
+    """Transitions across block borders: arrays (a, b, step, sparse) of flat cells on either side, the move's
+    length (1 straight across, sqrt 2 diagonally) and whether it belongs to a *sparse* entrance (a run longer
+    than ``exact_run``, whose transitions are a few of its pairs: a path may cross it elsewhere). An entrance is a
+    run of facing pairs of the same two costs, so a cart path that crosses a border through rough gets a
+    transition of its own. Neighbouring transition pairs are joined by their two diagonal moves as well, and a
+    block corner whose diagonal move is legal is a transition; so where every entrance of a border is at most
+    ``exact_run`` pairs long, every legal move across it is a transition."""
+    cap = 12 * rows * cols // max(f, 1) + 16
     a = np.empty(cap, dtype=np.int64)
     b = np.empty(cap, dtype=np.int64)
     step = np.empty(cap, dtype=np.float64)
-    pts = np.empty(rows + cols + 8, dtype=np.int64)
+    sparse = np.empty(cap, dtype=np.bool_)
+    pts = np.empty(max(rows, cols) + 8, dtype=np.int64)
+    loose = np.empty(max(rows, cols) + 8, dtype=np.bool_)
     m = 0
-    # Vertical borders (between columns c - 1 and c) and horizontal ones (rows r - 1 and r), one block at a time.
-    for c in range(f, cols, f):
+    for c in range(f, cols, f):  # vertical borders (between columns c - 1 and c), one block at a time
         for r0 in range(0, rows, f):
-            r1 = min(r0 + f, rows)
-            r = r0
-            while r < r1:
-                wa = cost[r * cols + c - 1]
-                wb = cost[r * cols + c]
-                if wa < INF and wb < INF:
-                    lo = r
-                    while r + 1 < r1 and cost[(r + 1) * cols + c - 1] == wa and cost[(r + 1) * cols + c] == wb:
-                        r += 1
-                    k = _run_points(lo, r, spacing, pts, 0)
-                    for i in range(k):
-                        a[m] = pts[i] * cols + c - 1
-                        b[m] = pts[i] * cols + c
-                        step[m] = 1.0
-                        m += 1
-                r += 1
-    for r in range(f, rows, f):
+            m = _border(cost, r0 * cols + c - 1, r0 * cols + c, cols, min(r0 + f, rows) - r0, spacing, exact_run,
+                        pts, loose, a, b, step, sparse, m)
+    for r in range(f, rows, f):  # horizontal borders (between rows r - 1 and r)
         for c0 in range(0, cols, f):
-            c1 = min(c0 + f, cols)
-            c = c0
-            while c < c1:
-                wa = cost[(r - 1) * cols + c]
-                wb = cost[r * cols + c]
-                if wa < INF and wb < INF:
-                    lo = c
-                    while c + 1 < c1 and cost[(r - 1) * cols + c + 1] == wa and cost[r * cols + c + 1] == wb:
-                        c += 1
-                    k = _run_points(lo, c, spacing, pts, 0)
-                    for i in range(k):
-                        a[m] = (r - 1) * cols + pts[i]
-                        b[m] = r * cols + pts[i]
-                        step[m] = 1.0
-                        m += 1
-                c += 1
+            m = _border(cost, (r - 1) * cols + c0, r * cols + c0, 1, min(c0 + f, cols) - c0, spacing, exact_run,
+                        pts, loose, a, b, step, sparse, m)
     # Block corners: a legal diagonal move between the two diagonal blocks (all four cells passable).
     for r in range(f, rows, f):
         for c in range(f, cols, f):
@@ -117,25 +143,29 @@ def _transitions(cost, rows, cols, f, spacing):
             if cost[nw] < INF and cost[ne] < INF and cost[sw] < INF and cost[se] < INF:
                 a[m] = nw
                 b[m] = se
+                a[m + 1] = ne
+                b[m + 1] = sw
                 step[m] = SQRT2
-                m += 1
-                a[m] = ne
-                b[m] = sw
-                step[m] = SQRT2
-                m += 1
-    return a[:m], b[:m], step[:m]
+                step[m + 1] = SQRT2
+                sparse[m] = False
+                sparse[m + 1] = False
+                m += 2
+    return a[:m], b[:m], step[:m], sparse[:m]
 
 
 @njit(cache=True, nogil=True)
-def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, stamp, gen, hf, hg, hn):
+def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, stamp, gen, par, hf, hg, hn):
     """Exact costs from flat cell ``source`` to the cells of rows [r_lo, r_hi) x cols [c_lo, c_hi), moving only
     inside that window (``reverse``: costs from each cell *to* ``source``, each move charged by the cell it
-    leaves). ``dist``/``stamp`` are window-sized scratch (index (r - r_lo) * w + c - c_lo), valid where
-    ``stamp == gen``; the heap arrays ``hf``/``hg``/``hn`` need room for 8 entries per window cell."""
+    leaves). ``dist``/``stamp``/``par`` are window-sized scratch (index (r - r_lo) * w + c - c_lo), valid where
+    ``stamp == gen``: ``par`` (uint8) the move (index into ``_DR``/``_DC``) by which the cell was reached, so
+    the cheapest path to it is traced back (see :func:`_refine`; ``NO_MOVE`` at the source); the heap arrays
+    ``hf``/``hg``/``hn`` need room for 8 entries per window cell."""
     w = c_hi - c_lo
     s = (source // cols - r_lo) * w + (source % cols - c_lo)
     dist[s] = 0.0
     stamp[s] = gen
+    par[s] = NO_MOVE
     hf[0] = 0.0
     hg[0] = 0.0
     hn[0] = s
@@ -171,6 +201,7 @@ def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, s
                 continue
             dist[nb] = nd
             stamp[nb] = gen
+            par[nb] = k
             _heap_push(hf, hg, hn, size, nd, 0.0, nb)
             size += 1
 
@@ -178,7 +209,9 @@ def _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, source, reverse, dist, s
 @njit(cache=True, nogil=True)
 def _intra_edges(cost, rows, cols, f, block_ptr, block_cells):
     """Edges between the nodes of each block: the exact cost of the cheapest path inside the block, in both
-    directions. ``block_cells[block_ptr[k]:block_ptr[k + 1]]`` are the flat cells of block k's nodes."""
+    directions. ``block_cells[block_ptr[k]:block_ptr[k + 1]]`` are the flat cells of block k's nodes. Returns
+    (src, dst, cost, path_ptr, path_moves): edge e's path is the moves ``path_moves[path_ptr[e]:path_ptr[e + 1]]``
+    (indices into ``_DR``/``_DC``) from its source's cell to its destination's."""
     bcols = -(-cols // f)
     nblocks = block_ptr.size - 1
     total = 0
@@ -188,13 +221,17 @@ def _intra_edges(cost, rows, cols, f, block_ptr, block_cells):
     src = np.empty(total, dtype=np.int64)
     dst = np.empty(total, dtype=np.int64)
     wt = np.empty(total, dtype=np.float64)
+    ptr = np.zeros(total + 1, dtype=np.int64)
+    moves = np.empty(max(16, total * f), dtype=np.uint8)
     dist = np.empty(f * f)
     stamp = np.zeros(f * f, dtype=np.int64)
+    par = np.empty(f * f, dtype=np.uint8)
     hf = np.empty(8 * f * f + 8)
     hg = np.empty(8 * f * f + 8)
     hn = np.empty(8 * f * f + 8, dtype=np.int64)
     gen = 0
     m = 0
+    nm = 0
     for k in range(nblocks):
         lo = block_ptr[k]
         hi = block_ptr[k + 1]
@@ -207,25 +244,103 @@ def _intra_edges(cost, rows, cols, f, block_ptr, block_cells):
         w = c_hi - c_lo
         for i in range(lo, hi):
             gen += 1
-            _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, block_cells[i], False, dist, stamp, gen, hf, hg,
-                            hn)
+            _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, block_cells[i], False, dist, stamp, gen, par, hf,
+                            hg, hn)
+            ls = (block_cells[i] // cols - r_lo) * w + block_cells[i] % cols - c_lo
             for j in range(lo, hi):
                 if j == i:
                     continue
                 t = block_cells[j]
                 lt = (t // cols - r_lo) * w + (t % cols - c_lo)
-                if stamp[lt] == gen:
-                    src[m] = i
-                    dst[m] = j
-                    wt[m] = dist[lt]
-                    m += 1
-    return src[:m], dst[:m], wt[:m]
+                if stamp[lt] != gen:
+                    continue
+                src[m] = i
+                dst[m] = j
+                wt[m] = dist[lt]
+                n = 0  # the path's length, then its moves, traced back from the target
+                cur = lt
+                while cur != ls:
+                    mv = par[cur]
+                    cur -= _DR[mv] * w + _DC[mv]
+                    n += 1
+                if nm + n > moves.size:
+                    grown = np.empty(2 * moves.size + n, dtype=np.uint8)
+                    grown[:nm] = moves[:nm]
+                    moves = grown
+                cur = lt
+                for q in range(nm + n - 1, nm - 1, -1):
+                    mv = par[cur]
+                    moves[q] = mv
+                    cur -= _DR[mv] * w + _DC[mv]
+                nm += n
+                m += 1
+                ptr[m] = nm
+    return src[:m], dst[:m], wt[:m], ptr[: m + 1], moves[:nm].copy()
 
 
 @njit(cache=True, nogil=True)
-def _block_costs(cost, rows, cols, f, cell, reverse, block_ptr, block_cells):
+def _edge_paths(eid, ptr, moves, cross):
+    """The move strings of the final edges: edge e is intra-block edge ``eid[e]`` (its moves ``moves[ptr[eid[e]]:
+    ptr[eid[e] + 1]]``) or, where ``eid[e] < 0``, the one move ``cross[e]`` across a border. Returns
+    (path_ptr, path_moves)."""
+    n = eid.size
+    out_ptr = np.zeros(n + 1, dtype=np.int64)
+    for e in range(n):
+        out_ptr[e + 1] = out_ptr[e] + (ptr[eid[e] + 1] - ptr[eid[e]] if eid[e] >= 0 else 1)
+    out = np.empty(out_ptr[n], dtype=np.uint8)
+    for e in range(n):
+        if eid[e] >= 0:
+            out[out_ptr[e] : out_ptr[e + 1]] = moves[ptr[eid[e]] : ptr[eid[e] + 1]]
+        else:
+            out[out_ptr[e]] = cross[e]
+    return out_ptr, out
+
+
+@njit(cache=True, nogil=True)
+def _refine(path_ptr, path_moves, cols, edges, head, head_tree, head_f, first, last, tail_tree, tail, out):
+    """The cells of a stretch of a coarse route (flat, into ``out``; returns how many): from flat cell ``head``
+    to node cell ``first`` along ``head_tree`` (the parent moves of a forward local search from ``head`` in its
+    block, window origin ``head_f`` = (row, col, width); skipped when ``head == first``), along the paths of
+    ``edges``, then from node cell ``last`` to flat cell ``tail`` along ``tail_tree`` (a reverse local search
+    from ``tail``, same window layout in ``head_f[3:]``; skipped when ``last == tail``)."""
+    m = 0
+    out[m] = head
+    m += 1
+    if first != head:  # traced back from ``first``, then reversed in place
+        r_lo, c_lo, w = head_f[0], head_f[1], head_f[2]
+        cur = first
+        while cur != head:
+            out[m] = cur
+            m += 1
+            r = cur // cols
+            mv = head_tree[(r - r_lo) * w + cur - r * cols - c_lo]
+            cur -= _DR[mv] * cols + _DC[mv]
+        out[1:m] = out[1:m][::-1].copy()
+    cur = first
+    for i in range(edges.size):
+        e = edges[i]
+        for q in range(path_ptr[e], path_ptr[e + 1]):
+            mv = path_moves[q]
+            cur += _DR[mv] * cols + _DC[mv]
+            out[m] = cur
+            m += 1
+    if last != tail:  # a reverse search: each cell's parent move leads from the cell towards ``tail``
+        r_lo, c_lo, w = head_f[3], head_f[4], head_f[5]
+        cur = last
+        while cur != tail:
+            r = cur // cols
+            mv = tail_tree[(r - r_lo) * w + cur - r * cols - c_lo]
+            cur -= _DR[mv] * cols + _DC[mv]
+            out[m] = cur
+            m += 1
+    return m
+
+
+@njit(cache=True, nogil=True)
+def _block_costs(cost, rows, cols, f, cell, reverse, block_ptr, block_cells, par):
     """Exact costs inside the block of flat ``cell`` from it to each node of that block (``reverse``: from each
-    node to it); inf where the node cannot be reached without leaving the block."""
+    node to it); inf where the node cannot be reached without leaving the block. ``par`` (uint8, f * f) gets the
+    local search's parent moves (see :func:`_local_dijkstra`)."""
     bcols = -(-cols // f)
     k = (cell // cols // f) * bcols + (cell % cols) // f
     lo = block_ptr[k]
@@ -241,7 +356,7 @@ def _block_costs(cost, rows, cols, f, cell, reverse, block_ptr, block_cells):
     hf = np.empty(8 * f * f + 8)
     hg = np.empty(8 * f * f + 8)
     hn = np.empty(8 * f * f + 8, dtype=np.int64)
-    _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, cell, reverse, dist, stamp, 1, hf, hg, hn)
+    _local_dijkstra(cost, cols, r_lo, r_hi, c_lo, c_hi, cell, reverse, dist, stamp, 1, par, hf, hg, hn)
     for j in range(lo, hi):
         t = block_cells[j]
         lt = (t // cols - r_lo) * w + (t % cols - c_lo)
@@ -276,12 +391,14 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
     landmark bound max over landmarks L of d(L, goal) - d(L, n) and d(n, L) - d(goal, L) (``lm_from[n, l]`` =
     d(L_l, n), ``lm_to[n, l]`` = d(n, L_l); ``goal_from``/``goal_to`` the same for the goal): both consistent,
     since every edge is a real path. Without exits it is a Dijkstra from the sources over the whole graph.
-    Returns (parent, g, exit node used or -1, total cost or inf, nodes expanded); sources have parent -1.
+    Returns (parent, parent edge, g, exit node used or -1, total cost or inf, nodes expanded); sources have
+    parent (and parent edge) -1.
     """
     n = indptr.size - 1
     nl = lm_from.shape[1]
     g = np.full(n, np.inf)
     parent = np.full(n, -1, dtype=np.int64)
+    pedge = np.full(n, -1, dtype=np.int64)
     closed = np.zeros(n, dtype=np.bool_)
     exit_cost = np.full(n, np.inf)
     for i in range(dst_nodes.size):
@@ -329,12 +446,13 @@ def _graph_search(indptr, indices, weights, node_cells, cols, hscale, goal, lm_f
             if nd < g[v] and not closed[v]:
                 g[v] = nd
                 parent[v] = u
+                pedge[v] = e
                 h = 0.0
                 if astar:
                     h = _graph_h(v, node_cells, cols, hscale, tr, tc, lm_from, lm_to, goal_from, goal_to, nl)
                 _heap_push(hf, hg, hn, size, nd + h, 0.0, v)
                 size += 1
-    return parent, g, best_exit, best, expanded
+    return parent, pedge, g, best_exit, best, expanded
 
 
 @njit(cache=True, nogil=True)
@@ -471,12 +589,22 @@ def _fences(part, out_ptr, out_cells, seeds, seed_ptr, stamp, gen0):
 class CoarseRoute(NamedTuple):
     """A route on the block graph: ``cells`` the flat cells of the nodes it passes (start and goal excluded),
     ``cum`` the cost from the start to each, ``cost`` the whole route's cost (a real path's: at least the
-    optimum), ``expanded`` the graph nodes its search expanded."""
+    optimum), ``expanded`` the graph nodes its search expanded; ``nodes`` those nodes and ``edges`` the edges
+    between them (``edges[k]`` from node k to node k + 1), ``start``/``goal`` the flat cells it joins,
+    ``head_tree``/``tail_tree`` the parent moves of the local searches from the start and to the goal in their
+    blocks and ``window`` their blocks' (first row, first column, width) (see :meth:`BlockGraph.refine`)."""
 
     cells: np.ndarray
     cum: np.ndarray
     cost: float
     expanded: int
+    nodes: np.ndarray
+    edges: np.ndarray
+    start: int
+    goal: int
+    head_tree: np.ndarray
+    tail_tree: np.ndarray
+    window: np.ndarray
 
 
 class BlockGraph:
@@ -489,8 +617,10 @@ class BlockGraph:
     ``out_cells``: the parts of blocks and where each is left (see :func:`_block_parts`), for the fences.
     """
 
-    TABLES = ("cells", "indptr", "indices", "weights", "block_ptr", "lm_from", "lm_to", "part", "out_ptr", "out_cells")
+    TABLES = ("cells", "indptr", "indices", "weights", "block_ptr", "lm_from", "lm_to", "part", "out_ptr", "out_cells",
+              "loose", "path_ptr", "path_moves")
     LANDMARKS = 8
+    EXACT_RUN = 3
 
     def __init__(self, grid: CostGrid, factor: int, tables: dict[str, np.ndarray] | None = None):
         t0 = time.perf_counter()
@@ -512,31 +642,42 @@ class BlockGraph:
 
     def _build(self) -> None:
         grid, f = self.grid, self.factor
-        a, b, step = _transitions(grid.flat, grid.rows, grid.cols, f, max(1, f // 2))
+        a, b, step, sparse = _transitions(grid.flat, grid.rows, grid.cols, f, max(1, f // 2), self.EXACT_RUN)
         cells, inverse = np.unique(np.concatenate((a, b)), return_inverse=True)
         na, nb = inverse[: a.size], inverse[a.size :]
+        loose = np.zeros(cells.size, dtype=bool)
+        loose[na[sparse]] = True
+        loose[nb[sparse]] = True
         # Number the nodes block by block, so that each block's nodes are contiguous.
         block = (cells // grid.cols // f) * self.bcols + (cells % grid.cols) // f
         order = np.argsort(block, kind="stable")
         rank = np.empty_like(order)
         rank[order] = np.arange(order.size)
-        cells, block = cells[order], block[order]
+        cells, block, loose = cells[order], block[order], loose[order]
         na, nb = rank[na], rank[nb]
         self.cells = cells
+        self.loose = loose
         self.block_ptr = np.searchsorted(block, np.arange(self.brows * self.bcols + 1)).astype(np.int64)
-        isrc, idst, iw = _intra_edges(grid.flat, grid.rows, grid.cols, f, self.block_ptr, cells)
+        isrc, idst, iw, iptr, imoves = _intra_edges(grid.flat, grid.rows, grid.cols, f, self.block_ptr, cells)
         # The move across a border costs its length times the cost of the cell entered.
         src = np.concatenate((isrc, na, nb))
         dst = np.concatenate((idst, nb, na))
         w = np.concatenate((iw, step * grid.flat[cells[nb]], step * grid.flat[cells[na]]))
+        eid = np.concatenate((np.arange(isrc.size), np.full(2 * na.size, -1))).astype(np.int64)
         order = np.lexsort((w, dst, src))
-        src, dst, w = src[order], dst[order], w[order]
+        src, dst, w, eid = src[order], dst[order], w[order], eid[order]
         keep = np.ones(src.size, dtype=bool)  # one edge per (src, dst): the cheapest
         keep[1:] = (src[1:] != src[:-1]) | (dst[1:] != dst[:-1])
-        src, dst, w = src[keep], dst[keep], w[keep]
+        src, dst, w, eid = src[keep], dst[keep], w[keep], eid[keep]
         self.indptr = np.searchsorted(src, np.arange(len(cells) + 1)).astype(np.int64)
         self.indices = dst.astype(np.int64)
         self.weights = w.astype(np.float64)
+        # Each edge's path as moves (a border crossing: its one move), so a route expands into its cells.
+        across = eid < 0
+        a_rc, b_rc = np.divmod(cells[src[across]], grid.cols), np.divmod(cells[dst[across]], grid.cols)
+        cross = np.zeros(src.size, dtype=np.uint8)
+        cross[across] = _MOVE_OF[(b_rc[0] - a_rc[0] + 1) * 3 + (b_rc[1] - a_rc[1] + 1)]
+        self.path_ptr, self.path_moves = _edge_paths(eid, iptr, imoves, cross)
         self._landmarks(src, dst, w)
         self.part, self.out_ptr, self.out_cells = _block_parts(grid.flat, grid.rows, grid.cols, f)
 
@@ -556,7 +697,7 @@ class BlockGraph:
 
         def dijkstra(indptr, indices, weights, node):
             return _graph_search(indptr, indices, weights, self.cells, self.grid.cols, 0.0, 0, none, none, empty_f,
-                                 empty_f, np.array([node], dtype=np.int64), np.zeros(1), empty_i, empty_f)[1]
+                                 empty_f, np.array([node], dtype=np.int64), np.zeros(1), empty_i, empty_f)[2]
 
         labels = self.grid.components[np.divmod(self.cells, self.grid.cols)]
         main = np.flatnonzero(labels == np.bincount(labels).argmax())
@@ -600,24 +741,58 @@ class BlockGraph:
         dst_nodes = np.arange(self.block_ptr[kt], self.block_ptr[kt + 1], dtype=np.int64)
         if src_nodes.size == 0 or dst_nodes.size == 0:
             return None
-        src_cost = _block_costs(g.flat, g.rows, g.cols, self.factor, s, False, self.block_ptr, self.cells)
-        dst_cost = _block_costs(g.flat, g.rows, g.cols, self.factor, t, True, self.block_ptr, self.cells)
+        f = self.factor
+        head_tree = np.empty(f * f, dtype=np.uint8)
+        tail_tree = np.empty(f * f, dtype=np.uint8)
+        scratch = np.empty(f * f, dtype=np.uint8)
+        src_cost = _block_costs(g.flat, g.rows, g.cols, f, s, False, self.block_ptr, self.cells, head_tree)
+        dst_cost = _block_costs(g.flat, g.rows, g.cols, f, t, True, self.block_ptr, self.cells, tail_tree)
         ok_s, ok_t = np.isfinite(src_cost), np.isfinite(dst_cost)
         if not ok_s.any() or not ok_t.any():
             return None
         # The goal's own landmark distances, through the nodes of its block (as if it were a node of the graph).
-        fwd_t = _block_costs(g.flat, g.rows, g.cols, self.factor, t, False, self.block_ptr, self.cells)
+        fwd_t = _block_costs(g.flat, g.rows, g.cols, f, t, False, self.block_ptr, self.cells, scratch)
         goal_from = np.min(self.lm_from[dst_nodes] + dst_cost[:, None], axis=0)
         goal_to = np.min(self.lm_to[dst_nodes] + fwd_t[:, None], axis=0)
         goal_from = np.where(goal_from < SENTINEL, goal_from, SENTINEL)
         goal_to = np.where(goal_to < SENTINEL, goal_to, SENTINEL)
-        parent, g, exit_node, total, expanded = _graph_search(
+        parent, pedge, dist, exit_node, total, expanded = _graph_search(
             self.indptr, self.indices, self.weights, self.cells, g.cols, g.min_cost, t, self.lm_from, self.lm_to,
             goal_from, goal_to, src_nodes[ok_s], src_cost[ok_s], dst_nodes[ok_t], dst_cost[ok_t])
         if exit_node < 0:
             return None
         nodes = _route_of(parent, exit_node)
-        return CoarseRoute(self.cells[nodes], g[nodes], float(total), int(expanded))  # g: from the start
+        window = np.array([s // g.cols // f * f, s % g.cols // f * f, 0, t // g.cols // f * f, t % g.cols // f * f, 0])
+        window[2] = min(window[1] + f, g.cols) - window[1]
+        window[5] = min(window[4] + f, g.cols) - window[4]
+        return CoarseRoute(self.cells[nodes], dist[nodes], float(total), int(expanded), nodes, pedge[nodes[1:]], s,
+                           t, head_tree, tail_tree, window)  # dist: from the start
+
+    def exact_stretch(self, route: CoarseRoute, i: int, j: int) -> bool:
+        """Whether the stretch of ``route`` through its nodes i..j crosses block borders only at exact entrances
+        (every legal move across those borders there is a transition, see :func:`_transitions`): then no path
+        between its ends that crosses the borders where it does is cheaper."""
+        return not self.loose[route.nodes[i : j + 1]].any()
+
+    def refine(self, route: CoarseRoute, i: int, j: int, out: np.ndarray | None = None) -> np.ndarray:
+        """The cells (flat, int64) of the stretch of ``route`` through its nodes i..j, from the start when i == 0
+        and to the goal when j is its last node: the in-block paths and the moves across borders its edges stand
+        for, so it costs exactly what the route does there. ``out`` (int64, with room for
+        ``route_cells(route, i, j)`` cells) spares an allocation."""
+        last = len(route.nodes) - 1
+        head = route.start if i == 0 else int(route.cells[i])
+        tail = route.goal if j == last else int(route.cells[j])
+        if out is None:
+            out = np.empty(self.route_cells(route, i, j), dtype=np.int64)
+        m = _refine(self.path_ptr, self.path_moves, self.grid.cols, route.edges[i:j], head, route.head_tree,
+                    route.window, int(route.cells[i]), int(route.cells[j]), route.tail_tree, tail, out)
+        return out[:m]
+
+    def route_cells(self, route: CoarseRoute, i: int = 0, j: int | None = None) -> int:
+        """An upper bound on the cells of the stretch of ``route`` through its nodes i..j (all by default)."""
+        j = len(route.nodes) - 1 if j is None else j
+        e = route.edges[i:j]
+        return int((self.path_ptr[e + 1] - self.path_ptr[e]).sum()) + 2 * self.factor ** 2 + 1
 
     def fences(self, groups: list[np.ndarray]) -> list[np.ndarray]:
         """For each array of flat cells, the fence around the parts of blocks those cells lie in (see

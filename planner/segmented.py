@@ -15,7 +15,7 @@ Frame: cells ``(row, col)``.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -55,19 +55,33 @@ def guided_split_points(grid: CostGrid, start: Cell, goal: Cell, segments: int,
     fractions of its cost; returns (points, graph nodes expanded). None are needed (an empty list) when start
     and goal share a block.
     """
-    points, _, expanded = _guided_plan(grid, start, goal, segments, factor)
-    return points, expanded
+    plan = _guided_plan(grid, start, goal, segments, factor)
+    return plan.points, plan.expanded
 
 
-def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor: int | None
-                 ) -> tuple[list[Cell], list[np.ndarray], int]:
-    """Split points on the coarse route, the fence of each segment (the cells around the parts of blocks that its
-    part of the route passes through: its A* stays inside them, where that part of the coarse route runs, so the
-    segment costs at most that part of the route) and the graph nodes its search expanded."""
+class _GuidedPlan(NamedTuple):
+    """What guides the segments: ``points`` the split points; per segment either ``pieces[k]`` (its stretch of
+    the coarse route as flat cells, taken as it is) with ``piece_costs[k]``, or ``fences[k]`` (the fence its A*
+    is confined to); ``expanded`` the graph nodes the coarse search expanded."""
+
+    points: list[Cell]
+    pieces: list[np.ndarray | None]
+    piece_costs: list[float]
+    fences: list[np.ndarray | None]
+    expanded: int
+
+
+def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor: int | None) -> _GuidedPlan:
+    """Split points on the coarse route and, per segment, how it is planned. A stretch of the route that passes
+    only exact entrances (where every legal move across the border is a transition, see planner.blockgraph) is
+    a cheapest path between its ends among all that cross the borders where it does: it is expanded into its
+    cells (``pieces``), no search. Any other segment gets an A* *fenced* to the parts of blocks its stretch
+    passes through (the cells joined inside a block to a route node): the stretch lies inside, so the segment
+    costs at most the stretch."""
     graph = grid.block_graph(factor or default_block_size(grid))
     found = graph.route(start, goal)
     if found is None:
-        return [], [], 0
+        return _GuidedPlan([], [], [], [], 0)
     flat, cum, total = found.cells, found.cum, found.cost
     s, t = start[0] * grid.cols + start[1], goal[0] * grid.cols + goal[1]
     cut = [0]
@@ -77,16 +91,33 @@ def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor:
             cut.append(i)
     cut.append(len(flat) - 1)
     points = [divmod(int(flat[i]), grid.cols) for i in cut[1:-1]]
-    groups = []
-    for k in range(len(cut) - 1):
-        part = [flat[cut[k] : cut[k + 1] + 1]]
+    last = len(cut) - 2
+    pieces: list[np.ndarray | None] = []
+    piece_costs: list[float] = []
+    groups, searched = [], []
+    out = np.empty(graph.route_cells(found), dtype=np.int64)  # room for every stretch
+    m = 0
+    for k in range(last + 1):
+        i, j = cut[k], cut[k + 1]
+        if graph.exact_stretch(found, i, j):
+            piece = graph.refine(found, i, j, out[m:])
+            m += piece.size
+            pieces.append(piece)
+            piece_costs.append((total if k == last else float(cum[j])) - (0.0 if k == 0 else float(cum[i])))
+            continue
+        pieces.append(None)
+        piece_costs.append(0.0)
+        part = [flat[i : j + 1]]
         if k == 0:
             part.append(np.array([s]))
-        if k == len(cut) - 2:
+        if k == last:
             part.append(np.array([t]))
         groups.append(np.concatenate(part))
-    fences = graph.fences(groups)
-    return points, fences, found.expanded
+        searched.append(k)
+    fences: list[np.ndarray | None] = [None] * (last + 1)
+    for k, fence in zip(searched, graph.fences(groups), strict=True):
+        fences[k] = fence
+    return _GuidedPlan(points, pieces, piece_costs, fences, found.expanded)
 
 
 def join_cells(pieces: list[np.ndarray], cols: int | None = None, scratch: np.ndarray | None = None) -> np.ndarray:
@@ -132,7 +163,7 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
     start = divmod(s, grid.cols)
     goal = divmod(t, grid.cols)
     expanded = 0
-    fences: list[np.ndarray] = []
+    plan = None
     if segments == 1 or start == goal:
         points: list[Cell] = []
     elif split == "line":
@@ -140,10 +171,11 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
     else:
         if not grid.connected(start, goal):
             raise NoPathError(f"no path from cell {start} to cell {goal} (not connected)")
-        points, fences, expanded = _guided_plan(grid, start, goal, segments, coarse_factor)
+        plan = _guided_plan(grid, start, goal, segments, coarse_factor)
+        points, expanded = plan.points, plan.expanded
     waypoints = [start, *[p for p in points if p != start and p != goal], goal]
-    if len(fences) != len(waypoints) - 1:
-        fences = []
+    if plan is not None and len(plan.pieces) != len(waypoints) - 1:
+        plan = None
     pieces: list[np.ndarray] = []
     used: list[Cell] = []
     ws = workspace.get(grid.rows * grid.cols)
@@ -153,7 +185,14 @@ def segmented_astar(cost: Any, start: Any, goal: Any, segments: int = 4, split: 
     while i < len(waypoints) - 1:
         a = waypoints[i]
         j = i + 1
-        fence = fences[i] if fences else None
+        if plan is not None and plan.pieces[i] is not None:  # a stretch of the route through exact entrances
+            pieces.append(plan.pieces[i])
+            cost += plan.piece_costs[i]
+            if j < len(waypoints) - 1:
+                used.append(waypoints[j])
+            i = j
+            continue
+        fence = plan.fences[i] if plan is not None else None
         while True:
             b = waypoints[j]
             try:
