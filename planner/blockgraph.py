@@ -620,7 +620,7 @@ class BlockGraph:
     TABLES = ("cells", "indptr", "indices", "weights", "block_ptr", "lm_from", "lm_to", "part", "out_ptr", "out_cells",
               "loose", "path_ptr", "path_moves")
     LANDMARKS = 8
-    EXACT_RUN = 3
+    EXACT_RUN = 2
 
     def __init__(self, grid: CostGrid, factor: int, tables: dict[str, np.ndarray] | None = None):
         t0 = time.perf_counter()

@@ -185,6 +185,81 @@ def test_coarse_route_costs_a_real_path_and_guided_costs_no_more(case, factor):
     assert guided.cost <= total + 1e-9  # ...and the joined segments cost no more than it
 
 
+@given(grids(max_side=24), st.integers(2, 6))
+def test_a_refined_coarse_route_is_a_legal_path_that_costs_what_the_route_does(case, factor):
+    from planner.blockgraph import BlockGraph
+
+    cost, start, goal = case
+    grid = CostGrid(cost)
+    if not grid.connected(start, goal):
+        return
+    graph = BlockGraph(grid, factor)
+    found = graph.route(start, goal)
+    if found is None:
+        return
+    last = len(found.nodes) - 1
+    flat = graph.refine(found, 0, last)
+    cells = np.stack(np.divmod(flat, grid.cols), axis=1)
+    assert_valid_path(cost, cells, start, goal)  # contiguous 8-neighbour moves, no obstacle, no corner cut
+    assert path_cost(grid, cells) == pytest.approx(found.cost)
+    # Stretches join where they meet, and each passes the route's nodes at its ends.
+    mid = last // 2
+    if 0 < mid < last:
+        head, tail = graph.refine(found, 0, mid), graph.refine(found, mid, last)
+        assert head[-1] == tail[0] == found.cells[mid]
+        assert np.array_equal(np.concatenate([head, tail[1:]]), flat)
+
+
+def test_every_move_across_a_short_entrance_is_a_transition():
+    from planner.blockgraph import BlockGraph
+
+    # Walls between 6 x 6 blocks with gaps: two cells across the border of columns 5 | 6, one (of cost 3) across
+    # 11 | 12, and a long gap (rows 0-6 of 11 | 12: sparse, only some of its pairs are transitions).
+    cost = np.full((12, 18), np.inf)
+    cost[:, 0:5] = cost[:, 7:11] = cost[:, 13:18] = 1.0
+    cost[1:3, 5:7] = 1.0
+    cost[9, 11:13] = 3.0
+    cost[0:7, 11:13] = 1.0
+    graph = BlockGraph(CostGrid(cost), 6)
+    assert graph.EXACT_RUN >= 2
+    node = {int(c): i for i, c in enumerate(graph.cells)}
+    edges = {(int(graph.cells[u]), int(graph.cells[graph.indices[e]])) for u in range(len(graph.cells))
+             for e in range(graph.indptr[u], graph.indptr[u + 1])}
+    moves = [(r, 5, r + dr, 6) for r in (1, 2) for dr in (-1, 0, 1) if 1 <= r + dr <= 2] + [(9, 11, 9, 12)]
+    for r0, c0, r1, c1 in moves:  # straight across and diagonally: all legal moves of the short gaps
+        a, b = r0 * 18 + c0, r1 * 18 + c1
+        assert (a, b) in edges and (b, a) in edges
+        assert not graph.loose[node[a]] and not graph.loose[node[b]]
+    long_nodes = [node[r * 18 + 11] for r in range(7) if r * 18 + 11 in node]
+    assert 0 < len(long_nodes) < 7
+    assert graph.loose[long_nodes].all()
+
+
+def test_on_a_maze_the_coarse_route_is_optimal_and_no_segment_is_searched():
+    # Every entrance of a maze with two-cell corridors (one-cell walls: blocks of 6 put every border on a wall) is
+    # short: every legal move across a border is a transition, so the coarse route is a cheapest path and the
+    # guided split takes it as it is.
+    from planner.blockgraph import BlockGraph
+
+    cost = mapgen.make("maze", 120, 150, seed=2)
+    grid = CostGrid(cost)
+    graph = grid.block_graph(6)
+    assert isinstance(graph, BlockGraph) and not graph.loose.any()
+    cells = np.argwhere(mapgen.main_region(cost))
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        a, b = (tuple(int(v) for v in cells[i]) for i in rng.integers(len(cells), size=2))
+        found = graph.route(a, b)
+        if found is None:
+            continue
+        best = astar(grid, a, b)
+        guided = segmented_astar(grid, a, b, segments=6, split="guided", coarse_factor=6)
+        assert_valid_path(cost, guided.cells, a, b)
+        assert found.cost == pytest.approx(best.cost)
+        assert guided.cost == pytest.approx(best.cost)
+        assert guided.expanded == found.expanded  # graph nodes only: no cell was searched
+
+
 def corridor_map() -> np.ndarray:
     """Two one-cell corridors through the same row of 6 x 6 blocks, A on each block's row 1 and B on its row 3
     (nearer the block centre), joined only at the west end; A then turns south-east and runs as a staircase two
