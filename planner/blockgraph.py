@@ -1,23 +1,30 @@
 """A coarse graph that guides segmented search: entrances on block borders joined by exact local costs (HPA*).
 
 The grid is cut into blocks of ``factor x factor`` cells. Wherever passable cells face each other across a
-block border, a maximal run of such facing pairs is an *entrance*; it gets one or more *transitions*: the
-middle of a short run, the two ends of a longer one and points at most ``factor // 2`` apart in between. Each
+block border, a maximal run of such facing pairs is an *entrance*; it gets one or more *transitions*. A short
+entrance (at most ``BlockGraph.EXACT_RUN`` = 2 pairs, e.g. a two-cell corridor) is *exact*: every pair is a
+transition, and the two diagonal moves between neighbouring pairs are transitions too, so every legal move
+across it is one. A longer entrance is *sparse*: the middle of a run of 3, else the two ends and points at most
+``factor // 2`` apart in between; its nodes are marked ``loose`` (a path may cross it between them). Each
 transition is a pair of nodes (the cell on either side) joined by the move across; a block corner whose
 diagonal move is legal is a transition too. Inside each block every node is joined to every other node it can
-reach without leaving the block, by the exact cost of that local path (one small Dijkstra per node).
+reach without leaving the block, by the exact cost of that local path (one small Dijkstra per node), and every
+edge keeps its path as moves (one byte each), so a route expands into its cells without a search.
 
 Every edge is a real move or a real path, so the cost of any route on the graph is the cost of a path a cart
 can drive: the coarse optimum is never below the fine one. It is rarely much above it: a route is bent only
-where it crosses a border (to the nearest transition of the same entrance, at most ``factor // 4`` cells
-along the border), and, unlike one representative cell per block, a corridor that passes through a block's
-corner or two corridors that share a block keep their own nodes and are never joined where the grid does not
-join them. A query joins its start and goal to the nodes of their blocks by the same local search and runs A*
-on the graph; the nodes on the route are the split points of guided segmented A*, and the segments between
-them can only be cheaper than the coarse route between them (each segment is an exact A*), so the joined
-path costs at most what the coarse route does.
+where it crosses a sparse entrance (to its nearest transition, at most ``factor // 4`` cells along the
+border); where it crosses only exact ones, no path that crosses the borders where it does is cheaper (between
+two crossings a path stays in one block, where the edge is the exact cost), so on a map whose entrances are all
+short (a maze of two-cell corridors) the coarse route is a cheapest path. Unlike one representative cell per
+block, a corridor that passes through a block's corner or two corridors that share a block keep their own
+nodes and are never joined where the grid does not join them. A query joins its start and goal to the nodes of
+their blocks by the same local search and runs A* on the graph; see :mod:`planner.segmented` for how guided
+segmented A* uses the route (its nodes are the split points; a stretch through exact entrances is taken as it
+is, any other segment is an exact A* fenced to the blocks of its stretch, so the joined path costs at most what
+the coarse route does).
 
-Building is one local search per node (about 0.1 s for a 1000 x 720 grid), done once per grid.
+Building is one local search per node (0.1-0.8 s for a 1000 x 720 grid), done once per grid.
 Frame: cells (row, col); costs in grid units as everywhere in the planner.
 """
 
@@ -614,7 +621,9 @@ class BlockGraph:
     ``block_ptr``: the nodes of block k (row-major index of the block) are ``block_ptr[k]:block_ptr[k + 1]``;
     ``lm_from``/``lm_to``: (nodes, LANDMARKS) graph distances from and to a few landmark nodes (farthest-point
     picks), which make the coarse A* a landmark (ALT) search (unreachable: ``SENTINEL``); ``part``/``out_ptr``/
-    ``out_cells``: the parts of blocks and where each is left (see :func:`_block_parts`), for the fences.
+    ``out_cells``: the parts of blocks and where each is left (see :func:`_block_parts`), for the fences;
+    ``loose``: per node, whether it is a transition of a sparse entrance; ``path_ptr``/``path_moves``: edge e's
+    path as moves (indices into ``_DR``/``_DC``), ``path_moves[path_ptr[e]:path_ptr[e + 1]]``.
     """
 
     TABLES = ("cells", "indptr", "indices", "weights", "block_ptr", "lm_from", "lm_to", "part", "out_ptr", "out_cells",

@@ -7,7 +7,9 @@ which a straight line across a lake does not.
 
 ``split="guided"`` takes the split points from a route on the grid's block graph instead (entrances on block
 borders joined by exact local costs, see :mod:`planner.blockgraph`): they lie on a real path at most a little
-dearer than the optimum, and the joined path costs no more than that path.
+dearer than the optimum, and the joined path costs no more than that path. A segment whose stretch of the
+route crosses only exact entrances is that stretch's cells (no search: no cheaper path crosses those borders
+where it does); the others are searched.
 
 Frame: cells ``(row, col)``.
 """
