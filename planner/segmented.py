@@ -97,7 +97,7 @@ def _guided_plan(grid: CostGrid, start: Cell, goal: Cell, segments: int, factor:
     pieces: list[np.ndarray | None] = []
     piece_costs: list[float] = []
     groups, searched = [], []
-    out = np.empty(graph.route_cells(found), dtype=np.int64)  # room for every stretch
+    out = np.empty(graph.route_cells(found) + len(cut), dtype=np.int64)  # every stretch (they share their ends)
     m = 0
     for k in range(last + 1):
         i, j = cut[k], cut[k + 1]

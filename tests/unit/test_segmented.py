@@ -258,6 +258,8 @@ def test_on_a_maze_the_coarse_route_is_optimal_and_no_segment_is_searched():
         assert found.cost == pytest.approx(best.cost)
         assert guided.cost == pytest.approx(best.cost)
         assert guided.expanded == found.expanded  # graph nodes only: no cell was searched
+        many = segmented_astar(grid, a, b, segments=60, split="guided", coarse_factor=6)  # stretches of a node or two
+        assert many.cost == pytest.approx(best.cost)
 
 
 def corridor_map() -> np.ndarray:
