@@ -10,10 +10,15 @@ spent that time (its own per-part timers, the `loop_*_s` and `tick_*_s` metrics)
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import random
+import shutil
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import psutil
 
@@ -63,6 +68,7 @@ def one(n: int, traffic: bool, window_s: float) -> dict:
         m0 = dict(client.fleet().metrics)
         dproc = psutil.Process(disp.pid)
         samples = []
+        spy = _sampler(disp.pid, window_s, site.dir / "dispatcher.spy") if traffic else None
         with CpuWindow({"dispatcher": disp.pid, "fleet": fleet.pid}) as win:
             t0 = time.monotonic()
             next_ride = t0
@@ -81,6 +87,7 @@ def one(n: int, traffic: bool, window_s: float) -> dict:
                     with contextlib.suppress(Refused):
                         client.request(Location(place=a), Location(place=b), request_id=f"load-{k}")
                 time.sleep(max(0.0, 1.0 - (time.perf_counter() - ts)))
+        profile = _profile(spy)
         fs = client.fleet()
         m1 = dict(fs.metrics)
         wall = win.wall_s
@@ -90,7 +97,53 @@ def one(n: int, traffic: bool, window_s: float) -> dict:
         return {"n": n, "traffic": traffic, "cpu": win.result["dispatcher"], "fleet_cpu": win.result["fleet"],
                 "note": win.note(), "window": wall, "ramp_s": ramp_s, "samples": samples, "parts": parts,
                 "rss": dproc.memory_info().rss / 2**20, "counters": dict(fs.counters),
-                "near_misses": fs.counter("near_misses")}
+                "near_misses": fs.counter("near_misses"), "profile": profile}
+
+
+# Frames that only carry the others (the loop, the thread's entry): left out of the breakdown.
+_CARRIERS = {"<module>", "run", "main", "_guarded", "_bootstrap", "_bootstrap_inner", "wrapper", "<listcomp>",
+             "<genexpr>", "_wrapfunc", "__init__"}
+
+
+def _sampler(pid: int, window_s: float, out: Path):
+    """py-spy sampling the dispatcher at 50 Hz over the window (None, and the breakdown left out, without it)."""
+    exe = shutil.which("py-spy", path=str(Path(sys.executable).parent)) or shutil.which("py-spy")
+    if exe is None:
+        return None
+    proc = subprocess.Popen([exe, "record", "-p", str(pid), "-d", f"{window_s:.0f}", "-r", "50", "-f", "raw",
+                             "-o", str(out), "--nonblocking"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return proc, out
+
+
+def _profile(spy) -> dict | None:
+    """Inclusive share of the dispatcher's busy samples per function (``file:function``), from py-spy's raw
+    output (one line per stack: frames separated by ';', then the count)."""
+    if spy is None:
+        return None
+    proc, out = spy
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return None
+    if proc.returncode != 0 or not out.exists():
+        return None
+    total, incl = 0, collections.Counter()
+    for line in out.read_text(encoding="utf-8").splitlines():
+        stack, _, n = line.rpartition(" ")
+        if not n.isdigit():
+            continue
+        total += int(n)
+        seen = set()
+        for frame in stack.split(";"):
+            name, _, where = frame.partition(" (")
+            if name in _CARRIERS:
+                continue
+            key = f"{where.split(':')[0]}:{name}"
+            if key not in seen:
+                seen.add(key)
+                incl[key] += int(n)
+    return {"samples": total, "shares": {k: v / total for k, v in incl.most_common(16)}} if total else None
 
 
 def run(quick: bool) -> list[Section]:
@@ -126,6 +179,17 @@ def run(quick: bool) -> list[Section]:
     keys = sorted({k for r in results for k in r["parts"]}, key=lambda k: (not k.startswith("loop_"), k))
     s.table(["part", *[f"{r['n']} carts, traffic {'on' if r['traffic'] else 'off'}" for r in results]],
             [[k.removesuffix("_s"), *[r["parts"].get(k, 0.0) for r in results]] for k in keys])
+    for r in results:
+        prof = r.get("profile")
+        if not prof:
+            continue
+        s.add()
+        s.add(f"Sampled with py-spy, {r['n']} carts, traffic on ({prof['samples']} samples of the dispatcher at 50 Hz "
+              "while it was busy): the functions that took the most, each with everything it calls, as a share of "
+              "the samples and of one core (functions nest: the shares overlap).")
+        s.add()
+        s.table(["function (file:name)", "share of the samples %", "% of a core"],
+                [[f"`{k}`", 100.0 * v, v * r["cpu"]] for k, v in prof["shares"].items()])
     return [s]
 
 
