@@ -71,6 +71,7 @@ class TrafficManager:
         self.table = ReservationTable(separation if separation is not None else separation_m(), time_buffer_s)
         self.late_margin_s = late_margin_s
         self.start_lead_s = 0.25  # wall seconds between planning and the cart starting
+        self.is_moving = lambda cart_id: False  # whether a cart still moves (the dispatcher sets it from poses)
         # A route checks its own end against earlier plans for this long; after that an idle cart makes way for
         # anyone planned earlier who needs the spot. Later plans see the end as taken until the cart moves.
         self.park_s = park_s
@@ -191,6 +192,8 @@ class TrafficManager:
             traj = self.table.get(owner)
             if owner == cart_id or traj is None or not np.isinf(traj.windows[1]).all():
                 continue  # only carts that stay where they are (or within a stretch they may stand on) for good
+            if self.is_moving(owner):
+                continue  # held but still braking (it may roll toward the route): kept clear of like anyone else
             d = traj.tree.query(wp)[0] if len(traj.xy) > 1 else np.hypot(wp[:, 0] - traj.xy[0, 0],
                                                                           wp[:, 1] - traj.xy[0, 1])
             if d[0] >= reach:
@@ -473,6 +476,7 @@ class TrafficPolicy:
         # (wall) how late a stop-short update may reach a moving cart, beyond what the stopping point allows for
         self.late_update_s = 0.5
         self.manager = TrafficManager(core.cfg.speedup, now, late_margin_s=core.cfg.late_margin_s)
+        self.manager.is_moving = self._is_moving
         # Far enough off the paths that a cart turning round on a path (a sweep of 2 turning radii) passes clear.
         self.clear_m = self.manager.separation + 1.5 + 2 * TURN_RADIUS_M
         self.pull_offs = PullOffs(core.course, core.grid, self.clear_m)
@@ -940,6 +944,10 @@ class TrafficPolicy:
     def pull_off(self, dropoff: tuple[int, int], cart_id: str) -> tuple[int, int] | None:
         """A pull-off spot beside ``dropoff`` (row, col) that no other cart stands on or is sent to."""
         return self.pull_offs.near(dropoff, self.taken_spots(exclude=cart_id), self.separation + 1.0)
+
+    def _is_moving(self, cart_id: str) -> bool:
+        cart = self.core.carts.get(cart_id)
+        return bool(cart is not None and cart.online and cart.pose is not None and cart.pose.speed > 0.3)
 
     def stop_here(self, cart, now: float, ahead: np.ndarray | None = None) -> None:
         """Reserve where a cart told to stop now comes to a standstill: where it is and, while it moves, the way

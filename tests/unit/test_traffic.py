@@ -343,3 +343,19 @@ def test_a_cart_told_to_stop_while_driving_is_reserved_where_it_comes_to_a_stand
     stopped = np.array(cart.xy)
     assert math.dist(stopped, told_at) > 3.0  # it did roll on
     assert np.min(np.hypot(*(held.xy - stopped).T)) <= 1.0  # ... within the way reserved for it
+
+
+def test_a_held_cart_that_still_rolls_is_not_left_out_as_standing_close_behind():
+    """Two carts standing closer than the separation may pull away from each other (neither is kept clear of
+    the other at the start). A held cart still braking is not standing: a route starting beside it is kept
+    clear of it (in a dense run, a cart pulled away beside one that then rolled 3 m on, to 2.9 m)."""
+    from dispatcher.traffic import TrafficManager
+
+    manager = TrafficManager(1.0, 0.0)
+    manager.hold("H", lane(0, 8, y=4.0), 0.0)  # held: its way reserved for good, 4 m north of the route's start
+    away = lane(0, -40)  # west, away from it
+    assert manager.close_behind("A", away) == ("H",) and manager.plan("A", away, [], 0.0).ok
+    manager.is_moving = lambda cart_id: cart_id == "H"
+    assert manager.close_behind("A", away) == ()
+    fitted = manager.plan("A", away, [], 0.0)
+    assert not fitted.ok and fitted.blocker == "H"
