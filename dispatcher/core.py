@@ -929,7 +929,7 @@ class Dispatcher:
         if self.traffic is not None:
             self.traffic.released(cart_id)
             if cancel and cart.online and cart.xy is not None:
-                self.traffic.stop_here(cart, now)  # it brakes to a stop on its way
+                self.traffic.stand(cart_id, cart.xy, now)  # it brakes to a stop about here
 
     # --- availability and assignment ---------------------------------------------------------------------------
     def _stranded_carts(self) -> set[str]:
@@ -1164,7 +1164,7 @@ class Dispatcher:
                                     key=lambda st: (st["index"], st["action"] == "wait"))
             built["schedule"], built["t0"] = tuple([HOLD_S] * len(built["wp"])), now
             self.traffic.held[cart.cart_id] = now
-            self.traffic.stop_here(cart, now, built["wp"])  # (moving, it stops some metres on)
+            self.traffic.stand(cart.cart_id, cart.xy, now)
         self._last_eta = built.get("eta_s")
         old = self.orders.get(cart.order_id) if cart.order_id else None
         if old is not None and old.status == "active":

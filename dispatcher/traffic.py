@@ -949,28 +949,6 @@ class TrafficPolicy:
         cart = self.core.carts.get(cart_id)
         return bool(cart is not None and cart.online and cart.pose is not None and cart.pose.speed > 0.3)
 
-    def stop_here(self, cart, now: float, ahead: np.ndarray | None = None) -> None:
-        """Reserve where a cart told to stop now comes to a standstill: where it is and, while it moves, the way
-        on over its braking distance and what it covers before the update reaches it, along its heading and
-        along ``ahead`` (the waypoints of its new route, if any) -- never only the point it has already passed
-        (a late pull-off held at its start was reserved there while it rolled 5 m on, past a waiting cart)."""
-        speed = cart.pose.speed if cart.pose else 0.0
-        heading = cart.pose.heading if cart.pose else (cart.state.heading if cart.state else None)
-        if speed <= 0.3 or heading is None or cart.xy is None:
-            if cart.xy is not None:
-                self.stand(cart.cart_id, cart.xy, now)
-            return
-        reach = speed * speed / (2.0 * self.manager.limits.max_decel_mps2) + speed * (
-            self.late_update_s + self.manager.start_lead_s) * self.core.cfg.speedup + 1.0
-        d = np.arange(0.0, reach + 1.0, 1.0)
-        pts = [np.column_stack([cart.xy[0] + d * math.cos(heading), cart.xy[1] + d * math.sin(heading)])]
-        if ahead is not None and len(ahead) > 1:
-            wp = np.asarray(ahead, dtype=float).reshape(-1, 2)
-            along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(wp, axis=0).T))]
-            pts.append(wp[: int(np.searchsorted(along, reach)) + 1])
-        self.manager.hold(cart.cart_id, np.vstack(pts), now)
-        self.lost_carts.discard(cart.cart_id)
-
     def reserve_idle(self, cart, now: float) -> None:
         """An idle cart holds the spot it stands on (refreshed when it has moved). A cart still finishing an order
         (pulling off after a drop-off) keeps the reservation of that order's route."""
@@ -979,9 +957,6 @@ class TrafficPolicy:
             return
         traj = self.table.get(cart.cart_id)
         x, y = cart.xy
-        if cart.pose is not None and cart.pose.speed > 0.3 and traj is not None and np.min(
-                np.hypot(traj.xy[:, 0] - x, traj.xy[:, 1] - y)) <= OFF_RESERVATION_M:
-            return  # still braking within the way reserved for its stop (stop_here): it stands once it has stopped
         if traj is None or len(traj.xy) != 1 or math.hypot(traj.xy[0, 0] - x, traj.xy[0, 1] - y) > 0.5:
             self.manager.stand(cart.cart_id, cart.xy, now)
 

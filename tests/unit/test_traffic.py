@@ -325,26 +325,6 @@ def test_a_turn_back_between_stops_is_timed_and_kept_clear_on_both_sides():
     plain, timed = table_of.plan("A", wp, [], 0.0), table_of.plan("A", wp, stops, 0.0)
     assert timed.schedule[-1] - plain.schedule[-1] >= 10.0
 
-
-def test_a_cart_told_to_stop_while_driving_is_reserved_where_it_comes_to_a_standstill():
-    """A cart taken off its job at speed (its ride cancelled, no pull-off) brakes to a stop metres on: the table
-    holds the way it rolls over, not just the point where it was told (a cart planned past that point drove into
-    it in a dense run)."""
-    fleet = Fleet({"c1": "a"})
-    ride = fleet.request("clubhouse", "b", "r1").ride_id
-    cart = fleet.core.carts["c1"]
-    assert fleet.run_until(lambda: cart.pose is not None and cart.pose.speed > 4.0 and cart.ride_id == ride,
-                           max_s=120.0)
-    told_at = np.array(cart.xy)
-    fleet.core._release_cart("c1", fleet.t, cancel=True)
-    held = fleet.core.traffic.table.get("c1")
-    assert held is not None and len(held.xy) > 1 and np.all(np.isinf(held.t_out))
-    fleet.run_until(lambda: cart.pose.speed < 0.01, max_s=30.0)
-    stopped = np.array(cart.xy)
-    assert math.dist(stopped, told_at) > 3.0  # it did roll on
-    assert np.min(np.hypot(*(held.xy - stopped).T)) <= 1.0  # ... within the way reserved for it
-
-
 def test_a_held_cart_that_still_rolls_is_not_left_out_as_standing_close_behind():
     """Two carts standing closer than the separation may pull away from each other (neither is kept clear of
     the other at the start). A held cart still braking is not standing: a route starting beside it is kept
