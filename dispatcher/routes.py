@@ -172,6 +172,8 @@ class RoutePlanner:
                          "written half-done)", timeout)
 
     def _trial_route(self, a: tuple[int, int], b: tuple[int, int], method: str | None = None) -> None:
+        from planner.traffic import stationary
+
         from .traffic import TrafficManager  # (a trial manager of its own: the core's is not touched here)
 
         try:
@@ -179,8 +181,6 @@ class RoutePlanner:
         except RouteError as exc:
             log.warning("planner: the trial route from the first place to the last failed: %s", exc)
             return
-        from planner.traffic import stationary
-
         trial = TrafficManager(1.0, 0.0)
         x, y = route.waypoints[len(route.waypoints) // 2][:2]
         trial.table.put(stationary("warm-up-other", float(x) + 2.0, float(y), 0.0, 60.0))  # someone to keep clear of

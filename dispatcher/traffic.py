@@ -435,21 +435,23 @@ def turn_back_centres(heading: float, here) -> list[tuple[float, float]]:
     """Centres (course metres) of the circles kept clear round the tip ``here`` of a turn-back driven without a
     stop, ``heading`` the way the cart comes in: one turning radius to either side, at the tip, 2 m on (it runs
     on before it comes round) and one radius back (it cuts back to its line on the way out)."""
-    out = []
-    for side in (1.0, -1.0):
-        for ahead in (-TURN_RADIUS_M, 0.0, TURN_AHEAD_M):
-            out.append((float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2) + ahead * math.cos(heading),
-                        float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2) + ahead * math.sin(heading)))
-    return out
+    return _sweep_centres(heading, here, (1.0, -1.0), (-TURN_RADIUS_M, 0.0, TURN_AHEAD_M))
 
 
 def _turn_centres(heading: float, here, turn: float) -> list[tuple[float, float]]:
     """Centres (course metres) of the circle a cart at ``here`` sweeps turning round at full lock: to the side it
-    turns to, one turning radius off its heading; both sides when the target is nearly straight behind."""
-    sides = [1.0, -1.0] if abs(turn) > math.radians(160) else [math.copysign(1.0, turn)]
+    turns to, one turning radius off its heading; both sides when the target is nearly straight behind. Pure
+    pursuit runs on a little before it comes round: a second circle TURN_AHEAD_M on."""
+    sides = (1.0, -1.0) if abs(turn) > math.radians(160) else (math.copysign(1.0, turn),)
+    return _sweep_centres(heading, here, sides, (0.0, TURN_AHEAD_M))
+
+
+def _sweep_centres(heading: float, here, sides, aheads) -> list[tuple[float, float]]:
+    """Points one turning radius to each of ``sides`` (+1 left, -1 right) of ``here`` (course metres), moved
+    each of ``aheads`` metres along ``heading`` (radians)."""
     out = []
     for side in sides:
-        for ahead in (0.0, TURN_AHEAD_M):  # pure pursuit runs on a little before it comes round: a second circle
+        for ahead in aheads:
             out.append((float(here[0]) + TURN_RADIUS_M * math.cos(heading + side * math.pi / 2)
                         + ahead * math.cos(heading),
                         float(here[1]) + TURN_RADIUS_M * math.sin(heading + side * math.pi / 2)
@@ -595,9 +597,7 @@ class TrafficPolicy:
             return None
         n = len(wp)
         j = min(max(plan.conflict_index or 0, 0), n - 1)
-        from scipy.spatial import cKDTree  # (imported on first use: it costs a start-up 0.2 s)
-
-        dist, _ = cKDTree(blocker._all()[0]).query(wp)
+        dist, _ = blocker.tree.query(wp)
         near = dist < self.separation + 1.0  # where the table would find the conflict
         a = b = j
         while a > 0 and near[a - 1]:

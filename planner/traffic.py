@@ -57,11 +57,11 @@ class Trajectory:
     halo_in: np.ndarray | None = None
     halo_out: np.ndarray | None = None
     _tree: cKDTree | None = field(default=None, repr=False)
-    _cache: tuple | None = field(default=None, repr=False)  # (xy, t_in, t_out, box) of line and halo points
+    _cache: tuple | None = field(default=None, repr=False)  # (xy, t_in, t_out) of line and halo points
 
     def _all(self):
-        """Line and halo points with their windows, and their bounding box; computed once (a trajectory is not
-        changed once the table holds it)."""
+        """Line and halo points with their windows; computed once (a trajectory is not changed once the table
+        holds it)."""
         if self._cache is None:
             if self.halo_xy is None or len(self.halo_xy) == 0:
                 xy, t_in, t_out = self.xy, self.t_in, self.t_out
@@ -69,7 +69,7 @@ class Trajectory:
                 xy = np.vstack([self.xy, self.halo_xy])
                 t_in = np.concatenate([self.t_in, self.halo_in])
                 t_out = np.concatenate([self.t_out, self.halo_out])
-            self._cache = (xy, t_in, t_out, (xy.min(axis=0), xy.max(axis=0)))
+            self._cache = (xy, t_in, t_out)
         return self._cache
 
     @property
@@ -83,13 +83,8 @@ class Trajectory:
     @property
     def windows(self) -> tuple[np.ndarray, np.ndarray]:
         """(t_in, t_out) of every point the tree holds (line points, then halo points)."""
-        _, t_in, t_out, _box = self._all()
+        _, t_in, t_out = self._all()
         return t_in, t_out
-
-    @property
-    def box(self) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper corners (course metres) of the box around every point."""
-        return self._all()[3]
 
     @property
     def t_start(self) -> float:
@@ -263,8 +258,8 @@ class ReservationTable:
             sizes = np.array([len(a[0]) for a in alls], dtype=np.int64)
             if len(alls):
                 xy = np.ascontiguousarray(np.concatenate([a[0] for a in alls]), dtype=float)
-                t_in = np.concatenate([a[1] for a in alls]).astype(float)
-                t_out = np.concatenate([a[2] for a in alls]).astype(float)
+                t_in = np.concatenate([a[1] for a in alls]).astype(float, copy=False)
+                t_out = np.concatenate([a[2] for a in alls]).astype(float, copy=False)
             else:
                 xy, t_in, t_out = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
             own = np.repeat(np.arange(len(names), dtype=np.int64), sizes)

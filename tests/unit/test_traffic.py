@@ -315,15 +315,16 @@ def test_a_turn_back_between_stops_is_timed_and_kept_clear_on_both_sides():
     assert {math.copysign(1, y) for _x, y in tips[0]["centres"]} == {1.0, -1.0}
     # A cart standing 6.5 m south of the tip: no waypoint comes within the separation (+1 m) of it, but the
     # simulated cart swings 4.8 m south coming round.
-    table_of = TrafficManager(1.0, 0.0)
-    table_of.table.put(stationary("X", 30.0, -6.5, 0.0))
-    assert table_of.plan("A", wp, [], 0.0).ok  # the waypoints alone miss it
-    fitted = table_of.plan("A", wp, stops, 0.0)
+    manager = TrafficManager(1.0, 0.0)
+    manager.table.put(stationary("X", 30.0, -6.5, 0.0))
+    assert manager.plan("A", wp, [], 0.0).ok  # the waypoints alone miss it
+    fitted = manager.plan("A", wp, stops, 0.0)
     assert not fitted.ok and fitted.blocker == "X"
     # Timed: the schedule allows for the U-turn at the tip (the cart then keeps to it, never early).
-    table_of.table.remove("X")
-    plain, timed = table_of.plan("A", wp, [], 0.0), table_of.plan("A", wp, stops, 0.0)
+    manager.table.remove("X")
+    plain, timed = manager.plan("A", wp, [], 0.0), manager.plan("A", wp, stops, 0.0)
     assert timed.schedule[-1] - plain.schedule[-1] >= 10.0
+
 
 def test_a_held_cart_that_still_rolls_is_not_left_out_as_standing_close_behind():
     """Two carts standing closer than the separation may pull away from each other (neither is kept clear of
